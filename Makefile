@@ -1,0 +1,25 @@
+# Every target bootstraps .venv itself: a fresh machine needs only python3.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench bench-bus bench-sim bench-loop bench-recorder bench-detector bench-servo clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@echo "[make] installing Trepang and its pinned dependencies into $(VENV) (first run takes a few minutes)"
+	@$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	@$(PY) -m shared.cli demo
+
+test: $(STAMP)
+	@$(PY) -m pytest -q
+
+bench-bus: $(STAMP)
+	@$(PY) bench/bus.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache
