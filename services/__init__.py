@@ -1,0 +1,1 @@
+"""Trepang services: one package per capability (see each package's SERVICE spec)."""

@@ -1,0 +1,42 @@
+"""The control plane's bearer token.
+
+Mutating calls need ``Authorization: Bearer <token>``. The token comes from
+settings (``TREPANG_CONTROL_PLANE_TOKEN``); if none is set, one is generated at
+first start, stored in the state directory with mode 0600 and printed once, on
+the terminal only (never logged, never published on the bus).
+"""
+
+from __future__ import annotations
+
+import hmac
+import os
+import secrets
+import stat
+from pathlib import Path
+
+TOKEN_FILE = "control_plane.token"
+
+
+def load_or_create_token(configured: str | None, state_dir: Path) -> tuple[str, Path | None, bool]:
+    """(token, file it lives in or None if from settings, created now?)."""
+    if configured:
+        return configured, None, False
+    path = Path(state_dir) / TOKEN_FILE
+    if path.exists():
+        mode = stat.S_IMODE(path.stat().st_mode)
+        if mode & 0o077:
+            os.chmod(path, 0o600)  # someone loosened it; a token readable by others is no token
+        token = path.read_text().strip()
+        if token:
+            return token, path, False
+    path.parent.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(32)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as handle:
+        handle.write(token + "\n")
+    os.chmod(path, 0o600)
+    return token, path, True
+
+
+def token_matches(expected: str, given: str | None) -> bool:
+    return given is not None and hmac.compare_digest(expected.encode(), given.encode())

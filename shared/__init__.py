@@ -1,0 +1,1 @@
+"""Trepang shared library: schemas, topics, bus, service runtime, settings, logging."""

@@ -1,0 +1,95 @@
+"""The ``trepang`` command.
+
+Core subcommands live here (``up``, ``router``, ``run``, ``services``, ``demo``);
+each service adds its own (``sim``, ``record``, ``detector`` ...) through the
+``cli`` entry of its :class:`~shared.registry.ServiceSpec`, so a new service
+never edits this file. Subcommand modules import heavy libraries only inside
+their handlers: ``trepang --help`` stays fast and torch-free.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+
+def _run(args: argparse.Namespace) -> int:
+    from shared.registry import discover
+
+    specs = discover()
+    if args.service not in specs:
+        print(f"unknown service {args.service!r}; known: {', '.join(specs)}", file=sys.stderr)
+        return 2
+    os.execv(sys.executable, [sys.executable, "-m", specs[args.service].module, *args.rest])
+    return 0  # pragma: no cover
+
+
+def _services(args: argparse.Namespace) -> int:
+    from shared.registry import discover
+
+    for spec in discover().values():
+        torch = " (neural network)" if spec.uses_torch else ""
+        default = "" if spec.default else " [not started by default]"
+        print(f"{spec.name:<18} python -m {spec.module:<38} {spec.description}{torch}{default}")
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    from shared import router
+
+    return router.main(args.rest)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from shared import demo
+
+    return demo.main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from shared import launcher
+    from shared.registry import discover
+
+    parser = argparse.ArgumentParser(
+        prog="trepang",
+        description="Trepang: autonomy for small ROVs that find and capture sea cucumbers, urchins and scallops.",
+        epilog="Run `trepang <command> --help` for the options of each command.")
+    sub = parser.add_subparsers(dest="command", metavar="command", required=True)
+    launcher.add_parser(sub)
+
+    demo = sub.add_parser("demo", help="run the demonstration mission on the simulator")
+    demo.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
+    demo.set_defaults(func=_demo)
+
+    run = sub.add_parser("run", help="run one service alone in the foreground (its --help lists its settings)")
+    run.add_argument("service")
+    run.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the service")
+    run.set_defaults(func=_run)
+
+    services = sub.add_parser("services", help="list the services this installation has")
+    services.set_defaults(func=_services)
+
+    router = sub.add_parser("router", help="run the Zenoh router alone (see `trepang router --help`)", add_help=False)
+    router.add_argument("rest", nargs=argparse.REMAINDER)
+    router.set_defaults(func=_router)
+
+    for spec in discover().values():
+        if spec.cli:
+            module_name, _, func = spec.cli.partition(":")
+            getattr(importlib.import_module(module_name), func or "register")(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,282 @@
+"""``trepang up``: the stack as supervised child processes on loopback.
+
+Topology (decided here, see README "Architecture"): one Zenoh router, started
+first by the launcher on ``tcp/127.0.0.1:<port>`` (7447 by default), and every
+service a Zenoh *client* of it. One router rather than a peer mesh because it
+is what a real deployment has (topside router linked to the onboard one), it
+gives one place to attach zenohd, Foxglove bridges or a second machine, and
+with multicast scouting off a mesh would need every endpoint listed anyway.
+
+Supervision: each service's :class:`~shared.registry.RestartPolicy` (backoff
+doubling from 0.5 s to 10 s, reset after 30 s of stable running). Children get
+PR_SET_PDEATHSIG so they die with the launcher even if it is killed with -9;
+on Ctrl-C or SIGTERM every child is sent SIGTERM, and whatever has not exited
+2.5 s later is killed, so nothing outlives ``trepang up``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import IO, Iterable
+
+import psutil
+
+from shared.registry import RestartPolicy, ServiceSpec, discover
+
+_PR_SET_PDEATHSIG = 1
+STOP_TIMEOUT_S = 2.5
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 free right now (for tests and ``--router-port 0``)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+ROUTER_SPEC = ServiceSpec(name="router", module="shared.router", description="Zenoh router", order=0,
+                          restart=RestartPolicy(initial_backoff_s=0.2))
+
+
+@dataclass
+class Child:
+    spec: ServiceSpec
+    argv: list[str]
+    process: subprocess.Popen | None = None
+    state: str = "stopped"      # starting, running, backoff, stopped, failed
+    restarts: int = 0
+    started_at: float = 0.0
+    next_start: float = 0.0
+    backoff: float = 0.0
+    last_exit: int | None = None
+    ps: psutil.Process | None = field(default=None, repr=False)
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process and self.process.poll() is None else None
+
+
+class Launcher:
+    def __init__(self, specs: Iterable[ServiceSpec], router_endpoint: str | None = None,
+                 start_router: bool = True, env: dict[str, str] | None = None,
+                 output: IO[str] | None = None, vehicle: str = "rov1", quiet: bool = False) -> None:
+        self.router_endpoint = router_endpoint or f"tcp/127.0.0.1:{7447}"
+        self.start_router = start_router
+        self.vehicle = vehicle
+        self.output = output or sys.stderr
+        self.quiet = quiet
+        self.env = dict(os.environ)
+        self.env.update({
+            "PYTHONUNBUFFERED": "1",
+            "TREPANG_VEHICLE": vehicle,
+            "TREPANG_BUS__MODE": "client",
+            "TREPANG_BUS__CONNECT": json.dumps([self.router_endpoint]),
+        })
+        self.env.update(env or {})
+        self.children: list[Child] = []
+        if start_router:
+            self.children.append(Child(ROUTER_SPEC, [sys.executable, "-m", ROUTER_SPEC.module,
+                                                     "--listen", self.router_endpoint]))
+        for spec in specs:
+            self.children.append(Child(spec, [sys.executable, "-m", spec.module, *spec.args]))
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
+        self._supervisor: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ output
+    def say(self, text: str) -> None:
+        try:
+            self.output.write(text + "\n")
+            self.output.flush()
+        except ValueError:
+            pass
+
+    def _pump(self, child: Child, stream: IO[bytes]) -> None:
+        name = child.spec.name
+        for raw in iter(stream.readline, b""):
+            line = raw.decode(errors="replace").rstrip()
+            if self.quiet and not any(w in line for w in ("WARNING", "ERROR", "CRITICAL", "Traceback")):
+                continue
+            self.say(f"[{name}] {line}")
+        stream.close()
+
+    # ------------------------------------------------------------------ processes
+    def _spawn(self, child: Child) -> None:
+        child.process = subprocess.Popen(child.argv, env=self.env, stdout=subprocess.PIPE,
+                                         stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
+        child.ps = psutil.Process(child.process.pid)
+        try:
+            child.ps.cpu_percent(None)
+        except psutil.Error:
+            pass
+        child.state, child.started_at = "running", time.monotonic()
+        threading.Thread(target=self._pump, args=(child, child.process.stdout), daemon=True).start()
+        self.say(f"[up] {child.spec.name}: started, pid {child.process.pid}")
+
+    def start(self) -> None:
+        for child in self.children:
+            self._spawn(child)
+            if child.spec is ROUTER_SPEC:
+                self._wait_port(self.router_endpoint, 5.0)
+        self._supervisor = threading.Thread(target=self._supervise, name="supervisor", daemon=True)
+        self._supervisor.start()
+
+    @staticmethod
+    def _wait_port(endpoint: str, timeout: float) -> None:
+        host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                with socket.create_connection((host, int(port)), timeout=0.2):
+                    return
+            except OSError:
+                time.sleep(0.05)
+
+    def _supervise(self) -> None:
+        while not self._stopping.is_set():
+            now = time.monotonic()
+            with self._lock:
+                for child in self.children:
+                    proc = child.process
+                    if child.state == "running" and proc is not None and proc.poll() is not None:
+                        child.last_exit = proc.returncode
+                        policy = child.spec.restart
+                        if not policy.enabled or (policy.max_restarts is not None
+                                                  and child.restarts >= policy.max_restarts):
+                            child.state = "failed"
+                            self.say(f"[up] {child.spec.name}: exited with {proc.returncode}; not restarting (policy)")
+                            continue
+                        ran = now - child.started_at
+                        child.backoff = policy.initial_backoff_s if (ran >= policy.stable_after_s or child.backoff == 0) \
+                            else min(child.backoff * 2, policy.max_backoff_s)
+                        child.state, child.next_start = "backoff", now + child.backoff
+                        self.say(f"[up] {child.spec.name}: exited with {proc.returncode} after {ran:.1f} s; "
+                                 f"restarting in {child.backoff:.1f} s")
+                    elif child.state == "backoff" and now >= child.next_start and not self._stopping.is_set():
+                        child.restarts += 1
+                        self._spawn(child)
+            self._stopping.wait(0.1)
+
+    def stop(self) -> None:
+        """SIGTERM every child (services first, the router last), SIGKILL what is
+        still alive after the grace time."""
+        self._stopping.set()
+        if self._supervisor is not None:
+            self._supervisor.join(timeout=1.0)
+        with self._lock:
+            order = [c for c in reversed(self.children) if c.spec is not ROUTER_SPEC] + \
+                    [c for c in self.children if c.spec is ROUTER_SPEC]
+            services = [c for c in order if c.spec is not ROUTER_SPEC]
+            routers = [c for c in order if c.spec is ROUTER_SPEC]
+            for group in (services, routers):
+                for child in group:
+                    if child.process and child.process.poll() is None:
+                        child.process.send_signal(signal.SIGTERM)
+                deadline = time.monotonic() + STOP_TIMEOUT_S
+                for child in group:
+                    if child.process is None:
+                        continue
+                    try:
+                        child.process.wait(timeout=max(0.0, deadline - time.monotonic()))
+                    except subprocess.TimeoutExpired:
+                        self.say(f"[up] {child.spec.name}: did not stop in {STOP_TIMEOUT_S} s, killing")
+                        child.process.kill()
+                        child.process.wait()
+                    child.state = "stopped"
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> list[dict]:
+        rows = []
+        with self._lock:
+            for child in self.children:
+                rss = cpu = None
+                if child.pid and child.ps is not None:
+                    try:
+                        rss = child.ps.memory_info().rss / 2**20
+                        cpu = child.ps.cpu_percent(None)
+                    except psutil.Error:
+                        pass
+                rows.append({"name": child.spec.name, "state": child.state, "pid": child.pid,
+                             "restarts": child.restarts, "rss_mb": rss, "cpu_pct": cpu,
+                             "uses_torch": child.spec.uses_torch, "last_exit": child.last_exit})
+        return rows
+
+    def status_table(self) -> str:
+        lines = [f"{'service':<18}{'state':<10}{'pid':>8}{'restarts':>10}{'RSS MB':>9}{'CPU %':>8}"]
+        for row in self.status():
+            rss = f"{row['rss_mb']:.0f}" if row["rss_mb"] is not None else "-"
+            cpu = f"{row['cpu_pct']:.0f}" if row["cpu_pct"] is not None else "-"
+            lines.append(f"{row['name']:<18}{row['state']:<10}{row['pid'] or '-':>8}{row['restarts']:>10}"
+                         f"{rss:>9}{cpu:>8}")
+        return "\n".join(lines)
+
+    def __enter__(self) -> "Launcher":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def select(specs: dict[str, ServiceSpec], only: list[str] | None, without: list[str] | None) -> list[ServiceSpec]:
+    for name in (only or []) + (without or []):
+        if name not in specs:
+            raise SystemExit(f"unknown service {name!r}; known: {', '.join(specs)}")
+    if only:
+        chosen = [specs[n] for n in specs if n in only]
+    else:
+        chosen = [s for s in specs.values() if s.default]
+    return [s for s in chosen if s.name not in (without or [])]
+
+
+def up(args) -> int:
+    specs = discover()
+    chosen = select(specs, args.only, args.without)
+    port = free_port() if args.router_port == 0 else args.router_port
+    endpoint = args.router or f"tcp/127.0.0.1:{port}"
+    launcher = Launcher(chosen, endpoint, start_router=args.router is None, vehicle=args.vehicle,
+                        quiet=args.quiet)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    launcher.say(f"[up] router {endpoint}; services: {', '.join(s.name for s in chosen) or '(none)'}")
+    launcher.start()
+    try:
+        while not stop.wait(args.status_interval):
+            launcher.say(launcher.status_table())
+    finally:
+        launcher.say("[up] stopping")
+        launcher.stop()
+        launcher.say("[up] all stopped")
+    return 0
+
+
+def add_parser(sub) -> None:
+    parser = sub.add_parser("up", help="start the stack as supervised processes on loopback",
+                            description="Start the Zenoh router and the services, restart crashed ones with "
+                                        "backoff, print each one's state, RSS and CPU; Ctrl-C stops everything.")
+    parser.add_argument("--only", nargs="+", metavar="SERVICE", help="start only these services")
+    parser.add_argument("--without", nargs="+", metavar="SERVICE", help="start all default services but these")
+    parser.add_argument("--router-port", type=int, default=7447, help="port of the router on 127.0.0.1 (0: any free)")
+    parser.add_argument("--router", metavar="ENDPOINT", help="use this existing router (zenohd) instead of starting one")
+    parser.add_argument("--vehicle", default=os.environ.get("TREPANG_VEHICLE", "rov1"), help="vehicle id")
+    parser.add_argument("--status-interval", type=float, default=10.0, help="seconds between status tables")
+    parser.add_argument("--quiet", action="store_true", help="show only warnings and errors from services")
+    parser.set_defaults(func=up)

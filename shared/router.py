@@ -1,0 +1,53 @@
+"""Trepang's Zenoh router: a Zenoh session in router mode (zenohd is not on PyPI).
+
+``trepang router --listen tcp/127.0.0.1:7447`` runs it alone; ``trepang up``
+starts it first and points every service at it. zenohd with the same listen
+endpoint and multicast scouting off is a drop-in replacement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+import zenoh
+
+from shared.bus import router_config
+from shared.settings import DEFAULT_ROUTER_ENDPOINT
+
+log = logging.getLogger("trepang.router")
+
+
+def serve(listen: list[str], connect: list[str] | None = None, stop: threading.Event | None = None) -> None:
+    stop = stop or threading.Event()
+    session = zenoh.open(router_config(listen, connect or []))
+    try:
+        log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
+        print(f"router ready on {', '.join(listen)}", flush=True)
+        stop.wait()
+    finally:
+        session.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="trepang router",
+        description="Run Trepang's Zenoh router (router mode, multicast scouting off).")
+    parser.add_argument("--listen", action="append", default=None,
+                        help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER_ENDPOINT})")
+    parser.add_argument("--connect", action="append", default=[],
+                        help="another router to link to, e.g. the onboard computer's (repeatable)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(levelname)s %(message)s", stream=sys.stderr)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    serve(args.listen or [DEFAULT_ROUTER_ENDPOINT], args.connect, stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

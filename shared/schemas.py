@@ -1,0 +1,406 @@
+"""Pydantic v2 message schemas for every stream on the Trepang bus.
+
+Every message carries three envelope fields (DESIGN.md, "Rules of the bus"):
+
+* ``schema_version`` — the integer version of the model's shape. A receiver
+  drops a message whose version is newer than the one it knows (it cannot know
+  what the new fields mean), and counts it.
+* ``stamp_ns`` — when the source produced it, in nanoseconds. Real runs use
+  wall time; when the simulator runs faster than real time the stamps are the
+  simulated clock, and every consumer computes its dt from them.
+* ``seq`` — a per-publisher sequence number, assigned by :mod:`shared.bus`.
+
+Models are strict on the wire: unknown fields are rejected (a message of the
+wrong schema on a topic is a bug to count, not to guess at) and NaN or infinity
+never validates, so a NaN can never reach a thruster.
+
+Each model exports its JSON Schema (:func:`json_schema`); the recorder stores it
+in MCAP as the channel's ``jsonschema`` schema.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from enum import Enum
+from typing import Any, ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+__all__ = [
+    "Message", "now_ns",
+    "ImageHeader", "BoundingBox", "Detections", "DetectRequest",
+    "GazeSample", "Fixation", "GazeFeatures", "SelectedTarget",
+    "CommandSource", "Command", "LinkState", "Telemetry",
+    "OperatingMode", "Controller", "ModeState", "ModeRequest", "ModeEvent",
+    "VehicleRequest", "VehicleReply", "CaptureEvent", "LogLevel", "LogRecord",
+    "ServiceStats", "SimTruth", "ServoState", "RecordingStatus", "OperatorWarning",
+    "json_schema", "ALL_MODELS",
+]
+
+
+def now_ns() -> int:
+    """Wall-clock time in ns, the stamp of every message a real run produces."""
+    return time.time_ns()
+
+
+class Message(BaseModel):
+    """Envelope every bus message shares. Subclasses set ``SCHEMA_VERSION``."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=False)
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    schema_version: int = Field(default=1, ge=1, description="version of this model's shape")
+    stamp_ns: int = Field(default=0, ge=0, description="source time stamp, ns since the epoch (or simulated epoch)")
+    seq: int = Field(default=0, ge=0, description="per-publisher sequence number, assigned by the bus")
+
+    def __init__(self, **data: Any) -> None:
+        data.setdefault("schema_version", type(self).SCHEMA_VERSION)
+        super().__init__(**data)
+
+    @field_validator("schema_version")
+    @classmethod
+    def _known_version(cls, value: int) -> int:
+        if value > cls.SCHEMA_VERSION:
+            raise ValueError(
+                f"schema_version {value} is newer than {cls.__name__} v{cls.SCHEMA_VERSION} known here; upgrade this service"
+            )
+        return value
+
+
+# --------------------------------------------------------------------------- camera
+
+class ImageHeader(Message):
+    """Header of one camera frame. The encoded image bytes travel as the payload
+    and this header as the Zenoh attachment beside them (no base64)."""
+
+    camera: Literal["forward", "down"] = "forward"
+    width: int = Field(gt=0, le=8192)
+    height: int = Field(gt=0, le=8192)
+    encoding: Literal["jpeg", "png"] = "jpeg"
+    frame_id: str = "camera_forward"
+
+
+# --------------------------------------------------------------------------- detector
+
+class BoundingBox(BaseModel):
+    """An axis-aligned box in image pixels, x right and y down, corners inclusive-exclusive."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    x_min: float = Field(ge=-1e4, le=1e4)
+    y_min: float = Field(ge=-1e4, le=1e4)
+    x_max: float = Field(ge=-1e4, le=1e4)
+    y_max: float = Field(ge=-1e4, le=1e4)
+    label: str = Field(description="class name, e.g. sea_cucumber, sea_urchin, scallop")
+    score: float = Field(default=1.0, ge=0.0, le=1.0)
+    object_id: int | None = Field(default=None, description="ground-truth id (simulator truth only)")
+
+    @property
+    def width(self) -> float:
+        return self.x_max - self.x_min
+
+    @property
+    def height(self) -> float:
+        return self.y_max - self.y_min
+
+    @property
+    def center(self) -> tuple[float, float]:
+        return (0.5 * (self.x_min + self.x_max), 0.5 * (self.y_min + self.y_max))
+
+
+class Detections(Message):
+    """Detector output for one frame, stamped with the frame's seq and stamp."""
+
+    image_seq: int = Field(ge=0)
+    image_stamp_ns: int = Field(ge=0)
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    boxes: list[BoundingBox] = Field(default_factory=list, max_length=1000)
+    latency_ms: float = Field(default=0.0, ge=0.0, description="inference time of this frame")
+    detector: str = Field(default="", description="instance id of the detector process that made it")
+    model: str = Field(default="", description="model name / checkpoint")
+    crop: BoundingBox | None = Field(default=None, description="set when this answers a crop request")
+
+
+class DetectRequest(Message):
+    """Request to detect inside a crop of a frame (paper 001: 300x300 around a fixation).
+    The JPEG of the crop travels as the query payload's attachment-free bytes."""
+
+    image_seq: int = Field(default=0, ge=0)
+    crop: BoundingBox
+
+
+# --------------------------------------------------------------------------- gaze
+
+class GazeSample(Message):
+    """One eye-tracker sample, normalised image coordinates (0,0 top-left, 1,1 bottom-right)."""
+
+    u: float = Field(ge=-0.5, le=1.5)
+    v: float = Field(ge=-0.5, le=1.5)
+    valid: bool = True
+    confidence: float = Field(default=1.0, ge=0.0, le=1.0)
+
+
+class Fixation(Message):
+    """A fixation from dispersion-threshold detection (paper 001: 10 px, 200 ms)."""
+
+    u: float = Field(ge=0.0, le=1.0)
+    v: float = Field(ge=0.0, le=1.0)
+    start_ns: int = Field(ge=0)
+    duration_ms: float = Field(ge=0.0)
+    dispersion_px: float = Field(ge=0.0)
+
+
+class GazeFeatures(Message):
+    """State encoding of paper 000: the gaze model's 512-d bottleneck plus depth."""
+
+    image_seq: int = Field(ge=0)
+    features: list[float] = Field(max_length=4096)
+    depth_m: float
+
+
+class SelectedTarget(Message):
+    """The object the operator looks at (paper 001), or the servo's chosen target."""
+
+    image_seq: int = Field(ge=0)
+    box: BoundingBox
+    range_m: float | None = Field(default=None, ge=0.0)
+    reason: str = ""
+
+
+# --------------------------------------------------------------------------- commands
+
+class CommandSource(str, Enum):
+    pilot = "pilot"
+    servo = "servo"
+    policy = "policy"
+    gateway = "gateway"
+
+
+def _axis(description: str) -> Any:
+    return Field(default=0.0, ge=-1.0, le=1.0, description=description)
+
+
+class Command(Message):
+    """A velocity-like command, each axis normalised to [-1, 1] (full thrust either way).
+
+    Axes follow ArduSub's MANUAL_CONTROL meaning: surge forward +, sway right +,
+    heave up +, yaw clockwise (right) +. The gateway maps them onto ArduSub's
+    ranges; out-of-range or NaN values never validate.
+    """
+
+    surge: float = _axis("forward +")
+    sway: float = _axis("right +")
+    heave: float = _axis("up +")
+    yaw: float = _axis("turn right (clockwise seen from above) +")
+    pump: bool = Field(default=False, description="suction pump / gripper close")
+    source: CommandSource = CommandSource.pilot
+
+    def is_neutral(self, dead_band: float = 0.0) -> bool:
+        return max(abs(self.surge), abs(self.sway), abs(self.heave), abs(self.yaw)) <= dead_band
+
+
+# --------------------------------------------------------------------------- vehicle
+
+class LinkState(str, Enum):
+    never = "never"   # no heartbeat seen yet since start
+    up = "up"
+    lost = "lost"
+
+
+class Telemetry(Message):
+    """Vehicle state as the gateway reads it from MAVLink."""
+
+    link: LinkState = LinkState.never
+    armed: bool = False
+    ardusub_mode: str = Field(default="UNKNOWN", description="ArduSub flight mode name")
+    custom_mode: int = -1
+    system_status: str = ""
+    depth_m: float | None = Field(default=None, description="positive down, from altitude or SCALED_PRESSURE2")
+    depth_source: Literal["altitude", "pressure", "none"] = "none"
+    roll_rad: float | None = None
+    pitch_rad: float | None = None
+    yaw_rad: float | None = None
+    heading_deg: float | None = Field(default=None, ge=0.0, le=360.0)
+    battery_v: float | None = None
+    battery_pct: float | None = None
+    pump_on: bool = False
+    mode: str = Field(default="pilot", description="Trepang operating mode the gateway is applying")
+    command_source: str = Field(default="none", description="which source drove the last command")
+    last_command: Command | None = None
+    failsafe: str = Field(default="", description="active failsafe, empty if none")
+
+
+class OperatingMode(str, Enum):
+    pilot = "pilot"
+    hybrid = "hybrid"
+    autonomous = "autonomous"
+
+
+class Controller(str, Enum):
+    fuzzy = "fuzzy"
+    policy = "policy"
+
+
+class ModeRequest(BaseModel):
+    """Body of ``PUT /api/v1/mode``."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    mode: OperatingMode
+    depth_m: float | None = Field(default=None, ge=0.0, le=300.0, description="hybrid depth setpoint, m")
+    heading_deg: float | None = Field(default=None, ge=0.0, lt=360.0, description="hybrid heading setpoint")
+    controller: Controller | None = Field(default=None, description="autonomous controller")
+
+
+class ModeState(Message):
+    """The operating mode, owned by the control plane's state machine and followed by the gateway."""
+
+    mode: OperatingMode = OperatingMode.pilot
+    controller: Controller = Controller.fuzzy
+    depth_m: float | None = None
+    heading_deg: float | None = None
+    reason: str = ""
+    revision: int = Field(default=0, ge=0, description="increments on every transition")
+
+
+class ModeEvent(Message):
+    """A mode change the gateway made by itself (pilot override, link loss, failsafe)."""
+
+    from_mode: OperatingMode
+    to_mode: OperatingMode
+    reason: str
+
+
+class VehicleRequest(Message):
+    """A request to the gateway answered by :class:`VehicleReply` (Zenoh query)."""
+
+    action: Literal["arm", "disarm", "set_ardusub_mode", "set_pump"]
+    ardusub_mode: str | None = None
+    pump: bool | None = None
+    timeout_s: float = Field(default=3.0, gt=0.0, le=30.0)
+
+
+class VehicleReply(Message):
+    ok: bool
+    result: str = Field(description="MAV_RESULT name, or TIMEOUT / NO_LINK")
+    message: str = ""
+
+
+class CaptureEvent(Message):
+    """An organism captured (pump on while it was inside the capture zone)."""
+
+    label: str
+    object_id: int | None = None
+    by: str = Field(default="", description="who reports it: simulator truth, servo confirmation")
+    vehicle_depth_m: float | None = None
+
+
+class SimTruth(Message):
+    """Simulator ground truth. For evaluation only: no service may use it for control."""
+
+    position_m: tuple[float, float, float]
+    velocity_mps: tuple[float, float, float]
+    rpy_rad: tuple[float, float, float]
+    image_seq: int | None = None
+    boxes: list[BoundingBox] = Field(default_factory=list)
+    remaining: int = 0
+
+
+class ServoState(Message):
+    """The fuzzy servo's state, for the console and the recorder."""
+
+    phase: Literal["idle", "search", "approach", "align", "absorb", "confirm"] = "idle"
+    target: BoundingBox | None = None
+    error_x_px: float | None = None
+    error_y_px: float | None = None
+    area: str = ""
+    captured: int = 0
+
+
+class RecordingStatus(Message):
+    active: bool = False
+    path: str | None = None
+    messages: int = 0
+    bytes_written: int = 0
+    error: str = ""
+
+
+class OperatorWarning(Message):
+    """A warning a service raises for the operator (e.g. a second MANUAL_CONTROL source)."""
+
+    code: str
+    message: str
+
+
+# --------------------------------------------------------------------------- logs and health
+
+class LogLevel(int, Enum):
+    """foxglove.Log levels."""
+
+    UNKNOWN = 0
+    DEBUG = 1
+    INFO = 2
+    WARNING = 3
+    ERROR = 4
+    FATAL = 5
+
+
+class FoxgloveTime(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    sec: int = Field(ge=0)
+    nsec: int = Field(ge=0, lt=1_000_000_000)
+
+
+class LogRecord(Message):
+    """A log line; the fields of Foxglove's ``foxglove.Log`` plus the envelope.
+
+    The recorder writes ``timestamp, level, message, name, file, line`` under
+    the ``foxglove.Log`` schema so Foxglove's log panel shows them as they are.
+    """
+
+    timestamp: FoxgloveTime
+    level: LogLevel
+    message: str = Field(max_length=65536)
+    name: str
+    file: str = ""
+    line: int = Field(default=0, ge=0)
+
+    def foxglove(self) -> dict[str, Any]:
+        return {
+            "timestamp": self.timestamp.model_dump(),
+            "level": int(self.level),
+            "message": self.message,
+            "name": self.name,
+            "file": self.file,
+            "line": self.line,
+        }
+
+
+class ServiceStats(Message):
+    """Published by every service runtime once a second."""
+
+    service: str
+    instance: str
+    pid: int
+    state: Literal["starting", "running", "stopping", "degraded"] = "running"
+    rss_mb: float = 0.0
+    cpu_pct: float = 0.0
+    dropped: dict[str, int] = Field(default_factory=dict, description="bad messages dropped, per key expression")
+    detail: dict[str, Any] = Field(default_factory=dict)
+
+
+ALL_MODELS: tuple[type[Message], ...] = (
+    ImageHeader, Detections, DetectRequest, GazeSample, Fixation, GazeFeatures, SelectedTarget,
+    Command, Telemetry, ModeState, ModeEvent, VehicleRequest, VehicleReply, CaptureEvent,
+    SimTruth, ServoState, RecordingStatus, OperatorWarning, LogRecord, ServiceStats,
+)
+
+
+def json_schema(model: type[BaseModel]) -> str:
+    """The model's JSON Schema as compact JSON text (stored in MCAP as ``jsonschema``)."""
+    schema = model.model_json_schema()
+    schema.setdefault("title", model.__name__)
+    return json.dumps(schema, separators=(",", ":"), sort_keys=True)

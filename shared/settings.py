@@ -1,0 +1,199 @@
+"""Settings for every Trepang process: environment, an optional config file, defaults.
+
+Precedence, highest first: values given in code or on the command line,
+``TREPANG_*`` environment variables, the config file, the defaults.
+
+* Settings every process shares have fixed names: ``TREPANG_VEHICLE``,
+  ``TREPANG_BUS__MODE``, ``TREPANG_BUS__CONNECT='["tcp/127.0.0.1:7447"]'``,
+  ``TREPANG_LOG_LEVEL``, ``TREPANG_STATE_DIR``, ``TREPANG_CONFIG``.
+* A service's own settings carry its name: the gateway's ``heartbeat_hz`` is
+  ``TREPANG_VEHICLE_GATEWAY_HEARTBEAT_HZ``. One environment can so configure the
+  whole stack without two services reading each other's values.
+* The config file (TOML or JSON, ``--config FILE`` or ``TREPANG_CONFIG``) holds
+  the shared keys at top level and each service's keys in a table named after it::
+
+      vehicle = "rov1"
+      [bus]
+      connect = ["tcp/127.0.0.1:7447"]
+      [vehicle_gateway]
+      heartbeat_hz = 1.0
+
+Persisted settings (the control-plane token, tuned rule sets) are written with
+:func:`write_atomic` so a crash mid-write never leaves half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import tomllib
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field
+from pydantic.fields import FieldInfo
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class BusSettings(BaseModel):
+    """How a process joins the Zenoh bus.
+
+    The default is ``client`` mode to one router on loopback (the router that
+    ``trepang up`` starts, or a zenohd). Multicast scouting is off unless asked
+    for: Trepang never discovers peers by multicast on its own.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["client", "peer"] = "client"
+    connect: list[str] = Field(default_factory=lambda: [DEFAULT_ROUTER_ENDPOINT],
+                               description="Zenoh endpoints to connect to, e.g. tcp/127.0.0.1:7447")
+    listen: list[str] = Field(default_factory=list, description="Zenoh endpoints to listen on (peer mode)")
+    multicast_scouting: bool = Field(default=False, description="never on in tests or the local launcher")
+    connect_timeout_s: float = Field(default=5.0, gt=0.0)
+
+
+def default_state_dir() -> Path:
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "trepang"
+
+
+_CONFIG_FILE_OVERRIDE: list[Path] = []
+
+
+def set_config_file(path: Path | None) -> None:
+    """Select the config file for settings created from now on (``--config``)."""
+    _CONFIG_FILE_OVERRIDE.clear()
+    if path is not None:
+        _CONFIG_FILE_OVERRIDE.append(Path(path))
+
+
+def config_file() -> Path | None:
+    if _CONFIG_FILE_OVERRIDE:
+        return _CONFIG_FILE_OVERRIDE[0]
+    env = os.environ.get("TREPANG_CONFIG")
+    return Path(env) if env else None
+
+
+def load_config_file(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise FileNotFoundError(f"config file {path} does not exist (set by --config or TREPANG_CONFIG)")
+    text = path.read_text()
+    if path.suffix.lower() == ".json":
+        data = json.loads(text)
+    else:
+        data = tomllib.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path} must hold a table/object at top level")
+    return data
+
+
+class _ConfigFileSource(PydanticBaseSettingsSource):
+    def __init__(self, settings_cls: type[BaseSettings]) -> None:
+        super().__init__(settings_cls)
+        path = config_file()
+        self._data = load_config_file(path) if path else {}
+
+    def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:  # pragma: no cover
+        return None, field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        service = getattr(self.settings_cls, "SERVICE_NAME", "")
+        common = {k: v for k, v in self._data.items() if k in ServiceSettings.model_fields}
+        own = self._data.get(service, {}) if service else {}
+        if not isinstance(own, dict):
+            raise ValueError(f"[{service}] in the config file must be a table")
+        merged = {**common, **own}
+        return {k: v for k, v in merged.items() if k in self.settings_cls.model_fields}
+
+
+def _shared(name: str, *args: Any, **kwargs: Any) -> Any:
+    env = f"TREPANG_{name.upper()}"
+    return Field(*args, validation_alias=AliasChoices(env, name), **kwargs)
+
+
+class ServiceSettings(BaseSettings):
+    """Settings every process has. A service subclasses it, sets ``SERVICE_NAME``
+    and adds its own fields (read from ``TREPANG_<SERVICE_NAME>_<FIELD>``)."""
+
+    SERVICE_NAME: ClassVar[str] = ""
+
+    model_config = SettingsConfigDict(env_prefix="TREPANG_", env_nested_delimiter="__",
+                                      extra="ignore", populate_by_name=True)
+
+    vehicle: str = _shared("vehicle", "rov1", description="vehicle id, the second chunk of every key")
+    bus: BusSettings = _shared("bus", default_factory=BusSettings, description="Zenoh session")
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = _shared("log_level", "INFO")
+    state_dir: Path = _shared("state_dir", default_factory=default_state_dir,
+                              description="where tokens and learned state are kept")
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        name = cls.__dict__.get("SERVICE_NAME")
+        if name:
+            cls.model_config = {**cls.model_config, "env_prefix": f"TREPANG_{name.upper()}_"}
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings):
+        return (init_settings, env_settings, _ConfigFileSource(settings_cls))
+
+    @classmethod
+    def env_name(cls, field_name: str) -> str:
+        if field_name in ServiceSettings.model_fields:
+            return f"TREPANG_{field_name.upper()}"
+        return f"{cls.model_config.get('env_prefix', 'TREPANG_')}{field_name.upper()}"
+
+
+def write_atomic(path: Path, data: bytes | str, mode: int = 0o644) -> None:
+    """Write a file so readers see the old or the new content, never half of it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(payload)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+class VersionedSettings(BaseModel):
+    """A persisted settings document (BlueOS style): versioned, written atomically.
+
+    Subclasses set ``VERSION`` and may override :meth:`migrate` to upgrade an
+    older document; a newer one is refused rather than misread.
+    """
+
+    VERSION: ClassVar[int] = 1
+    version: int = 1
+
+    @classmethod
+    def migrate(cls, data: dict[str, Any]) -> dict[str, Any]:
+        return data
+
+    @classmethod
+    def load(cls, path: Path):
+        data = json.loads(Path(path).read_text())
+        version = int(data.get("version", 1))
+        if version > cls.VERSION:
+            raise ValueError(f"{path} is settings version {version}; this Trepang knows up to {cls.VERSION}")
+        if version < cls.VERSION:
+            data = cls.migrate(data)
+        data["version"] = cls.VERSION
+        return cls.model_validate(data)
+
+    def save(self, path: Path, mode: int = 0o644) -> None:
+        self.version = self.VERSION
+        write_atomic(path, self.model_dump_json(indent=2), mode)
