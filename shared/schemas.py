@@ -404,3 +404,30 @@ def json_schema(model: type[BaseModel]) -> str:
     schema = model.model_json_schema()
     schema.setdefault("title", model.__name__)
     return json.dumps(schema, separators=(",", ":"), sort_keys=True)
+
+
+# --------------------------------------------------------------------------- recorder control (issue 5)
+
+class RecorderRequest(Message):
+    """A request to the recorder service, answered by :class:`RecorderReply` (Zenoh query)."""
+
+    action: Literal["start", "stop", "status"]
+    name: str | None = Field(default=None, min_length=1, max_length=200,
+                             description="file name inside the recorder's directory (no path); generated if unset")
+    topics: list[str] = Field(default_factory=list, max_length=64,
+                              description="key-expression filters (e.g. camera/**); empty = every topic")
+    duration_s: float | None = Field(default=None, gt=0.0, le=7 * 86400.0, description="stop by itself after this")
+
+
+class RecorderReply(Message):
+    ok: bool
+    message: str = ""
+    status: RecordingStatus
+    files: list[str] = Field(default_factory=list, description="every part written by this recording")
+    raw: int = Field(default=0, ge=0, description="malformed messages recorded as raw bytes")
+    overflow: int = Field(default=0, ge=0, description="messages lost because the write queue was full")
+    duration_s: float = Field(default=0.0, ge=0.0)
+
+
+__all__ += ["RecorderRequest", "RecorderReply"]
+ALL_MODELS = ALL_MODELS + (RecorderRequest, RecorderReply)

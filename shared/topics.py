@@ -137,3 +137,9 @@ def split_key(key: str) -> tuple[str, str]:
     if len(parts) < 3 or parts[0] != ROOT:
         raise ValueError(f"{key!r} is not a Trepang key (trepang/<vehicle>/<area>/<stream>)")
     return parts[1], parts[2]
+
+
+# Recorder control (issue 5): start / stop / status of the recorder service.
+RECORDER_CONTROL = Topic("recorder", "control", s.RecorderRequest, "query", reply_model=s.RecorderReply,
+                         description="start, stop or ask the recorder; answered by the recorder service")
+ALL_TOPICS = ALL_TOPICS + (RECORDER_CONTROL,)
