@@ -231,6 +231,8 @@ class Telemetry(Message):
     command_source: str = Field(default="none", description="which source drove the last command")
     last_command: Command | None = None
     failsafe: str = Field(default="", description="active failsafe, empty if none")
+    depth_setpoint_m: float | None = Field(default=None, description="depth the gateway holds (hybrid), m")
+    heading_setpoint_deg: float | None = Field(default=None, description="heading the gateway holds (hybrid)")
 
 
 class OperatingMode(str, Enum):

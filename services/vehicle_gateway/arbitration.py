@@ -1,0 +1,271 @@
+"""Command arbitration by operating mode, the hold controllers of hybrid mode, and the
+command failsafes (paper 002, section II.B). Pure logic: no bus, no MAVLink.
+
+Paper 002 defines three operating modes; this module is how each one decides the
+command that goes to the vehicle every control period (25 Hz):
+
+* **pilot** ("pilot remotely operation"): the pilot's command passes through.
+* **hybrid** ("autonomous orientation and depth controls ... in combination with
+  pilot remote operation"): the pilot drives surge, sway and yaw; depth is held
+  (ArduSub ALT_HOLD, plus a proportional approach to the mode's depth setpoint,
+  below); heading is held whenever the pilot's yaw stick is centred.
+* **autonomous** ("vision based autonomous capture"): the selected controller's
+  command (``cmd/servo`` for the fuzzy servo, ``cmd/policy`` for the policy)
+  drives the vehicle; a pilot command beyond the dead-band hands control back
+  to the pilot at once.
+
+The paper does not give the hold controllers. Our interpretation, stated once:
+
+* depth: ArduSub's ALT_HOLD already holds the depth at which the heave stick is
+  centred, so the gateway only has to bring the vehicle to the setpoint:
+  ``heave = clamp(k_d * (depth - depth_sp), +-h_max)`` (heave up +, depth down +),
+  zero inside ``depth_tolerance_m`` so ArduSub's own loop holds.
+* heading: ``yaw = clamp(k_h * wrap(heading_sp - heading), +-y_max)`` while the
+  pilot's yaw is inside ``yaw_dead_band``. When the pilot turns and lets go, the
+  new setpoint is the heading ``heading_capture_s`` after release (the turn has
+  stopped by then), so the vehicle keeps the heading the pilot chose instead of
+  swinging back.
+* the pilot's heave is ignored in hybrid: depth belongs to the hold.
+
+Failsafes (DESIGN.md "Safety rules"):
+
+* a source silent for longer than its timeout (300 ms) is neutral on every axis,
+  pump off: an old command is never repeated;
+* the autonomous controller silent for ``autonomous_suspend_s`` (it crashed, it
+  was killed) ends autonomous mode: control goes back to the pilot;
+* the vehicle link lost ends hybrid and autonomous (they need the vehicle's
+  depth and heading); when it returns the gateway stays in pilot;
+* the control plane silent for ``mode_stale_s`` ends hybrid and autonomous too.
+
+Mode changes the gateway makes by itself are returned as :class:`ModeChange`; the
+service publishes them as ModeEvent and the control plane applies them. Until the
+control plane's state reflects such a change, older ModeStates (same or lower
+revision) are ignored, so a periodic republication cannot undo a hand-back.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from services.vehicle_gateway.ardusub import wrap_deg
+from shared.schemas import Command, CommandSource, Controller, ModeState, OperatingMode
+
+
+@dataclass
+class ArbiterConfig:
+    timeouts_s: dict[str, float] = field(default_factory=lambda: {"pilot": 0.3, "servo": 0.3, "policy": 0.3})
+    override_dead_band: float = 0.15
+    yaw_dead_band: float = 0.05
+    autonomous_suspend_s: float = 1.0
+    mode_stale_s: float = 3.5
+    depth_gain: float = 0.6            # heave per metre of depth error
+    depth_max_heave: float = 0.7
+    depth_tolerance_m: float = 0.03
+    heading_gain: float = 1.0 / 40.0   # yaw per degree of heading error
+    heading_max_yaw: float = 0.5
+    heading_tolerance_deg: float = 0.5
+    heading_capture_s: float = 0.6
+
+
+@dataclass
+class Inputs:
+    """Latest command of each source with its age (seconds, inf if never)."""
+
+    commands: dict[str, tuple[Command | None, float]]
+    link_up: bool
+    depth_m: float | None
+    heading_deg: float | None
+    mode_age_s: float = 0.0
+
+
+@dataclass
+class ModeChange:
+    from_mode: OperatingMode
+    to_mode: OperatingMode
+    reason: str
+
+
+@dataclass
+class Decision:
+    command: Command
+    source: str                      # which source drove it: pilot, servo, policy, hold, none
+    failsafe: str = ""
+    changes: list[ModeChange] = field(default_factory=list)
+    depth_setpoint_m: float | None = None
+    heading_setpoint_deg: float | None = None
+
+
+NEUTRAL_AXES = {"surge": 0.0, "sway": 0.0, "heave": 0.0, "yaw": 0.0}
+
+
+def _clamp(value: float, limit: float) -> float:
+    if not math.isfinite(value):
+        return 0.0
+    return max(-limit, min(limit, value))
+
+
+def controller_source(controller: Controller) -> str:
+    return "servo" if controller is Controller.fuzzy else "policy"
+
+
+class Arbiter:
+    def __init__(self, config: ArbiterConfig | None = None) -> None:
+        self.config = config or ArbiterConfig()
+        self.mode = OperatingMode.pilot
+        self.controller = Controller.fuzzy
+        self.revision = -1
+        self.depth_setpoint: float | None = None
+        self.heading_setpoint: float | None = None
+        self.entered_at = 0.0
+        self._ignore_upto: int | None = None   # revisions at or below are stale after our own change
+        self._yaw_released_at: float | None = None
+        self._pilot_was_yawing = False
+        self.last_reason = ""
+        self.guarded = 0                       # non-finite values replaced by neutral
+
+    # ------------------------------------------------------------------ mode following
+    def follow(self, state: ModeState, now: float, link_up: bool) -> bool:
+        """Apply the control plane's ModeState if it is new. True if the mode changed."""
+        if state.revision == self.revision and state.mode is self.mode:
+            return False
+        if self._ignore_upto is not None:
+            if state.mode is not OperatingMode.pilot and state.revision <= self._ignore_upto:
+                return False  # an older state republished before it saw our ModeEvent
+            self._ignore_upto = None
+        if state.mode is not OperatingMode.pilot and not link_up:
+            # The control plane only grants these with the link up; if it went down
+            # in between, stay in pilot and say so (the caller publishes the change).
+            self.revision = state.revision
+            self._ignore_upto = state.revision
+            return False
+        changed = state.mode is not self.mode or state.revision != self.revision
+        mode_changed = state.mode is not self.mode
+        self.revision = state.revision
+        self.mode = state.mode
+        self.controller = state.controller
+        self.last_reason = state.reason
+        if mode_changed:
+            self.entered_at = now
+        if state.mode is not OperatingMode.pilot:
+            self.depth_setpoint = state.depth_m
+            self.heading_setpoint = state.heading_deg
+        else:
+            self.depth_setpoint = self.heading_setpoint = None
+        self._yaw_released_at = None
+        self._pilot_was_yawing = False
+        return changed and mode_changed
+
+    def _hand_back(self, reason: str, now: float) -> ModeChange:
+        change = ModeChange(self.mode, OperatingMode.pilot, reason)
+        self.mode = OperatingMode.pilot
+        self._ignore_upto = self.revision
+        self.depth_setpoint = self.heading_setpoint = None
+        self.entered_at = now
+        self.last_reason = reason
+        return change
+
+    # ------------------------------------------------------------------ one control period
+    def step(self, now: float, inputs: Inputs) -> Decision:
+        cfg = self.config
+        changes: list[ModeChange] = []
+        if self.mode is not OperatingMode.pilot:
+            if not inputs.link_up:
+                changes.append(self._hand_back(f"vehicle link lost: {self.mode.value} suspended", now))
+            elif inputs.mode_age_s > cfg.mode_stale_s:
+                changes.append(self._hand_back(f"no mode from the control plane for {inputs.mode_age_s:.1f} s: "
+                                               f"{self.mode.value} suspended", now))
+
+        pilot, pilot_fresh = self._fresh("pilot", inputs)
+
+        if self.mode is OperatingMode.autonomous:
+            source = controller_source(self.controller)
+            if pilot_fresh and not pilot.is_neutral(cfg.override_dead_band):
+                axis, value = max(((k, getattr(pilot, k)) for k in NEUTRAL_AXES), key=lambda kv: abs(kv[1]))
+                changes.append(self._hand_back(f"pilot override ({axis} {value:+.2f} beyond the "
+                                               f"{cfg.override_dead_band:.2f} dead-band)", now))
+            else:
+                command, fresh = self._fresh(source, inputs)
+                _, age = inputs.commands.get(source, (None, math.inf))
+                # Silent since entry counts too: a controller that never spoke is not driving.
+                silent_for = min(age, now - self.entered_at)
+                if fresh:
+                    return Decision(self._as(command, source), source, "", changes)
+                if silent_for > cfg.autonomous_suspend_s:
+                    changes.append(self._hand_back(f"{source} command silent for {silent_for:.1f} s: "
+                                                   "autonomous suspended", now))
+                else:
+                    return Decision(self._neutral(), "none", f"{source}_silent", changes)
+
+        if self.mode is OperatingMode.hybrid:
+            return self._hybrid(now, inputs, pilot if pilot_fresh else None, changes)
+
+        # pilot mode (also right after a hand-back: the pilot's command applies at once)
+        if not inputs.link_up:
+            failsafe = "link_lost"
+        else:
+            failsafe = "pilot_silent" if pilot is not None and not pilot_fresh else ""
+        if pilot_fresh:
+            return Decision(self._as(pilot, "pilot"), "pilot", failsafe, changes)
+        return Decision(self._neutral(), "none", failsafe, changes)
+
+    def _hybrid(self, now: float, inputs: Inputs, pilot: Command | None, changes: list[ModeChange]) -> Decision:
+        cfg = self.config
+        failsafe = "" if pilot is not None else "pilot_silent"
+        depth, heading = inputs.depth_m, inputs.heading_deg
+        if self.depth_setpoint is None and depth is not None:
+            self.depth_setpoint = depth
+        if self.heading_setpoint is None and heading is not None:
+            self.heading_setpoint = heading
+
+        heave = 0.0
+        if depth is not None and self.depth_setpoint is not None:
+            error = depth - self.depth_setpoint   # too deep -> positive -> heave up
+            heave = 0.0 if abs(error) <= cfg.depth_tolerance_m else _clamp(cfg.depth_gain * error, cfg.depth_max_heave)
+
+        pilot_yaw = pilot.yaw if pilot is not None else 0.0
+        if abs(pilot_yaw) > cfg.yaw_dead_band:
+            yaw = pilot_yaw
+            self._pilot_was_yawing = True
+            self._yaw_released_at = None
+        else:
+            yaw = 0.0
+            if self._pilot_was_yawing:
+                self._pilot_was_yawing = False
+                self._yaw_released_at = now
+            if self._yaw_released_at is not None:
+                if now - self._yaw_released_at >= cfg.heading_capture_s and heading is not None:
+                    self.heading_setpoint = heading     # keep the heading the pilot turned to
+                    self._yaw_released_at = None
+            elif heading is not None and self.heading_setpoint is not None:
+                error = wrap_deg(self.heading_setpoint - heading)
+                if abs(error) > cfg.heading_tolerance_deg:
+                    yaw = _clamp(cfg.heading_gain * error, cfg.heading_max_yaw)
+
+        surge = pilot.surge if pilot is not None else 0.0
+        sway = pilot.sway if pilot is not None else 0.0
+        pump = pilot.pump if pilot is not None else False
+        command = Command(surge=self._guard(surge), sway=self._guard(sway), heave=self._guard(heave),
+                          yaw=self._guard(yaw), pump=pump, source=CommandSource.pilot)
+        return Decision(command, "pilot+hold" if pilot is not None else "hold", failsafe, changes,
+                        self.depth_setpoint, self.heading_setpoint)
+
+    # ------------------------------------------------------------------ helpers
+    def _fresh(self, source: str, inputs: Inputs) -> tuple[Command | None, bool]:
+        command, age = inputs.commands.get(source, (None, math.inf))
+        return command, command is not None and age <= self.config.timeouts_s.get(source, 0.3)
+
+    def _guard(self, value: float) -> float:
+        if not math.isfinite(value):
+            self.guarded += 1
+            return 0.0
+        return max(-1.0, min(1.0, value))
+
+    def _as(self, command: Command, source: str) -> Command:
+        return Command(surge=self._guard(command.surge), sway=self._guard(command.sway),
+                       heave=self._guard(command.heave), yaw=self._guard(command.yaw), pump=command.pump,
+                       source=CommandSource(source))
+
+    @staticmethod
+    def _neutral() -> Command:
+        return Command(source=CommandSource.gateway)

@@ -1,0 +1,378 @@
+"""Vehicle gateway service: the one process that speaks MAVLink to the ROV.
+
+Wires :mod:`.link` (MAVLink connection), :mod:`.vehicle_state` (telemetry),
+:mod:`.arbitration` (modes, holds, failsafes) and :mod:`.ardusub` (ranges and
+modes) to the bus:
+
+* in: ``control/mode`` (the control plane's ModeState), ``cmd/pilot``,
+  ``cmd/servo``, ``cmd/policy`` (latest value with age), ``vehicle/request``
+  (arm, disarm, ArduSub mode, pump; Zenoh query);
+* out: ``vehicle/telemetry`` (as vehicle messages arrive, at most
+  ``telemetry_max_hz``, and at least every ``telemetry_idle_s``),
+  ``vehicle/event`` (mode changes the gateway made itself), ``vehicle/warning``;
+* to the vehicle: a GCS heartbeat at 1 Hz and MANUAL_CONTROL at a fixed 25 Hz.
+
+Run alone: ``python -m services.vehicle_gateway.service`` (``--help`` lists every
+setting), or ``trepang gateway --vehicle tcp:127.0.0.1:5760``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from typing import Any, ClassVar, Literal
+
+from pydantic import Field, field_validator
+
+from services.vehicle_gateway import ardusub
+from services.vehicle_gateway.arbitration import Arbiter, ArbiterConfig, Decision, Inputs, ModeChange
+from services.vehicle_gateway.link import MavlinkLink, mavlink2
+from services.vehicle_gateway.vehicle_state import SecondSourceDetector, VehicleState
+from shared import topics
+from shared.runtime import Service, run_service
+from shared.schemas import (Command, LinkState, ModeEvent, OperatingMode, OperatorWarning, Telemetry, VehicleReply,
+                            VehicleRequest)
+from shared.settings import ServiceSettings
+
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_SET_SERVO = 183
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+
+
+class GatewaySettings(ServiceSettings):
+    SERVICE_NAME: ClassVar[str] = "vehicle_gateway"
+
+    connection: str = Field("tcp:127.0.0.1:5760", description=(
+        "pymavlink connection string of the vehicle: tcp:HOST:PORT (ArduSub SITL, Trepang's simulator), "
+        "udpin:0.0.0.0:14550 (BlueOS MAVLink endpoint), udpout:HOST:PORT, or a serial device /dev/ttyACM0"))
+    baud: int = Field(115200, gt=0, description="serial baud rate (serial connections only)")
+    source_system: int = Field(255, ge=1, le=255, description=(
+        "our MAVLink system id; ArduSub obeys MANUAL_CONTROL only from its SYSID_MYGCS (255 by default)"))
+    source_component: int = Field(190, ge=1, le=255, description="our MAVLink component id (190: ground station)")
+    target_system: int = Field(0, ge=0, le=255, description="the vehicle's system id; 0 = the first vehicle heard")
+    heartbeat_hz: float = Field(1.0, gt=0, le=10, description="GCS heartbeat rate")
+    link_lost_s: float = Field(3.0, gt=0, description="the link is lost after this long without a vehicle heartbeat")
+    reconnect_after_s: float = Field(5.0, gt=0, description="reopen a silent TCP connection after this long")
+    output_hz: float = Field(25.0, gt=0, le=100, description="MANUAL_CONTROL rate (Cockpit: every 40 ms)")
+    pilot_timeout_s: float = Field(0.3, gt=0, description="pilot command older than this is neutral")
+    servo_timeout_s: float = Field(0.3, gt=0, description="fuzzy servo command older than this is neutral")
+    policy_timeout_s: float = Field(0.3, gt=0, description="policy command older than this is neutral")
+    override_dead_band: float = Field(0.15, ge=0, lt=1, description=(
+        "pilot input beyond this (any axis) in autonomous mode hands control back to the pilot"))
+    yaw_dead_band: float = Field(0.05, ge=0, lt=1, description="hybrid: yaw stick inside this is centred (hold)")
+    autonomous_suspend_s: float = Field(1.0, gt=0, description=(
+        "the autonomous controller silent this long ends autonomous mode (back to pilot)"))
+    mode_stale_s: float = Field(3.5, gt=0, description="no ModeState from the control plane this long ends "
+                                                       "hybrid/autonomous")
+    pilot_ardusub_mode: Literal["MANUAL", "STABILIZE"] = Field("MANUAL", description="ArduSub mode in pilot mode")
+    hybrid_ardusub_mode: Literal["ALT_HOLD", "POSHOLD"] = Field("ALT_HOLD", description="ArduSub mode in hybrid")
+    autonomous_ardusub_mode: Literal["ALT_HOLD", "STABILIZE", "MANUAL", "POSHOLD"] = Field(
+        "ALT_HOLD", description="ArduSub mode in autonomous mode")
+    manage_ardusub_mode: bool = Field(True, description="set ArduSub's flight mode to follow Trepang's mode")
+    water: str = Field("fresh", description="water density for pressure depth: fresh (997), sea (1025) or kg/m^3")
+    surface_pressure_hpa: float = Field(1013.25, gt=500, lt=1200, description=(
+        "air pressure at the surface, hPa (pressure depth = (p - this) / (rho g))"))
+    depth_gain: float = Field(0.6, gt=0, description="hybrid: heave per metre of depth error")
+    heading_gain: float = Field(0.025, gt=0, description="hybrid: yaw per degree of heading error")
+    pump_method: Literal["button", "servo", "none"] = Field("button", description=(
+        "how the pump/gripper is driven: 'button' holds a MANUAL_CONTROL button (ArduSub BTNn_FUNCTION, "
+        "e.g. servo_1_max_momentary or relay_1_momentary), 'servo' sends MAV_CMD_DO_SET_SERVO"))
+    pump_button: int = Field(9, ge=0, le=15, description="MANUAL_CONTROL button index of the pump")
+    pump_servo_channel: int = Field(9, ge=1, le=16, description="servo output of the pump (pump_method=servo)")
+    pump_pwm_on: int = Field(1900, ge=800, le=2200)
+    pump_pwm_off: int = Field(1100, ge=800, le=2200)
+    passthrough: str | None = Field(None, description=(
+        "optional MAVLink endpoint for QGroundControl / MAVProxy, e.g. udpout:127.0.0.1:14550"))
+    passthrough_control: Literal["block", "allow"] = Field("block", description=(
+        "MANUAL_CONTROL / RC_CHANNELS_OVERRIDE from the pass-through GCS: block (warn) or allow (warn)"))
+    command_retries: int = Field(3, ge=1, le=10, description="COMMAND_LONG attempts before TIMEOUT")
+    telemetry_max_hz: float = Field(50.0, gt=0, description="telemetry publish rate cap")
+    telemetry_idle_s: float = Field(0.25, gt=0, description="telemetry is republished at least this often")
+
+    @field_validator("water")
+    @classmethod
+    def _water(cls, value: str) -> str:
+        ardusub.water_density(value)
+        return value
+
+
+class VehicleGatewayService(Service):
+    """MAVLink link to ArduSub: telemetry, command arbitration by mode, failsafes."""
+
+    Settings = GatewaySettings
+    description = ("The vehicle gateway: the only process that talks MAVLink to the ROV (ArduSub on a BlueROV2, "
+                   "ArduSub SITL, or Trepang's simulator).")
+
+    def start(self) -> None:
+        cfg: GatewaySettings = self.settings
+        self.vehicle = VehicleState(water_density=ardusub.water_density(cfg.water),
+                                    surface_pressure_hpa=cfg.surface_pressure_hpa, vehicle_system=cfg.target_system)
+        self.arbiter = Arbiter(ArbiterConfig(
+            timeouts_s={"pilot": cfg.pilot_timeout_s, "servo": cfg.servo_timeout_s, "policy": cfg.policy_timeout_s},
+            override_dead_band=cfg.override_dead_band, yaw_dead_band=cfg.yaw_dead_band,
+            autonomous_suspend_s=cfg.autonomous_suspend_s, mode_stale_s=cfg.mode_stale_s,
+            depth_gain=cfg.depth_gain, heading_gain=cfg.heading_gain))
+        self.second_source = SecondSourceDetector(cfg.source_system, cfg.source_component)
+        self._lock = threading.Lock()
+        self._last_decision: Decision | None = None
+        self._last_sent: Command | None = None
+        self._last_telemetry = 0.0
+        self._pump_request: bool | None = None
+        self._pump_sent: bool | None = None
+        self._ardusub_override: str | None = None
+        self._mode_worker: threading.Thread | None = None
+        self._mode_attempt_at = 0.0
+        self._mode_refused: str | None = None
+        self.counters = {"mode_events": 0, "warnings": 0, "ticks": 0, "late_ticks": 0, "neutral_failsafes": 0,
+                         "requests": 0}
+
+        bus = self.bus
+        self._mode = bus.latest(topics.MODE)
+        self._cmd = {"pilot": bus.latest(topics.CMD_PILOT), "servo": bus.latest(topics.CMD_SERVO),
+                     "policy": bus.latest(topics.CMD_POLICY)}
+        self._telemetry_pub = bus.publisher(topics.TELEMETRY)
+        self._event_pub = bus.publisher(topics.VEHICLE_EVENT)
+        self._warning_pub = bus.publisher(topics.VEHICLE_WARNING)
+        bus.serve(topics.VEHICLE_REQUEST, self._on_request)
+
+        self.link = MavlinkLink(cfg.connection, cfg.baud, cfg.source_system, cfg.source_component,
+                                cfg.target_system, cfg.heartbeat_hz, cfg.link_lost_s, cfg.reconnect_after_s,
+                                on_message=self._on_message, on_state=self._on_link_state,
+                                passthrough=cfg.passthrough, on_passthrough_control=self._on_gcs_control)
+        self.link.start()
+        self.log.info("vehicle gateway: MAVLink %s, MANUAL_CONTROL at %.0f Hz as system %d/%d%s",
+                      cfg.connection, cfg.output_hz, cfg.source_system, cfg.source_component,
+                      f", GCS pass-through {cfg.passthrough}" if cfg.passthrough else "")
+
+    # ------------------------------------------------------------------ vehicle side (reader thread)
+    def _on_message(self, msg: Any, now: float) -> None:
+        kind = msg.get_type()
+        warning = self.second_source.observe(kind, msg.get_srcSystem(), msg.get_srcComponent(), now)
+        if warning:
+            self._warn("second_control_source", warning)
+        with self._lock:
+            changed = self.vehicle.update(msg)
+        if changed and now - self._last_telemetry >= 1.0 / self.settings.telemetry_max_hz:
+            self._publish_telemetry(now)
+
+    def _on_link_state(self, old: str, new: str) -> None:
+        if new == "lost":
+            self._warn("link_lost", f"vehicle link lost: no heartbeat for {self.settings.link_lost_s:.1f} s "
+                                    f"on {self.settings.connection}")
+        elif new == "up" and old == "lost":
+            self.log.info("vehicle link back; staying in pilot mode until told otherwise")
+        self._publish_telemetry(time.monotonic())
+
+    def _on_gcs_control(self, msg: Any) -> bool:
+        warning = self.second_source.observe(msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent(),
+                                             time.monotonic(), via="GCS pass-through")
+        if warning:
+            self._warn("second_control_source", warning + (" (blocked by the gateway)"
+                                                           if self.settings.passthrough_control == "block" else ""))
+        return self.settings.passthrough_control == "allow"
+
+    def _warn(self, code: str, message: str) -> None:
+        self.counters["warnings"] += 1
+        self.log.warning("%s: %s", code, message)
+        try:
+            self._warning_pub.put(OperatorWarning(code=code, message=message))
+        except Exception:
+            self.log.exception("warning publish failed")
+
+    # ------------------------------------------------------------------ telemetry
+    def _publish_telemetry(self, now: float) -> None:
+        with self._lock:
+            v = self.vehicle
+            depth, source = v.depth
+            decision = self._last_decision
+            link = self.link.state(now)
+            telemetry = Telemetry(
+                link=LinkState(link), armed=v.armed, ardusub_mode=v.ardusub_mode, custom_mode=v.custom_mode,
+                system_status=v.system_status, depth_m=depth, depth_source=source, roll_rad=v.roll_rad,
+                pitch_rad=v.pitch_rad, yaw_rad=v.yaw_rad, heading_deg=v.heading_deg, battery_v=v.battery_v,
+                battery_pct=v.battery_pct, pump_on=bool(self._last_sent.pump) if self._last_sent else False,
+                mode=self.arbiter.mode.value, command_source=decision.source if decision else "none",
+                last_command=self._last_sent, failsafe=decision.failsafe if decision else "",
+                depth_setpoint_m=decision.depth_setpoint_m if decision else None,
+                heading_setpoint_deg=decision.heading_setpoint_deg if decision else None)
+            self._last_telemetry = now
+        try:
+            self._telemetry_pub.put(telemetry)
+        except Exception:
+            self.log.exception("telemetry publish failed")
+
+    # ------------------------------------------------------------------ requests (Zenoh query thread)
+    def _on_request(self, request: VehicleRequest, _blob: bytes | None) -> VehicleReply:
+        self.counters["requests"] += 1
+        retries = self.settings.command_retries
+        if request.action in ("arm", "disarm"):
+            outcome = self.link.command_long(MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if request.action == "arm" else 0.0,),
+                                             request.timeout_s, retries)
+        elif request.action == "set_ardusub_mode":
+            try:
+                number = ardusub.mode_number(request.ardusub_mode or "")
+            except ValueError as exc:
+                return VehicleReply(ok=False, result="BAD_REQUEST", message=str(exc))
+            outcome = self.link.command_long(MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                                   float(number)), request.timeout_s, retries)
+            if outcome.ok:
+                self._ardusub_override = ardusub.mode_name(number)
+        else:  # set_pump
+            if request.pump is None:
+                return VehicleReply(ok=False, result="BAD_REQUEST", message="set_pump needs pump: true or false")
+            self._pump_request = request.pump
+            if self.settings.pump_method == "servo":
+                outcome = self._send_pump_servo(request.pump, request.timeout_s)
+            elif self.settings.pump_method == "none":
+                return VehicleReply(ok=False, result="UNSUPPORTED", message="pump_method is none")
+            else:
+                return VehicleReply(ok=True, result="MAV_RESULT_ACCEPTED",
+                                    message=f"pump {'on' if request.pump else 'off'} (button {self.settings.pump_button})")
+        if outcome.ok and request.action in ("arm", "disarm"):
+            # ACK first, then the heartbeat shows it: wait briefly so a status read right after agrees.
+            want = request.action == "arm"
+            deadline = time.monotonic() + 1.5
+            while time.monotonic() < deadline and self.vehicle.armed != want:
+                time.sleep(0.02)
+        if not outcome.ok:
+            self.log.warning("vehicle refused %s: %s %s", request.action, outcome.result, outcome.message)
+        return VehicleReply(ok=outcome.ok, result=outcome.result, message=outcome.message)
+
+    def _send_pump_servo(self, on: bool, timeout_s: float = 2.0):
+        cfg = self.settings
+        outcome = self.link.command_long(MAV_CMD_DO_SET_SERVO, (float(cfg.pump_servo_channel),
+                                                                float(cfg.pump_pwm_on if on else cfg.pump_pwm_off)),
+                                         timeout_s, cfg.command_retries)
+        if outcome.ok:
+            self._pump_sent = on
+        return outcome
+
+    # ------------------------------------------------------------------ ArduSub mode following
+    def _desired_ardusub_mode(self) -> str:
+        if self._ardusub_override:
+            return self._ardusub_override
+        mode = self.arbiter.mode
+        cfg = self.settings
+        return {OperatingMode.pilot: cfg.pilot_ardusub_mode, OperatingMode.hybrid: cfg.hybrid_ardusub_mode,
+                OperatingMode.autonomous: cfg.autonomous_ardusub_mode}[mode]
+
+    def _reconcile_ardusub_mode(self, now: float) -> None:
+        if not self.settings.manage_ardusub_mode or self.link.state(now) != "up" or self.vehicle.custom_mode < 0:
+            return
+        desired = self._desired_ardusub_mode()
+        if self.vehicle.ardusub_mode == desired:
+            return
+        if (self._mode_worker is not None and self._mode_worker.is_alive()) or now - self._mode_attempt_at < 2.0:
+            return
+        self._mode_attempt_at = now
+        trepang_mode = self.arbiter.mode
+
+        def work() -> None:
+            outcome = self.link.command_long(MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                                   float(ardusub.mode_number(desired))),
+                                             2.0, self.settings.command_retries)
+            if outcome.ok:
+                self.log.info("ArduSub mode %s for %s mode", desired, trepang_mode.value)
+            elif outcome.result == "TIMEOUT":
+                self.link.send_set_mode(ardusub.mode_number(desired))  # a vehicle that does not ack the command
+            else:
+                self._warn("ardusub_mode_refused", f"the vehicle refused {desired}: {outcome.result} {outcome.message}")
+                if trepang_mode is not OperatingMode.pilot:
+                    self._mode_refused = f"the vehicle refused {desired} ({outcome.result}): {trepang_mode.value} " \
+                                         "suspended"
+
+        self._mode_worker = threading.Thread(target=work, name="ardusub-mode", daemon=True)
+        self._mode_worker.start()
+
+    # ------------------------------------------------------------------ the control loop
+    def _tick(self, now: float) -> None:
+        mode_state, mode_age = self._mode.get_with_age()
+        link_up = self.link.state(now) == "up"
+        previous = self.arbiter.mode
+        if mode_state is not None:
+            if self.arbiter.follow(mode_state, now, link_up):
+                self.log.info("mode %s (revision %d: %s)", self.arbiter.mode.value, mode_state.revision,
+                              mode_state.reason or "requested")
+        if self.arbiter.mode is not previous:
+            self._ardusub_override = None
+        changes: list[ModeChange] = []
+        if self._mode_refused and self.arbiter.mode is not OperatingMode.pilot:
+            changes.append(self.arbiter._hand_back(self._mode_refused, now))
+        self._mode_refused = None
+        with self._lock:
+            depth, _ = self.vehicle.depth
+            heading = self.vehicle.heading_deg
+        commands = {name: reader.get_with_age() for name, reader in self._cmd.items()}
+        decision = self.arbiter.step(now, Inputs(commands, link_up, depth, heading,
+                                                 mode_age if mode_state is not None else 0.0))
+        decision.changes[:0] = changes
+        command = decision.command
+        pump = command.pump if self._pump_request is None else (command.pump or self._pump_request)
+        if pump != command.pump:
+            command = command.model_copy(update={"pump": pump})
+        buttons = (1 << self.settings.pump_button) if (pump and self.settings.pump_method == "button") else 0
+        manual = ardusub.to_manual_control(command, buttons)
+        self.link.send_manual_control(manual)
+        if self.settings.pump_method == "servo" and self._pump_sent is not pump and link_up:
+            self._pump_sent = pump
+            threading.Thread(target=self._send_pump_servo, args=(pump,), daemon=True).start()
+        if decision.failsafe and (self._last_decision is None or self._last_decision.failsafe != decision.failsafe):
+            self.counters["neutral_failsafes"] += 1
+            self.log.warning("failsafe: %s (neutral on all axes)", decision.failsafe)
+        with self._lock:
+            self._last_decision = decision
+            self._last_sent = command
+        for change in decision.changes:
+            self.counters["mode_events"] += 1
+            self.log.warning("mode %s -> %s: %s", change.from_mode.value, change.to_mode.value, change.reason)
+            self._ardusub_override = None
+            self._event_pub.put(ModeEvent(from_mode=change.from_mode, to_mode=change.to_mode, reason=change.reason))
+        if decision.changes:
+            self._publish_telemetry(now)
+        self._reconcile_ardusub_mode(now)
+        if now - self._last_telemetry >= self.settings.telemetry_idle_s:
+            self._publish_telemetry(now)
+
+    def run(self, stop: threading.Event) -> None:
+        period = 1.0 / self.settings.output_hz
+        next_tick = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            try:
+                self._tick(now)
+            except Exception:
+                self.log.exception("control tick failed; sending neutral")
+                self.link.send_manual_control(ardusub.NEUTRAL)
+            self.counters["ticks"] += 1
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay < -period:  # fell behind (machine overloaded): do not burst to catch up
+                self.counters["late_ticks"] += 1
+                next_tick = time.monotonic()
+                delay = 0.0
+            if delay > 0:
+                stop.wait(delay)
+
+    def close(self) -> None:
+        link = getattr(self, "link", None)
+        if link is not None:
+            link.send_manual_control(ardusub.NEUTRAL)
+            link.stop()
+
+    def stats_detail(self) -> dict[str, Any]:
+        link = getattr(self, "link", None)
+        if link is None:
+            return {}
+        detail: dict[str, Any] = {"link": link.state(), "connection": self.settings.connection,
+                                  "mode": self.arbiter.mode.value, "link_lost_count": link.monitor.lost_count,
+                                  "second_sources": self.second_source.count, "guarded_values": self.arbiter.guarded,
+                                  "bad_vehicle_values": self.vehicle.bad_values}
+        detail.update(link.stats)
+        detail.update(self.counters)
+        return {k: (round(v, 3) if isinstance(v, float) and math.isfinite(v) else v) for k, v in detail.items()}
+
+
+if __name__ == "__main__":
+    sys.exit(run_service(VehicleGatewayService))

@@ -1,0 +1,155 @@
+"""The vehicle's state as read from its MAVLink stream (pure: messages in, fields out).
+
+Depth source, in order (ArduSub 4.7 behaviour, see :mod:`.ardusub`):
+
+1. the EKF altitude (GLOBAL_POSITION_INT.relative_alt, else VFR_HUD.alt; negative
+   below the surface) — but only once it is known to be valid: the estimator has
+   an origin (GPS_GLOBAL_ORIGIN or HOME_POSITION seen) or it has reported a
+   non-zero altitude. Before that ArduSub reports exactly 0 whatever the depth.
+2. the external pressure sensor (SCALED_PRESSURE2.press_abs, hPa) as hydrostatic
+   depth with the configured water density and surface pressure.
+
+Also: a second MANUAL_CONTROL / RC_CHANNELS_OVERRIDE source seen on the link
+(:class:`SecondSourceDetector`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from services.vehicle_gateway.ardusub import depth_from_pressure, heading_from_yaw, mode_name
+
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL",
+             6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}
+
+
+def _finite(value: Any) -> float | None:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
+
+
+@dataclass
+class VehicleState:
+    """Fields of :class:`~shared.schemas.Telemetry` that come from the vehicle."""
+
+    water_density: float = 997.0
+    surface_pressure_hpa: float = 1013.25
+    vehicle_system: int = 0
+    armed: bool = False
+    custom_mode: int = -1
+    system_status: str = ""
+    roll_rad: float | None = None
+    pitch_rad: float | None = None
+    yaw_rad: float | None = None
+    heading_deg: float | None = None
+    battery_v: float | None = None
+    battery_pct: float | None = None
+    pressure_depth_m: float | None = None
+    altitude_depth_m: float | None = None
+    altitude_valid: bool = False
+    heartbeats: int = 0
+    bad_values: int = 0
+    updates: int = 0
+
+    @property
+    def ardusub_mode(self) -> str:
+        return "UNKNOWN" if self.custom_mode < 0 else mode_name(self.custom_mode)
+
+    @property
+    def depth(self) -> tuple[float | None, str]:
+        """(depth in m positive down, source) with the source rule of the module docstring."""
+        if self.altitude_valid and self.altitude_depth_m is not None:
+            return self.altitude_depth_m, "altitude"
+        if self.pressure_depth_m is not None:
+            return self.pressure_depth_m, "pressure"
+        return None, "none"
+
+    def update(self, msg: Any) -> bool:
+        """Fold one message in; True if a Telemetry field changed kind of message (publish)."""
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if self.vehicle_system and msg.get_srcSystem() != self.vehicle_system:
+                return False
+            if msg.type == 6 or msg.autopilot == 8:  # MAV_TYPE_GCS / MAV_AUTOPILOT_INVALID: not the vehicle
+                return False
+            self.vehicle_system = msg.get_srcSystem()
+            self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+            self.custom_mode = int(msg.custom_mode)
+            self.system_status = MAV_STATE.get(int(msg.system_status), str(msg.system_status))
+            self.heartbeats += 1
+        elif self.vehicle_system and msg.get_srcSystem() != self.vehicle_system:
+            return False  # another system's telemetry (a companion, a second vehicle) is not ours
+        elif kind == "ATTITUDE":
+            roll, pitch, yaw = _finite(msg.roll), _finite(msg.pitch), _finite(msg.yaw)
+            if roll is None or pitch is None or yaw is None:
+                self.bad_values += 1
+                return False
+            self.roll_rad, self.pitch_rad, self.yaw_rad = roll, pitch, yaw
+            self.heading_deg = heading_from_yaw(yaw)
+        elif kind == "SCALED_PRESSURE2":
+            press = _finite(msg.press_abs)
+            depth = depth_from_pressure(press, self.surface_pressure_hpa, self.water_density) if press else None
+            if depth is None:
+                self.bad_values += 1
+                return False
+            self.pressure_depth_m = depth
+        elif kind == "GLOBAL_POSITION_INT":
+            self._altitude(msg.relative_alt / 1000.0)
+        elif kind == "VFR_HUD":
+            self._altitude(_finite(msg.alt))
+        elif kind in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
+            self.altitude_valid = True
+        elif kind == "SYS_STATUS":
+            if msg.voltage_battery not in (0, 0xFFFF):
+                self.battery_v = msg.voltage_battery / 1000.0
+            if 0 <= msg.battery_remaining <= 100:
+                self.battery_pct = float(msg.battery_remaining)
+        elif kind == "BATTERY_STATUS":
+            if 0 <= msg.battery_remaining <= 100:
+                self.battery_pct = float(msg.battery_remaining)
+        else:
+            return False
+        self.updates += 1
+        return True
+
+    def _altitude(self, altitude_m: float | None) -> None:
+        if altitude_m is None:
+            self.bad_values += 1
+            return
+        if altitude_m != 0.0:
+            self.altitude_valid = True  # exactly 0 is what an estimator without origin reports
+        self.altitude_depth_m = -altitude_m
+
+
+@dataclass
+class SecondSourceDetector:
+    """Cockpit's rule: any MANUAL_CONTROL or RC_CHANNELS_OVERRIDE on the link that is
+    not ours means a second pilot (another GCS, a forgotten joystick) is driving the
+    same vehicle. Warn once per source every ``repeat_s``."""
+
+    own_system: int
+    own_component: int
+    repeat_s: float = 10.0
+    seen: dict[tuple[str, int, int], float] = field(default_factory=dict)
+    count: int = 0
+
+    def observe(self, kind: str, system: int, component: int, now: float, via: str = "vehicle link") -> str | None:
+        if kind not in ("MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE"):
+            return None
+        if via == "vehicle link" and (system, component) == (self.own_system, self.own_component):
+            return None  # our own, echoed back by a router
+        self.count += 1
+        key = (kind, system, component)
+        last = self.seen.get(key)
+        self.seen[key] = now if last is None or now - last >= self.repeat_s else last
+        if last is not None and now - last < self.repeat_s:
+            return None
+        return (f"a second control source is on the {via}: {kind} from system {system} component {component}. "
+                "Two pilots on one vehicle fight each other: close the other ground station's joystick "
+                "or set its MANUAL_CONTROL off.")
