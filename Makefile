@@ -23,3 +23,6 @@ bench-bus: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache
+
+bench-servo: $(STAMP)
+	@$(PY) bench/servo.py
