@@ -18,8 +18,11 @@ The paper does not give the hold controllers. Our interpretation, stated once:
 
 * depth: ArduSub's ALT_HOLD already holds the depth at which the heave stick is
   centred, so the gateway only has to bring the vehicle to the setpoint:
-  ``heave = clamp(k_d * (depth - depth_sp), +-h_max)`` (heave up +, depth down +),
-  zero inside ``depth_tolerance_m`` so ArduSub's own loop holds.
+  ``heave = sign(e) * min(h_max, h_dz + k_d * |e|)`` with ``e = depth - depth_sp``
+  (heave up +, depth down +), and 0 inside ``depth_tolerance_m`` so ArduSub's own
+  loop holds. ``h_dz`` is ArduSub's throttle dead zone (THR_DZ): a smaller stick
+  deflection is read as "hold here" and would stall the approach short of the
+  setpoint.
 * heading: ``yaw = clamp(k_h * wrap(heading_sp - heading), +-y_max)`` while the
   pilot's yaw is inside ``yaw_dead_band``. When the pilot turns and lets go, the
   new setpoint is the heading ``heading_capture_s`` after release (the turn has
@@ -60,8 +63,9 @@ class ArbiterConfig:
     autonomous_suspend_s: float = 1.0
     mode_stale_s: float = 3.5
     depth_gain: float = 0.6            # heave per metre of depth error
-    depth_max_heave: float = 0.7
-    depth_tolerance_m: float = 0.03
+    depth_max_heave: float = 0.9
+    depth_tolerance_m: float = 0.05
+    heave_dead_zone: float = 0.25      # ArduSub THR_DZ (default 100 us of +-400) as a stick fraction
     heading_gain: float = 1.0 / 40.0   # yaw per degree of heading error
     heading_max_yaw: float = 0.5
     heading_tolerance_deg: float = 0.5
@@ -221,7 +225,9 @@ class Arbiter:
         heave = 0.0
         if depth is not None and self.depth_setpoint is not None:
             error = depth - self.depth_setpoint   # too deep -> positive -> heave up
-            heave = 0.0 if abs(error) <= cfg.depth_tolerance_m else _clamp(cfg.depth_gain * error, cfg.depth_max_heave)
+            if abs(error) > cfg.depth_tolerance_m:
+                magnitude = min(cfg.depth_max_heave, cfg.heave_dead_zone + cfg.depth_gain * abs(error))
+                heave = _clamp(math.copysign(magnitude, error), 1.0)
 
         pilot_yaw = pilot.yaw if pilot is not None else 0.0
         if abs(pilot_yaw) > cfg.yaw_dead_band:

@@ -76,6 +76,9 @@ class GatewaySettings(ServiceSettings):
         "air pressure at the surface, hPa (pressure depth = (p - this) / (rho g))"))
     depth_gain: float = Field(0.6, gt=0, description="hybrid: heave per metre of depth error")
     heading_gain: float = Field(0.025, gt=0, description="hybrid: yaw per degree of heading error")
+    heave_dead_zone: float = Field(0.25, ge=0, lt=1, description=(
+        "hybrid: ArduSub's throttle dead zone as a fraction of half the stick travel (THR_DZ/400; "
+        "default THR_DZ 100 -> 0.25); the depth approach commands at least this much heave"))
     pump_method: Literal["button", "servo", "none"] = Field("button", description=(
         "how the pump/gripper is driven: 'button' holds a MANUAL_CONTROL button (ArduSub BTNn_FUNCTION, "
         "e.g. servo_1_max_momentary or relay_1_momentary), 'servo' sends MAV_CMD_DO_SET_SERVO"))
@@ -113,7 +116,8 @@ class VehicleGatewayService(Service):
             timeouts_s={"pilot": cfg.pilot_timeout_s, "servo": cfg.servo_timeout_s, "policy": cfg.policy_timeout_s},
             override_dead_band=cfg.override_dead_band, yaw_dead_band=cfg.yaw_dead_band,
             autonomous_suspend_s=cfg.autonomous_suspend_s, mode_stale_s=cfg.mode_stale_s,
-            depth_gain=cfg.depth_gain, heading_gain=cfg.heading_gain))
+            depth_gain=cfg.depth_gain, heading_gain=cfg.heading_gain,
+            heave_dead_zone=cfg.heave_dead_zone))
         self.second_source = SecondSourceDetector(cfg.source_system, cfg.source_component)
         self._lock = threading.Lock()
         self._last_decision: Decision | None = None
@@ -308,6 +312,8 @@ class VehicleGatewayService(Service):
         decision = self.arbiter.step(now, Inputs(commands, link_up, depth, heading,
                                                  mode_age if mode_state is not None else 0.0))
         decision.changes[:0] = changes
+        if decision.failsafe == "link_lost" and self.link.state(now) == "never":
+            decision.failsafe = "no_link"  # not lost: never heard yet
         command = decision.command
         pump = command.pump if self._pump_request is None else (command.pump or self._pump_request)
         if pump != command.pump:
