@@ -1,0 +1,420 @@
+"""ArduSub's MAVLink face: what the simulated vehicle sends and how it answers.
+
+Matches ArduSub 4.x as a ground station sees it (system 1, component 1, MAVLink 2):
+
+* HEARTBEAT at 1 Hz: type 12 (MAV_TYPE_SUBMARINE), autopilot 3 (ARDUPILOTMEGA),
+  base_mode = CUSTOM_MODE_ENABLED | MANUAL_INPUT_ENABLED | STABILIZE_ENABLED (| SAFETY_ARMED),
+  custom_mode = ArduSub's mode number, system_status STANDBY (3) disarmed / ACTIVE (4) armed.
+* Streams at ArduSub's default SRx rates: ATTITUDE and VFR_HUD 10 Hz, GLOBAL_POSITION_INT
+  3 Hz, SYS_STATUS, SCALED_PRESSURE, SCALED_PRESSURE2, RAW_IMU, SERVO_OUTPUT_RAW and
+  RC_CHANNELS 2 Hz. Changeable per message with MAV_CMD_SET_MESSAGE_INTERVAL, per group
+  with REQUEST_DATA_STREAM.
+* Depth: VFR_HUD.alt = -depth (m), GLOBAL_POSITION_INT.relative_alt = -depth (mm) and
+  alt = -depth (mm, the surface as datum); SCALED_PRESSURE2 (the Bar30) press_abs in hPa,
+  press_diff = the water (gauge) pressure in hPa. Sea water, 1025 kg/m^3, 1013.25 hPa at
+  the surface. No horizontal position estimate: lat/lon/vx/vy are 0 (as ArduSub without
+  a positioning system).
+* COMMAND_LONG / COMMAND_INT, each answered by one COMMAND_ACK:
+  COMPONENT_ARM_DISARM (400), DO_SET_MODE (176), DO_SET_SERVO (183), SET_MESSAGE_INTERVAL
+  (511), REQUEST_MESSAGE (512), REQUEST_AUTOPILOT_CAPABILITIES (520); any other command
+  gets MAV_RESULT_UNSUPPORTED. SET_MODE (11) is answered, as ArduPilot does, with a
+  COMMAND_ACK whose command field is 11.
+* MANUAL_CONTROL is obeyed only from system id 255 (SYSID_MYGCS) addressed to target 1;
+  x, y, r in -1000..1000, z in 0..1000 with 500 neutral; values outside are clamped
+  and counted; INT16_MAX (the MAVLink "axis unused" value) reads as neutral. Buttons are
+  not mapped (ArduSub's BTNn_FUNCTION table is not emulated): use commands.
+* HEARTBEAT from system 255 feeds the GCS failsafe. PARAM_REQUEST_LIST/READ answer a
+  small table of the ArduSub parameters this emulation honours; PARAM_SET sets them.
+* The pump (paper 002's suction pump) is AUX output ``pump_servo`` (default 9, ArduSub's
+  first AUX channel) driven by DO_SET_SERVO: PWM above 1500 us is on; SERVO_OUTPUT_RAW
+  reports it in servo9_raw. Motors are servo1..8 (1100..1900 us, 1500 neutral).
+
+Bad input — garbage bytes, CRC errors, unknown message ids — is counted by kind in
+:attr:`ArduSubLink.counters` and never stops the vehicle.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from services.simulator.autopilot import MODE_NAMES, ModeError
+from services.simulator.sensors import SURFACE_PRESSURE_PA
+from services.simulator.transport import Connection, Transports
+from services.simulator.world import World
+
+log = logging.getLogger("trepang.simulator.mavlink")
+
+GCS_SYSID = 255
+INT16_MAX = 32767
+
+# Default stream intervals, seconds (ArduSub SR0_* defaults)
+DEFAULT_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "ATTITUDE": 10.0,
+    "VFR_HUD": 10.0,
+    "GLOBAL_POSITION_INT": 3.0,
+    "SYS_STATUS": 2.0,
+    "SCALED_PRESSURE": 2.0,
+    "SCALED_PRESSURE2": 2.0,
+    "RAW_IMU": 2.0,
+    "SERVO_OUTPUT_RAW": 2.0,
+    "RC_CHANNELS": 2.0,
+}
+# REQUEST_DATA_STREAM groups (MAV_DATA_STREAM_*) as ArduPilot maps them
+STREAM_GROUPS: dict[int, tuple[str, ...]] = {
+    mavlink.MAV_DATA_STREAM_RAW_SENSORS: ("RAW_IMU", "SCALED_PRESSURE", "SCALED_PRESSURE2"),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS",),
+    mavlink.MAV_DATA_STREAM_RC_CHANNELS: ("SERVO_OUTPUT_RAW", "RC_CHANNELS"),
+    mavlink.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT",),
+    mavlink.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    mavlink.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
+}
+MESSAGE_IDS: dict[str, int] = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFAULT_RATES_HZ}
+MESSAGE_NAMES: dict[int, str] = {v: k for k, v in MESSAGE_IDS.items()}
+MESSAGE_NAMES[mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION] = "AUTOPILOT_VERSION"
+
+ARDUSUB_VERSION = (4 << 24) | (7 << 16) | (0 << 8) | 255  # 4.7.0 official
+
+
+@dataclass
+class LinkConfig:
+    system_id: int = 1
+    component_id: int = 1
+    pump_servo: int = 9
+    battery_cells: int = 4
+    battery_capacity_wh: float = 266.0   # Blue Robotics 18 Ah Li-ion at 14.8 V
+
+
+class ArduSubLink:
+    """Binds the transports to a :class:`World`: handle what arrives, send what is due."""
+
+    def __init__(self, world: World, transports: Transports, config: LinkConfig | None = None) -> None:
+        self.world = world
+        self.transports = transports
+        self.config = config or LinkConfig()
+        self.intervals: dict[str, float] = {k: 1.0 / v for k, v in DEFAULT_RATES_HZ.items()}
+        self.next_due: dict[str, float] = {k: 0.0 for k in self.intervals}
+        self.counters: Counter[str] = Counter()
+        self.servo_pwm: dict[int, int] = {i: 1100 for i in range(9, 17)}
+        self.params: dict[str, float] = {
+            "SYSID_THISMAV": float(self.config.system_id),
+            "SYSID_MYGCS": float(GCS_SYSID),
+            "FS_PILOT_INPUT": 1.0,
+            "FS_PILOT_TIMEOUT": world.autopilot.config.pilot_timeout_s,
+            "FS_GCS_ENABLE": 1.0,
+            "JS_GAIN_DEFAULT": world.autopilot.config.joystick_gain,
+            "PILOT_SPEED_UP": world.autopilot.config.pilot_speed_mps * 100.0,
+            "PILOT_SPEED_DN": world.autopilot.config.pilot_speed_mps * 100.0,
+            "FRAME_CONFIG": 2.0 if world.vehicle.frame == "heavy" else 1.0,
+            "SERVO9_FUNCTION": 1.0,  # RCPassThru-like: driven by DO_SET_SERVO
+        }
+        self.energy_used_wh = 0.0
+
+    # ------------------------------------------------------------------ inbound
+    def handle(self, conn: Connection, msg) -> None:
+        kind = msg.get_type()
+        self.counters["rx"] += 1
+        if kind == "BAD_DATA":
+            self.counters["bad_data"] += 1
+            return
+        if kind.startswith("UNKNOWN"):
+            self.counters["unknown_message"] += 1
+            return
+        handler = getattr(self, f"_on_{kind.lower()}", None)
+        if handler is None:
+            self.counters["ignored_message"] += 1
+            return
+        try:
+            handler(conn, msg)
+        except Exception as exc:  # a malformed field must never stop the vehicle
+            self.counters["handler_error"] += 1
+            log.warning("error handling %s from %s: %s", kind, conn.name, exc)
+
+    def _for_us(self, target_system: int) -> bool:
+        return target_system in (0, self.config.system_id)
+
+    def _on_heartbeat(self, conn: Connection, msg) -> None:
+        if msg.get_srcSystem() == GCS_SYSID:
+            self.world.gcs_heartbeat()
+
+    def _on_manual_control(self, conn: Connection, msg) -> None:
+        if msg.get_srcSystem() != GCS_SYSID:
+            self.counters["manual_control_not_gcs"] += 1
+            return
+        if not self._for_us(msg.target) or msg.target == 0:
+            self.counters["manual_control_wrong_target"] += 1
+            return
+
+        def axis(value: int, lo: int, hi: int, neutral: int) -> float:
+            if value == INT16_MAX:
+                return float(neutral)
+            if value < lo or value > hi:
+                self.counters["manual_control_out_of_range"] += 1
+            return float(min(hi, max(lo, value)))
+
+        x = axis(msg.x, -1000, 1000, 0) / 1000.0
+        y = axis(msg.y, -1000, 1000, 0) / 1000.0
+        z = (axis(msg.z, 0, 1000, 500) - 500.0) / 500.0
+        r = axis(msg.r, -1000, 1000, 0) / 1000.0
+        self.world.set_pilot_input(x, y, z, r)
+
+    def _on_set_mode(self, conn: Connection, msg) -> None:
+        if not self._for_us(msg.target_system):
+            return
+        result = self._set_mode(msg.base_mode, msg.custom_mode)
+        self._ack(conn, msg, mavlink.MAVLINK_MSG_ID_SET_MODE, result)
+
+    def _on_command_long(self, conn: Connection, msg) -> None:
+        if not self._for_us(msg.target_system):
+            return
+        params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        self._command(conn, msg, msg.command, params)
+
+    def _on_command_int(self, conn: Connection, msg) -> None:
+        if not self._for_us(msg.target_system):
+            return
+        params = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        self._command(conn, msg, msg.command, params)
+
+    def _on_request_data_stream(self, conn: Connection, msg) -> None:
+        if not self._for_us(msg.target_system):
+            return
+        groups = list(STREAM_GROUPS) if msg.req_stream_id == mavlink.MAV_DATA_STREAM_ALL else [msg.req_stream_id]
+        for group in groups:
+            for name in STREAM_GROUPS.get(group, ()):
+                if msg.start_stop == 0 or msg.req_message_rate == 0:
+                    self.intervals[name] = 0.0
+                else:
+                    self.intervals[name] = 1.0 / msg.req_message_rate
+                    self.next_due[name] = self.world.time_s
+
+    def _on_param_request_list(self, conn: Connection, msg) -> None:
+        names = sorted(self.params)
+        for i, name in enumerate(names):
+            self._send_param(conn, name, i, len(names))
+
+    def _on_param_request_read(self, conn: Connection, msg) -> None:
+        names = sorted(self.params)
+        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else ""
+        if name in self.params:
+            self._send_param(conn, name, names.index(name), len(names))
+        elif 0 <= msg.param_index < len(names):
+            self._send_param(conn, names[msg.param_index], msg.param_index, len(names))
+
+    def _on_param_set(self, conn: Connection, msg) -> None:
+        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else ""
+        if name not in self.params or not math.isfinite(msg.param_value):
+            self.counters["param_set_refused"] += 1
+            return
+        value = float(msg.param_value)
+        ap = self.world.autopilot.config
+        if name == "FS_PILOT_TIMEOUT" and 0.1 <= value <= 3.0:
+            ap.pilot_timeout_s = value
+        elif name == "JS_GAIN_DEFAULT" and 0.1 <= value <= 1.0:
+            ap.joystick_gain = value
+        elif name in ("PILOT_SPEED_UP", "PILOT_SPEED_DN") and 10 <= value <= 500:
+            ap.pilot_speed_mps = value / 100.0
+        elif name == "FS_PILOT_INPUT" and value in (0.0, 1.0):
+            ap.pilot_failsafe = value == 1.0
+        elif name == "FS_GCS_ENABLE" and value in (0.0, 1.0):
+            ap.gcs_failsafe = value == 1.0
+        else:
+            self.counters["param_set_refused"] += 1
+            names = sorted(self.params)
+            self._send_param(conn, name, names.index(name), len(names))
+            return
+        self.params[name] = value
+        names = sorted(self.params)
+        self._send_param(conn, name, names.index(name), len(names))
+
+    def _send_param(self, conn: Connection, name: str, index: int, count: int) -> None:
+        conn.send(mavlink.MAVLink_param_value_message(name.encode(), float(self.params[name]),
+                                                      mavlink.MAV_PARAM_TYPE_REAL32, count, index))
+
+    # ------------------------------------------------------------------ commands
+    def _set_mode(self, base_mode: int, custom_mode: int) -> int:
+        if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if custom_mode not in MODE_NAMES:
+            return mavlink.MAV_RESULT_FAILED
+        try:
+            self.world.set_mode(int(custom_mode))
+        except ModeError as exc:
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mode change failed: {exc}"[:50])
+            return mavlink.MAV_RESULT_FAILED
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _command(self, conn: Connection, msg, command: int, p: list[float]) -> None:
+        if any(not math.isfinite(v) for v in p[:4]) and command in (400, 176, 183, 511, 512):
+            self._ack(conn, msg, command, mavlink.MAV_RESULT_DENIED)
+            return
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                self.world.arm()
+                result = mavlink.MAV_RESULT_ACCEPTED
+            elif p[0] == 0.0:
+                self.world.disarm()
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_DENIED
+        elif command == mavlink.MAV_CMD_DO_SET_MODE:
+            if not 0 <= p[1] <= 2**32 - 1:
+                result = mavlink.MAV_RESULT_FAILED
+            else:
+                result = self._set_mode(int(p[0]), int(p[1]))
+        elif command == mavlink.MAV_CMD_DO_SET_SERVO:
+            result = self._set_servo(int(p[0]), p[1])
+        elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(int(p[0]), p[1])
+        elif command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            name = MESSAGE_NAMES.get(int(p[0]))
+            if name is None:
+                result = mavlink.MAV_RESULT_UNSUPPORTED
+            else:
+                result = mavlink.MAV_RESULT_ACCEPTED
+        elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            name = "AUTOPILOT_VERSION"
+            result = mavlink.MAV_RESULT_ACCEPTED
+        else:
+            self.counters["unsupported_command"] += 1
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        self._ack(conn, msg, command, result)
+        if result == mavlink.MAV_RESULT_ACCEPTED and command in (mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                                                 mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            conn.send(self._build(name))
+
+    def _set_servo(self, servo: int, pwm: float) -> int:
+        if not 9 <= servo <= 16:
+            # servo1..8 are the thrusters: ArduSub refuses to hand a motor output to a GCS
+            return mavlink.MAV_RESULT_FAILED
+        if not 800 <= pwm <= 2200:
+            return mavlink.MAV_RESULT_FAILED
+        self.servo_pwm[servo] = int(pwm)
+        if servo == self.config.pump_servo:
+            self.world.set_pump(pwm > 1500)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _set_interval(self, message_id: int, interval_us: float) -> int:
+        name = MESSAGE_NAMES.get(message_id)
+        if name is None or name == "AUTOPILOT_VERSION":
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if interval_us == -1:
+            self.intervals[name] = 0.0
+        elif interval_us == 0:
+            self.intervals[name] = 1.0 / DEFAULT_RATES_HZ[name]
+        elif interval_us > 0:
+            self.intervals[name] = interval_us / 1e6
+        else:
+            return mavlink.MAV_RESULT_DENIED
+        self.next_due[name] = self.world.time_s
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _ack(self, conn: Connection, msg, command: int, result: int) -> None:
+        conn.send(mavlink.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
+                                                      msg.get_srcComponent()))
+
+    def _statustext(self, severity: int, text: str) -> None:
+        self.transports.broadcast(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
+
+    # ------------------------------------------------------------------ outbound
+    def tick(self) -> None:
+        """Send the status texts of new events and every stream that is due (simulated time)."""
+        for event in self.world.autopilot.drain_events():
+            severity = mavlink.MAV_SEVERITY_CRITICAL if ("failsafe" in event.lower() or "lost" in event.lower()) \
+                else mavlink.MAV_SEVERITY_INFO
+            self._statustext(severity, event)
+        now = self.world.time_s
+        conns = self.transports.connections()
+        for name, interval in self.intervals.items():
+            if interval <= 0 or now + 1e-9 < self.next_due[name]:
+                continue
+            # keep the schedule on its grid so the rate is exact on average
+            self.next_due[name] = max(self.next_due[name] + interval, now - interval)
+            if conns:
+                msg = self._build(name)
+                for conn in conns:
+                    conn.send(msg)
+
+    def account_energy(self, dt: float) -> None:
+        thrust = self.world.vehicle.commands
+        # T200 at 16 V draws up to ~24 A at full command, roughly quadratic; electronics ~20 W
+        power_w = 20.0 + float((thrust ** 2).sum()) * 350.0
+        self.energy_used_wh += power_w * dt / 3600.0
+
+    def _build(self, name: str):
+        w = self.world
+        ap = w.autopilot
+        t_ms = int(w.time_s * 1000) & 0xFFFFFFFF
+        readings = w.sensors.readings
+        if name == "HEARTBEAT":
+            base = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+                    | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
+            if ap.armed:
+                base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            status = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
+            if ap.failsafe:
+                status = mavlink.MAV_STATE_CRITICAL
+            return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                     base, ap.custom_mode, status, 3)
+        if name == "ATTITUDE":
+            gx, gy, gz = readings.gyro
+            return mavlink.MAVLink_attitude_message(t_ms, readings.roll, readings.pitch, readings.yaw, gx, gy, gz)
+        if name == "VFR_HUD":
+            speed = float(math.hypot(*w.velocity_ned[:2]))
+            throttle = int(round((ap.axes[2] + 1.0) * 50.0)) if ap.armed else 50
+            return mavlink.MAVLink_vfr_hud_message(0.0, speed, int(round(readings.heading_deg)) % 360, throttle,
+                                                   -readings.depth_m, readings.climb_mps)
+        if name == "GLOBAL_POSITION_INT":
+            depth_mm = int(round(readings.depth_m * 1000))
+            vz = int(round(-readings.climb_mps * 100))
+            return mavlink.MAVLink_global_position_int_message(t_ms, 0, 0, -depth_mm, -depth_mm, 0, 0, vz,
+                                                               int(round(readings.heading_deg * 100)) % 36000)
+        if name == "SCALED_PRESSURE":
+            # the enclosure's internal barometer: roughly one atmosphere, warming slowly
+            return mavlink.MAVLink_scaled_pressure_message(t_ms, SURFACE_PRESSURE_PA / 100.0 + 2.0, 0.0, 2500, 0)
+        if name == "SCALED_PRESSURE2":
+            press = readings.pressure_pa / 100.0
+            return mavlink.MAVLink_scaled_pressure2_message(t_ms, press, press - SURFACE_PRESSURE_PA / 100.0,
+                                                            int(readings.temperature_c * 100), 0)
+        if name == "RAW_IMU":
+            ax, ay, az = (int(round(a / 9.80665 * 1000)) for a in readings.accel)
+            gx, gy, gz = (int(round(g * 1000)) for g in readings.gyro)
+            return mavlink.MAVLink_raw_imu_message(int(w.time_s * 1e6), ax, ay, az, gx, gy, gz, 0, 0, 0, 0, 0)
+        if name == "SYS_STATUS":
+            cells = self.config.battery_cells
+            frac = max(0.0, 1.0 - self.energy_used_wh / self.config.battery_capacity_wh)
+            voltage = cells * (3.3 + 0.9 * frac)
+            current = 1.3 + float((w.vehicle.commands ** 2).sum()) * 22.0
+            sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                       | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                       | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+                       | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+                       | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
+            return mavlink.MAVLink_sys_status_message(sensors, sensors, sensors, 150, int(voltage * 1000),
+                                                      int(current * 100), int(frac * 100), 0, 0, 0, 0, 0, 0)
+        if name == "SERVO_OUTPUT_RAW":
+            pwm = [1500] * 8
+            if ap.armed:
+                for i, c in enumerate(w.vehicle.commands[:8]):
+                    pwm[i] = int(round(1500 + 400 * float(c)))
+            aux = [self.servo_pwm[i] for i in range(9, 17)]
+            return mavlink.MAVLink_servo_output_raw_message(int(w.time_s * 1e6) & 0xFFFFFFFF, 0, *pwm, *aux)
+        if name == "RC_CHANNELS":
+            # ArduSub's RC mapping: 1 pitch, 2 roll, 3 throttle, 4 yaw, 5 forward, 6 lateral
+            gain = ap.config.joystick_gain
+            p = ap.pilot
+            chans = [1500, 1500, int(1500 + 400 * gain * p.heave), int(1500 + 400 * gain * p.yaw),
+                     int(1500 + 400 * gain * p.surge), int(1500 + 400 * gain * p.sway), 1500, 1500]
+            chans += [0] * 10
+            return mavlink.MAVLink_rc_channels_message(t_ms, 8, *chans, 255)
+        if name == "AUTOPILOT_VERSION":
+            caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
+            return mavlink.MAVLink_autopilot_version_message(caps, ARDUSUB_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
+                                                             [0] * 8, 0, 0, 0, [0] * 18)
+        raise KeyError(name)

@@ -1,0 +1,59 @@
+"""``trepang sim``: run the simulated vehicle; ``trepang sim dataset``: export a PASCAL VOC dataset."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _run_sim(args: argparse.Namespace) -> int:
+    from services.simulator import service
+
+    argv: list[str] = []
+    for flag, value in (("--seed", args.seed), ("--speedup", args.speedup), ("--camera-hz", args.camera_hz),
+                        ("--frame", args.frame), ("--push-rate", args.push_rate), ("--vehicle", args.vehicle),
+                        ("--log-level", args.log_level)):
+        if value is not None:
+            argv += [flag, str(value)]
+    for endpoint in args.mavlink or []:
+        argv += ["--mavlink", endpoint]
+    for endpoint in args.router or []:
+        argv += ["--router", endpoint]
+    for flag, on in (("--no-camera", args.no_camera), ("--down-camera", args.down_camera),
+                     ("--no-currents", args.no_currents), ("--pushes", args.pushes), ("--no-bus", args.no_bus)):
+        if on:
+            argv.append(flag)
+    return service.main(argv)
+
+
+def _run_dataset(args: argparse.Namespace) -> int:
+    from services.simulator import dataset
+
+    return dataset.main(args)
+
+
+def register(sub) -> None:
+    from services.simulator.service import add_sim_arguments
+
+    parser = sub.add_parser(
+        "sim", help="run the simulated BlueROV2 (ArduSub MAVLink on tcp:127.0.0.1:5760) or export a dataset",
+        description="Run Trepang's simulated vehicle: a BlueROV2 that speaks MAVLink as ArduSub does, over a "
+                    "15 m x 15 m net cage of sea cucumbers, urchins and scallops, publishing its camera on the bus. "
+                    "`trepang sim dataset --help` for the PASCAL VOC export.")
+    add_sim_arguments(parser)
+    parser.add_argument("--vehicle", help="vehicle id on the bus (TREPANG_VEHICLE)")
+    parser.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh router endpoint (repeatable)")
+    parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    parser.set_defaults(func=_run_sim)
+    inner = parser.add_subparsers(dest="sim_command", metavar="{dataset}")
+    ds = inner.add_parser("dataset", help="render a PASCAL VOC dataset (URPC format) with domain randomisation",
+                          description="Render N images of randomised scenes and write a PASCAL VOC folder: "
+                                      "JPEGImages/, Annotations/*.xml, ImageSets/Main/{train,val,test}.txt.")
+    ds.add_argument("--out", required=True, help="output folder (created; must be empty or absent)")
+    ds.add_argument("--images", type=int, default=1000, help="number of images (default 1000)")
+    ds.add_argument("--seed", type=int, default=0, help="seed: the same seed gives the same dataset")
+    ds.add_argument("--split", default="0.8,0.1,0.1", help="train,val,test fractions (default 0.8,0.1,0.1)")
+    ds.add_argument("--images-per-scene", type=int, default=25, help="views rendered per generated scene")
+    ds.add_argument("--min-objects", type=int, default=1, help="re-draw a view with fewer labelled objects")
+    ds.add_argument("--jpeg-quality", type=int, default=90)
+    ds.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
+    ds.set_defaults(func=_run_dataset)

@@ -1,0 +1,191 @@
+"""Simulator service: wires the runner (world + ArduSub MAVLink + cameras) to the bus.
+
+Publishes camera frames (JPEG payload, ImageHeader attached) on ``camera/forward``
+(and ``camera/down`` with ``--down-camera``), ground truth on ``sim/truth`` (evaluation
+only: no service may use it for control) and organism captures on ``capture/event``.
+The vehicle itself is controlled only over MAVLink, like a real ArduSub.
+
+Run: ``python -m services.simulator.service [simulator options] [service options]``
+or ``trepang sim ...``. ``--no-bus`` runs the MAVLink vehicle without Zenoh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+from typing import Any, ClassVar
+
+from pydantic import Field
+
+from shared import topics
+from shared.runtime import Service, run_service
+from shared.schemas import BoundingBox, CaptureEvent, ImageHeader, SimTruth
+from shared.settings import ServiceSettings
+from services.simulator.runner import RunnerOptions, Sinks, SimulatorRunner
+from services.simulator.transport import DEFAULT_ENDPOINT
+
+
+class SimulatorSettings(ServiceSettings):
+    SERVICE_NAME: ClassVar[str] = "simulator"
+
+    seed: int = Field(0, description="scene and noise seed: the same seed gives the same scene")
+    speedup: float = Field(1.0, ge=0.0, description="simulated seconds per wall second (0: as fast as possible)")
+    mavlink: list[str] = Field(default_factory=lambda: [DEFAULT_ENDPOINT],
+                               description="MAVLink endpoints: tcp:HOST:PORT, udp:HOST:PORT, udpout:HOST:PORT")
+    camera: bool = Field(True, description="render and publish the forward camera")
+    camera_hz: float = Field(30.0, gt=0.0, le=120.0, description="camera frame rate, simulated Hz")
+    down_camera: bool = Field(False, description="also render the downward camera at the suction pipe")
+    frame: str = Field("heavy", pattern="^(heavy|standard)$", description="heavy (8 thrusters) or standard (6)")
+    currents: bool = Field(True, description="water current (constant + slow random walk)")
+    pushes: bool = Field(False, description="random impulsive pushes (the rod pushes of paper 000)")
+    push_rate_per_min: float = Field(2.0, ge=0.0, description="mean pushes per simulated minute")
+    jpeg_quality: int = Field(85, ge=10, le=100)
+
+
+class BusSinks(Sinks):
+    wants_frames = True
+
+    def __init__(self, service: "SimulatorService") -> None:
+        bus = service.bus
+        self.forward = bus.publisher(topics.CAMERA_FORWARD)
+        self.down = bus.publisher(topics.CAMERA_DOWN)
+        self.truth_pub = bus.publisher(topics.SIM_TRUTH)
+        self.capture_pub = bus.publisher(topics.CAPTURE)
+
+    def frame(self, camera: str, stamp_ns: int, jpeg: bytes, width: int, height: int,
+              boxes: list[BoundingBox]) -> int | None:
+        header = ImageHeader(camera=camera, width=width, height=height, encoding="jpeg",
+                             frame_id=f"camera_{camera}", stamp_ns=stamp_ns)
+        (self.forward if camera == "forward" else self.down).put_image(header, jpeg)
+        return header.seq
+
+    def truth(self, truth: SimTruth) -> None:
+        self.truth_pub.put(truth)
+
+    def capture(self, event: CaptureEvent) -> None:
+        self.capture_pub.put(event)
+
+
+def options_from_settings(s: SimulatorSettings) -> RunnerOptions:
+    return RunnerOptions(seed=s.seed, speedup=s.speedup, mavlink=list(s.mavlink), camera=s.camera,
+                         camera_hz=s.camera_hz, down_camera=s.down_camera, frame=s.frame, currents=s.currents,
+                         pushes=s.pushes, push_rate_per_min=s.push_rate_per_min, jpeg_quality=s.jpeg_quality)
+
+
+class SimulatorService(Service):
+    """ArduSub-compatible simulated BlueROV2 with a seabed scene and an underwater camera."""
+
+    Settings = SimulatorSettings
+    description = ("Simulated BlueROV2 speaking ArduSub MAVLink (tcp:127.0.0.1:5760 by default) over a "
+                   "15 m net cage of sea cucumbers, urchins and scallops; camera frames, truth and captures on the bus.")
+
+    def start(self) -> None:
+        self.runner = SimulatorRunner(options_from_settings(self.settings), BusSinks(self))
+
+    def run(self, stop: threading.Event) -> None:
+        self.runner.run(stop)
+
+    def close(self) -> None:
+        self.runner.close()
+
+    def stats_detail(self) -> dict[str, Any]:
+        return self.runner.stats()
+
+
+def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
+    """The simulator's own options (shared by ``trepang sim`` and ``python -m ...service``)."""
+    g = parser.add_argument_group("simulator")
+    g.add_argument("--seed", type=int, help="scene and noise seed (default 0)")
+    g.add_argument("--speedup", type=float, help="run K times faster than real time (0: as fast as possible)")
+    g.add_argument("--mavlink", action="append", metavar="ENDPOINT",
+                   help=f"MAVLink endpoint, repeatable: tcp:HOST:PORT (default {DEFAULT_ENDPOINT}), "
+                        "udp:HOST:PORT (listen), udpout:HOST:PORT (send to)")
+    g.add_argument("--no-camera", action="store_true", help="do not render or publish camera frames")
+    g.add_argument("--camera-hz", type=float, help="camera frame rate in simulated Hz (default 30)")
+    g.add_argument("--down-camera", action="store_true", help="also publish the downward camera at the suction pipe")
+    g.add_argument("--frame", choices=["heavy", "standard"], help="thruster frame: heavy (8, default) or standard (6)")
+    g.add_argument("--no-currents", action="store_true", help="still water")
+    g.add_argument("--pushes", action="store_true", help="random pushes like the rod pushes of paper 000")
+    g.add_argument("--push-rate", type=float, metavar="PER_MIN", help="mean pushes per simulated minute (default 2)")
+    g.add_argument("--no-bus", action="store_true",
+                   help="run the MAVLink vehicle alone, without Zenoh (no frames, truth or capture events published)")
+
+
+def env_from_args(args: argparse.Namespace) -> dict[str, str]:
+    env: dict[str, str] = {}
+    prefix = "TREPANG_SIMULATOR_"
+    if args.seed is not None:
+        env[prefix + "SEED"] = str(args.seed)
+    if args.speedup is not None:
+        env[prefix + "SPEEDUP"] = str(args.speedup)
+    if args.mavlink:
+        env[prefix + "MAVLINK"] = json.dumps(args.mavlink)
+    if args.no_camera:
+        env[prefix + "CAMERA"] = "false"
+    if args.camera_hz is not None:
+        env[prefix + "CAMERA_HZ"] = str(args.camera_hz)
+    if args.down_camera:
+        env[prefix + "DOWN_CAMERA"] = "true"
+    if args.frame:
+        env[prefix + "FRAME"] = args.frame
+    if args.no_currents:
+        env[prefix + "CURRENTS"] = "false"
+    if args.pushes:
+        env[prefix + "PUSHES"] = "true"
+    if args.push_rate is not None:
+        env[prefix + "PUSH_RATE_PER_MIN"] = str(args.push_rate)
+    return env
+
+
+def run_without_bus(log_level: str = "INFO") -> int:
+    """The MAVLink vehicle alone: no Zenoh session, outputs dropped. Stops on SIGTERM/SIGINT."""
+    from shared.logs import setup_logging
+
+    log = setup_logging("simulator", log_level)
+    try:
+        settings = SimulatorSettings()
+        runner = SimulatorRunner(options_from_settings(settings))
+    except Exception as exc:
+        log.error("cannot start the simulator: %s", exc)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    print(f"simulator ready (no bus); MAVLink on {', '.join(runner.bound)}", flush=True)
+    runner.run(stop)
+    logging.getLogger("trepang.simulator").info("simulator stopped after %.1f simulated s", runner.world.time_s)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(add_help=False)
+    add_sim_arguments(parser)
+    args, rest = parser.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        full = argparse.ArgumentParser(prog="python -m services.simulator.service", add_help=False,
+                                       description=SimulatorService.description)
+        add_sim_arguments(full)
+        full.print_help()
+        print()
+    os.environ.update(env_from_args(args))
+    if args.no_bus and not ("-h" in rest or "--help" in rest):
+        level = "INFO"
+        if "--log-level" in rest:
+            i = rest.index("--log-level")
+            level = rest[i + 1] if i + 1 < len(rest) else level
+        return run_without_bus(level)
+    return run_service(SimulatorService, rest)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
