@@ -1,0 +1,103 @@
+"""The demonstration dataset format (version 1) and its loader.
+
+Layout (LeRobot's v2 dataset layout where it fits; see ``docs/recorder.md``)::
+
+    meta/info.json        format, format_version, fps, features, splits, path templates
+    meta/episodes.jsonl   one line per episode: index, length, split, success, phase counts, source
+    meta/tasks.jsonl      task texts by task_index
+    meta/stats.json       mean / std / min / max of every numeric feature
+    data/chunk-000/episode_000000.npz         the frames of one episode, one array per feature
+    images/observation.image/episode_000000/frame_000000.jpg   the camera frame of each frame
+    gaze/chunk-000/episode_000000.npz         the raw gaze samples (90 Hz) of the episode, if any
+
+Differences from LeRobot, on purpose: frame tables are ``.npz`` (NumPy) rather
+than Parquet (no Arrow dependency in the stack), and images are the recorded
+JPEG bytes as they came from the camera (no re-encoding, no video).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "trepang-demonstrations"
+FORMAT_VERSION = 1
+LEROBOT_LAYOUT = "v2.1"
+CHUNK_SIZE = 1000
+
+PHASES = ("searching", "approaching", "landing")
+PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
+
+DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.npz"
+IMAGE_PATH = "images/{image_key}/episode_{episode_index:06d}/frame_{frame_index:06d}.jpg"
+GAZE_PATH = "gaze/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.npz"
+
+IMAGE_KEY = "observation.image"
+ACTION_NAMES = ["surge", "sway", "yaw", "heave"]  # paper 000 II.B: J1 longitudinal, J2 lateral, J3 yaw, J4 up/down
+
+
+class DatasetError(RuntimeError):
+    pass
+
+
+def data_path(root: Path, episode_index: int) -> Path:
+    return Path(root) / DATA_PATH.format(episode_chunk=episode_index // CHUNK_SIZE, episode_index=episode_index)
+
+
+def image_path(root: Path, episode_index: int, frame_index: int, image_key: str = IMAGE_KEY) -> Path:
+    return Path(root) / IMAGE_PATH.format(image_key=image_key, episode_index=episode_index, frame_index=frame_index)
+
+
+def gaze_path(root: Path, episode_index: int) -> Path:
+    return Path(root) / GAZE_PATH.format(episode_chunk=episode_index // CHUNK_SIZE, episode_index=episode_index)
+
+
+def read_info(root: Path | str) -> dict[str, Any]:
+    path = Path(root) / "meta" / "info.json"
+    if not path.exists():
+        raise DatasetError(f"{root} is not a Trepang dataset (no meta/info.json)")
+    info = json.loads(path.read_text())
+    if info.get("format") != FORMAT:
+        raise DatasetError(f"{path}: format {info.get('format')!r} is not {FORMAT!r}")
+    if int(info.get("format_version", 0)) > FORMAT_VERSION:
+        raise DatasetError(f"{path}: format version {info['format_version']} is newer than {FORMAT_VERSION}; "
+                           "upgrade Trepang")
+    return info
+
+
+def read_episodes(root: Path | str) -> list[dict[str, Any]]:
+    path = Path(root) / "meta" / "episodes.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def split_range(info: dict[str, Any], split: str) -> range:
+    """Episode indices of a split ("train", "test"): LeRobot's "start:end" strings."""
+    spec = info["splits"].get(split)
+    if not spec:
+        return range(0)
+    start, end = (int(x) for x in spec.split(":"))
+    return range(start, end)
+
+
+def load_episode(root: Path | str, episode_index: int) -> dict[str, np.ndarray]:
+    """Every feature of one episode as arrays (frames along axis 0), plus ``image_paths``."""
+    root = Path(root)
+    path = data_path(root, episode_index)
+    if not path.exists():
+        raise DatasetError(f"episode {episode_index} has no data file {path}")
+    with np.load(path) as data:
+        episode = {key: data[key] for key in data.files}
+    episode["image_paths"] = np.array([str(image_path(root, episode_index, int(i)))
+                                       for i in episode["frame_index"]])
+    return episode
+
+
+def load_gaze(root: Path | str, episode_index: int) -> dict[str, np.ndarray] | None:
+    path = gaze_path(Path(root), episode_index)
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        return {key: data[key] for key in data.files}

@@ -1,0 +1,166 @@
+"""Replay: a recording's messages back onto the bus, byte for byte, with their timing.
+
+No bus here: :func:`replay` calls ``put(key, payload, attachment)`` for each
+message (``cli.py`` passes :meth:`shared.bus.Bus.put_raw`). What goes out is
+what :func:`services.recorder.codec.decode_message` restores: the exact payload
+and attachment bytes that were on the wire.
+
+Timing: message *i* is sent at ``t0 + (log_time_i - base) / speed``, where
+``log_time`` is the recorder's arrival stamp, ``base`` is the recording's first
+message plus the start offset and ``t0`` the moment replay began. The sender
+sleeps until about 0.3 ms before that instant and spins the rest, so on an idle
+machine it is on time to well under a millisecond; when it falls behind it sends
+at once and never skips. A reader thread decompresses ahead, so chunk
+boundaries do not cost lateness. Each send's lateness is kept for the report.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from array import array
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+from services.recorder import keyexpr
+from services.recorder.reader import iter_messages
+
+_END = object()
+
+
+@dataclass
+class ReplayOptions:
+    speed: float = 1.0
+    loop: bool = False
+    start_s: float = 0.0
+    topics: tuple[str, ...] = ()
+    vehicle: str | None = None
+    max_loops: int | None = None      # with loop: stop after this many passes (None: until stopped)
+
+    def __post_init__(self) -> None:
+        if not self.speed > 0:
+            raise ValueError(f"speed must be > 0, not {self.speed}")
+        if self.start_s < 0:
+            raise ValueError(f"start offset must be >= 0 s, not {self.start_s}")
+
+
+@dataclass
+class ReplayStats:
+    messages: int = 0
+    passes: int = 0
+    bad: int = 0
+    lateness_ns: array = field(default_factory=lambda: array("q"))
+    duration_s: float = 0.0
+
+    def lateness_ms(self, quantile: float) -> float:
+        if not self.lateness_ns:
+            return 0.0
+        values = sorted(self.lateness_ns)
+        index = min(len(values) - 1, max(0, int(round(quantile * (len(values) - 1)))))
+        return values[index] / 1e6
+
+    def summary(self) -> dict:
+        return {"messages": self.messages, "passes": self.passes, "bad": self.bad,
+                "duration_s": round(self.duration_s, 3),
+                "lateness_ms": {"p50": round(self.lateness_ms(0.5), 3), "p99": round(self.lateness_ms(0.99), 3),
+                                "max": round(self.lateness_ms(1.0), 3)}}
+
+
+def _reader(paths: list[Path], out: "queue.Queue", stop: threading.Event, errors: list) -> None:
+    try:
+        for message in iter_messages(paths):
+            while not stop.is_set():
+                try:
+                    out.put(message, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if stop.is_set():
+                return
+    except Exception as exc:  # surfaced by replay()
+        errors.append(exc)
+    finally:
+        while not stop.is_set():
+            try:
+                out.put(_END, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+
+def _wait_until(target_ns: int, stop: threading.Event) -> None:
+    while True:
+        remaining = target_ns - time.perf_counter_ns()
+        if remaining <= 0:
+            return
+        if remaining > 300_000:
+            if stop.wait(min((remaining - 300_000) / 1e9, 0.1)):
+                return
+        # the last 0.3 ms: spin (a sleep this short would overshoot)
+
+
+def replay(paths: Iterable[Path | str], put: Callable[[str, bytes, bytes | None], None],
+           options: ReplayOptions | None = None, stop: threading.Event | None = None,
+           on_message: Callable[[int], None] | None = None) -> ReplayStats:
+    """Send the recording's messages through ``put``; returns counts and lateness."""
+    options = options or ReplayOptions()
+    stop = stop or threading.Event()
+    paths = [Path(p) for p in paths]
+    patterns = tuple(options.topics)
+    stats = ReplayStats()
+    started = time.perf_counter()
+    while not stop.is_set():
+        feed: queue.Queue = queue.Queue(maxsize=4096)
+        errors: list = []
+        reader_stop = threading.Event()
+        thread = threading.Thread(target=_reader, args=(paths, feed, reader_stop, errors), daemon=True,
+                                  name="replay-reader")
+        thread.start()
+        base = None
+        t0 = 0
+        sent_this_pass = 0
+        try:
+            while not stop.is_set():
+                try:
+                    message = feed.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                if message is _END:
+                    break
+                if base is None:
+                    base = message.log_time + int(options.start_s * 1e9)
+                    t0 = time.perf_counter_ns()
+                if message.log_time < base:
+                    continue
+                if patterns and not keyexpr.matches_any(patterns, message.key):
+                    continue
+                try:
+                    payload, attachment = message.wire()
+                except Exception:
+                    stats.bad += 1
+                    continue
+                key = keyexpr.with_vehicle(message.key, options.vehicle) if options.vehicle else message.key
+                target = t0 + int((message.log_time - base) / options.speed)
+                _wait_until(target, stop)
+                if stop.is_set():
+                    break
+                put(key, payload, attachment)
+                stats.lateness_ns.append(time.perf_counter_ns() - target)
+                stats.messages += 1
+                sent_this_pass += 1
+                if on_message is not None:
+                    on_message(stats.messages)
+        finally:
+            reader_stop.set()
+            thread.join(2.0)
+        if errors:
+            raise errors[0]
+        stats.passes += 1
+        if not options.loop or sent_this_pass == 0:
+            break
+        if options.max_loops is not None and stats.passes >= options.max_loops:
+            break
+    stats.duration_s = time.perf_counter() - started
+    return stats
