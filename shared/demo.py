@@ -1,48 +1,360 @@
-"""``make demo``: the demonstration mission.
+"""``make demo`` / ``trepang demo``: the demonstration mission on the simulator.
 
-Until the simulator and the vehicle gateway exist, it starts what exists (the
-router and every discovered service), checks each answers, says plainly which
-parts of the mission are missing, and exits 0.
+The mission is a list of phases (:data:`PHASES`), each a function of the shared
+:class:`Mission` that returns a one-line result or raises :class:`PhaseFailed`.
+Later capabilities append phases (the autonomous capture of issue 7 goes after
+``turn``); :func:`run_phases` runs them in order, prints progress, and the
+summary at the end.
+
+Issue 4's mission, everything through the real stack (simulator speaking
+ArduSub MAVLink, the vehicle gateway, the control plane's HTTP API):
+
+1. start the router, the simulator, the vehicle gateway and the control plane;
+2. arm (``POST /api/v1/arm``);
+3. hybrid mode at 2.0 m (``PUT /api/v1/mode``): the gateway brings the vehicle
+   to depth and holds it (ArduSub ALT_HOLD) and holds the heading;
+4. forward 5 m on pilot commands (``PUT /api/v1/pilot`` at 10 Hz). The vehicle,
+   like paper 002's, has no horizontal position sensor: the mission drives for
+   the time the distance takes at the cruise speed, as a pilot would;
+5. turn 90 degrees right on the pilot's yaw stick, using the compass heading in
+   the telemetry; the gateway holds the new heading once the stick is released;
+6. disarm.
+
+The simulator's truth topic is read only to REPORT the distance travelled and
+the true depth; nothing in the mission is steered by it. Exit 0 only when every
+phase passed and the summary's errors are inside their tolerances.
 """
 
 from __future__ import annotations
 
 import json
-import os
+import math
+import secrets
 import sys
+import tempfile
 import time
+import urllib.error
 import urllib.request
+from dataclasses import dataclass, field
+from typing import Any, Callable
 
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 
-NEEDED = ("simulator", "vehicle_gateway")
+NEEDED = ("simulator", "vehicle_gateway", "control_plane")
+
+TARGET_DEPTH_M = 2.0
+DISTANCE_M = 5.0
+TURN_DEG = 90.0
+# Steady forward speed of the simulated BlueROV2 at CRUISE_SURGE in hybrid mode,
+# measured on the simulator (see docs/vehicle_gateway.md); the mission dead-reckons with it.
+CRUISE_SURGE = 0.8
+CRUISE_SPEED_MPS = 0.46
+DEPTH_TOLERANCE_M = 0.25
+HEADING_TOLERANCE_DEG = 8.0
+DISTANCE_TOLERANCE_M = 1.0
+
+
+class PhaseFailed(Exception):
+    """A phase that could not do its part; the message says what and why."""
+
+
+@dataclass
+class Mission:
+    launcher: Launcher
+    base_url: str
+    token: str
+    bus: Any
+    timeout_s: float
+    started: float = field(default_factory=time.monotonic)
+    results: dict[str, Any] = field(default_factory=dict)
+    failsafes: list[str] = field(default_factory=list)
+    telemetry: Any = None
+    truth: Any = None
+
+    # ------------------------------------------------------------------ API
+    def call(self, method: str, path: str, body: dict | None = None, timeout: float = 10.0) -> tuple[int, Any]:
+        request = urllib.request.Request(
+            f"{self.base_url}/api/v1/{path}", method=method,
+            data=json.dumps(body).encode() if body is not None else None,
+            headers={"Authorization": f"Bearer {self.token}", "Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(request, timeout=timeout) as response:
+                return response.status, json.load(response)
+        except urllib.error.HTTPError as exc:
+            try:
+                return exc.code, json.load(exc)
+            except ValueError:
+                return exc.code, {"detail": exc.reason}
+
+    def ok(self, method: str, path: str, body: dict | None = None) -> Any:
+        status, reply = self.call(method, path, body)
+        if status != 200:
+            raise PhaseFailed(f"{method} /api/v1/{path} -> {status}: {reply.get('detail', reply)}")
+        return reply
+
+    def pilot(self, surge: float = 0.0, sway: float = 0.0, heave: float = 0.0, yaw: float = 0.0) -> None:
+        self.ok("PUT", "pilot", {"surge": surge, "sway": sway, "heave": heave, "yaw": yaw})
+
+    # ------------------------------------------------------------------ state
+    def tele(self):
+        value, age = self.telemetry.get_with_age()
+        if value is None or age > 2.0:
+            raise PhaseFailed("no telemetry from the vehicle gateway for 2 s")
+        if value.failsafe and value.failsafe not in ("pilot_silent",) and value.failsafe not in self.failsafes:
+            self.failsafes.append(value.failsafe)
+        return value
+
+    def position(self) -> tuple[float, float, float] | None:
+        """True position, for the report only."""
+        value = self.truth.get()
+        return None if value is None else tuple(value.position_m)
+
+    def check_time(self) -> None:
+        if time.monotonic() - self.started > self.timeout_s:
+            raise PhaseFailed(f"mission ran past its {self.timeout_s:.0f} s limit")
+
+    def say(self, text: str) -> None:
+        print(f"[demo {time.monotonic() - self.started:6.1f} s] {text}", flush=True)
+
+
+def heading_error(target: float, heading: float) -> float:
+    return (target - heading + 180.0) % 360.0 - 180.0
+
+
+def wait_for(m: Mission, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise PhaseFailed(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(0.05)
+
+
+# ---------------------------------------------------------------------- phases
+
+def phase_stack(m: Mission) -> str:
+    deadline = time.monotonic() + 40.0
+    status: dict = {}
+    while time.monotonic() < deadline:
+        m.check_time()
+        try:
+            status = m.ok("GET", "status")
+            if status["vehicle_link"] == "up" and status.get("telemetry", {}).get("heading_deg") is not None:
+                alive = sorted({s["service"] for s in status["services"]})
+                return f"vehicle link up; alive: {', '.join(alive)}"
+        except (PhaseFailed, OSError):
+            pass
+        time.sleep(0.3)
+    raise PhaseFailed(f"the vehicle link did not come up in 40 s (last status: {status.get('vehicle_link')})")
+
+
+def phase_arm(m: Mission) -> str:
+    reply = m.ok("POST", "arm")
+    if not m.tele().armed:
+        time.sleep(0.5)
+    if not m.tele().armed:
+        raise PhaseFailed("the arm call succeeded but the telemetry does not show the vehicle armed")
+    return f"armed ({reply['result']})"
+
+
+def phase_hybrid(m: Mission) -> str:
+    heading = m.tele().heading_deg
+    m.ok("PUT", "mode", {"mode": "hybrid", "depth_m": TARGET_DEPTH_M, "heading_deg": round(heading, 1) % 360.0})
+    m.results["heading_start_deg"] = heading
+    wait_for(m, lambda: m.tele().mode == "hybrid", 3.0, "the gateway to follow the mode to hybrid")
+    deadline = time.monotonic() + 30.0
+    settled_since = None
+    while time.monotonic() < deadline:
+        m.check_time()
+        m.pilot()  # the pilot is there, sticks centred: the hold does the work
+        t = m.tele()
+        if t.mode != "hybrid":
+            raise PhaseFailed(f"the gateway left hybrid mode: mode {t.mode}, failsafe {t.failsafe!r}")
+        if t.depth_m is not None and abs(t.depth_m - TARGET_DEPTH_M) <= 0.1:
+            settled_since = settled_since or time.monotonic()
+            if time.monotonic() - settled_since >= 1.5:
+                return f"holding {t.depth_m:.2f} m (setpoint {TARGET_DEPTH_M:.1f} m) in {t.ardusub_mode}"
+        else:
+            settled_since = None
+        time.sleep(0.1)
+    raise PhaseFailed(f"did not reach {TARGET_DEPTH_M} m in 30 s (depth {m.tele().depth_m})")
+
+
+def phase_forward(m: Mission) -> str:
+    start = m.position()
+    drive_s = DISTANCE_M / CRUISE_SPEED_MPS
+    depth_errors, heading_errors = [], []
+    target_heading = m.tele().heading_setpoint_deg or m.results["heading_start_deg"]
+    began = time.monotonic()
+    last_report = began
+    while time.monotonic() - began < drive_s:
+        m.check_time()
+        m.pilot(surge=CRUISE_SURGE)
+        t = m.tele()
+        if t.mode != "hybrid":
+            raise PhaseFailed(f"the gateway left hybrid mode while driving: {t.mode}, failsafe {t.failsafe!r}")
+        if time.monotonic() - began > 2.0:  # past the acceleration
+            depth_errors.append(abs(t.depth_m - TARGET_DEPTH_M))
+            heading_errors.append(abs(heading_error(target_heading, t.heading_deg)))
+        if time.monotonic() - last_report >= 2.0:
+            last_report = time.monotonic()
+            now = m.position()
+            travelled = math.dist(start[:2], now[:2]) if start and now else float("nan")
+            m.say(f"  forward: {travelled:4.1f} m, depth {t.depth_m:.2f} m, heading {t.heading_deg:5.1f} deg")
+        time.sleep(0.1)
+    for _ in range(25):  # sticks centred: let the vehicle coast to a stop
+        m.pilot()
+        time.sleep(0.1)
+    end = m.position()
+    distance = math.dist(start[:2], end[:2]) if start and end else None
+    m.results["distance_m"] = distance
+    m.results["depth_error_max_m"] = max(depth_errors) if depth_errors else None
+    m.results["heading_error_max_drive_deg"] = max(heading_errors) if heading_errors else None
+    if distance is None:
+        return "drove forward (no simulator truth to report the distance)"
+    return f"travelled {distance:.2f} m (truth) for a {DISTANCE_M:.1f} m leg"
+
+
+def phase_turn(m: Mission) -> str:
+    start = m.tele().heading_deg
+    target = (start + TURN_DEG) % 360.0
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:
+        m.check_time()
+        remaining = heading_error(target, m.tele().heading_deg)
+        if remaining < 4.0:  # release a little early: the turn coasts
+            break
+        m.pilot(yaw=0.5 if remaining > 30 else 0.2)
+        time.sleep(0.05)
+    else:
+        raise PhaseFailed(f"the turn did not reach {target:.0f} deg in 20 s")
+    for _ in range(30):  # stick released: the gateway captures and holds the new heading
+        m.pilot()
+        time.sleep(0.1)
+    t = m.tele()
+    error = heading_error(target, t.heading_deg)
+    m.results["heading_error_deg"] = error
+    m.results["depth_after_turn_m"] = t.depth_m
+    return f"heading {t.heading_deg:.1f} deg, target {target:.1f} deg (error {error:+.1f} deg), held at " \
+           f"{t.heading_setpoint_deg:.1f}" if t.heading_setpoint_deg is not None else f"heading {t.heading_deg:.1f}"
+
+
+def phase_disarm(m: Mission) -> str:
+    m.ok("POST", "disarm")
+    time.sleep(0.3)
+    if m.tele().armed:
+        raise PhaseFailed("disarm answered but the vehicle still reports armed")
+    return "disarmed; control back to the pilot"
+
+
+Phase = tuple[str, Callable[[Mission], str]]
+PHASES: list[Phase] = [
+    ("stack", phase_stack),
+    ("arm", phase_arm),
+    ("hybrid 2.0 m", phase_hybrid),
+    ("forward 5 m", phase_forward),
+    ("turn 90 deg", phase_turn),
+    ("disarm", phase_disarm),
+]
+
+
+def evaluate(m: Mission) -> list[str]:
+    """The tolerance checks of the summary; each failure as a line."""
+    problems = []
+    r = m.results
+    if r.get("depth_error_max_m") is not None and r["depth_error_max_m"] > DEPTH_TOLERANCE_M:
+        problems.append(f"depth error {r['depth_error_max_m']:.2f} m > {DEPTH_TOLERANCE_M} m")
+    if r.get("heading_error_deg") is not None and abs(r["heading_error_deg"]) > HEADING_TOLERANCE_DEG:
+        problems.append(f"heading error {r['heading_error_deg']:+.1f} deg > {HEADING_TOLERANCE_DEG} deg")
+    if r.get("distance_m") is not None and abs(r["distance_m"] - DISTANCE_M) > DISTANCE_TOLERANCE_M:
+        problems.append(f"distance {r['distance_m']:.2f} m is not {DISTANCE_M} +- {DISTANCE_TOLERANCE_M} m")
+    return problems
+
+
+def run_phases(m: Mission, phases: list[Phase]) -> bool:
+    for name, phase in phases:
+        m.say(f"{name} ...")
+        try:
+            result = phase(m)
+        except PhaseFailed as exc:
+            m.say(f"{name}: FAILED: {exc}")
+            m.results["failed_phase"] = name
+            return False
+        m.say(f"{name}: {result}")
+    return True
+
+
+def summary(m: Mission, passed: bool) -> str:
+    r = m.results
+    lines = ["", "=== demo summary ==="]
+
+    def row(label: str, value: Any, fmt: str) -> None:
+        lines.append(f"  {label:<28}{format(value, fmt) if isinstance(value, (int, float)) else value}")
+
+    row("max depth error (driving)", r.get("depth_error_max_m", "n/a"), ".2f")
+    row("heading error after turn", r.get("heading_error_deg", "n/a"), "+.1f")
+    row("max heading error (driving)", r.get("heading_error_max_drive_deg", "n/a"), ".1f")
+    row("distance (simulator truth)", r.get("distance_m", "n/a"), ".2f")
+    row("failsafes seen", ", ".join(m.failsafes) or "none", "")
+    row("time", time.monotonic() - m.started, ".1f")
+    problems = evaluate(m) if passed else []
+    for problem in problems:
+        lines.append(f"  out of tolerance: {problem}")
+    ok = passed and not problems
+    lines.append(f"  result: {'SUCCESS' if ok else 'FAILED' + (' in ' + r['failed_phase'] if 'failed_phase' in r else '')}")
+    return "\n".join(lines)
 
 
 def main(args) -> int:
+    from shared import topics
+    from shared.bus import open_bus
+    from shared.settings import BusSettings
+
     specs = discover()
-    port = free_port()
-    env = {"TREPANG_CONTROL_PLANE_PORT": str(port)}
-    print(f"[demo] services found: {', '.join(specs) or 'none'}")
-    with Launcher([s for s in specs.values() if s.default], f"tcp/127.0.0.1:{free_port()}",
-                  env=env, quiet=True) as launcher:
-        deadline = time.monotonic() + 20
-        status = None
-        while time.monotonic() < deadline and status is None:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/status", timeout=1) as resp:
-                    status = json.load(resp)
-            except OSError:
-                time.sleep(0.3)
-        print(launcher.status_table())
-        if status is None and "control_plane" in specs:
-            print("[demo] the control plane did not answer", file=sys.stderr)
-            return 1
-        if status is not None:
-            alive = sorted({s["service"] for s in status["services"]})
-            print(f"[demo] control plane answers; alive: {', '.join(alive)}; mode {status['mode']['mode']}")
-    missing = [n for n in NEEDED if n not in specs]
+    missing = [name for name in NEEDED if name not in specs]
     if missing:
-        print(f"[demo] not there yet: {', '.join(missing)} — the flying mission needs them; "
-              "the stack that exists started, answered and stopped cleanly.")
-    return 0
+        print(f"[demo] cannot fly: {', '.join(missing)} not installed", file=sys.stderr)
+        return 2
+    port = free_port()
+    token = secrets.token_urlsafe(24)
+    router = f"tcp/127.0.0.1:{free_port()}"
+    mavlink_port = free_port()
+    state_dir = tempfile.mkdtemp(prefix="trepang-demo-")
+    env = {
+        "TREPANG_CONTROL_PLANE_PORT": str(port),
+        "TREPANG_CONTROL_PLANE_TOKEN": token,
+        "TREPANG_STATE_DIR": state_dir,
+        "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mavlink_port}"]),
+        "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mavlink_port}",
+        "TREPANG_VEHICLE_GATEWAY_WATER": "sea",
+        "TREPANG_SIMULATOR_CAMERA": "false",   # issue 4's mission needs no images: spare the 2 cores
+    }
+    timeout = float(getattr(args, "timeout", 240.0) or 240.0)
+    vehicle = "demo"
+    print(f"[demo] starting {', '.join(NEEDED)} (router {router}, MAVLink tcp:127.0.0.1:{mavlink_port})", flush=True)
+    launcher = Launcher([specs[n] for n in NEEDED], router, env=env, vehicle=vehicle, quiet=True)
+    launcher.start()
+    bus = None
+    passed = False
+    mission = None
+    try:
+        bus = open_bus(BusSettings(connect=[router]), vehicle, "demo")
+        mission = Mission(launcher, f"http://127.0.0.1:{port}", token, bus, timeout)
+        mission.telemetry = bus.latest(topics.TELEMETRY)
+        mission.truth = bus.latest(topics.SIM_TRUTH)  # reporting only
+        passed = run_phases(mission, PHASES)
+    except KeyboardInterrupt:
+        print("[demo] interrupted", file=sys.stderr)
+    finally:
+        if mission is not None and not passed:
+            try:  # never leave a vehicle armed
+                mission.call("POST", "disarm", timeout=3.0)
+            except Exception:
+                pass
+        if bus is not None:
+            bus.close()
+        launcher.stop()
+    if mission is None:
+        return 1
+    print(summary(mission, passed))
+    return 0 if passed and not evaluate(mission) else 1

@@ -299,6 +299,7 @@ class VehicleGatewayService(Service):
             if self.arbiter.follow(mode_state, now, link_up):
                 self.log.info("mode %s (revision %d: %s)", self.arbiter.mode.value, mode_state.revision,
                               mode_state.reason or "requested")
+                self._publish_telemetry(now)
         if self.arbiter.mode is not previous:
             self._ardusub_override = None
         changes: list[ModeChange] = []
@@ -326,7 +327,9 @@ class VehicleGatewayService(Service):
             threading.Thread(target=self._send_pump_servo, args=(pump,), daemon=True).start()
         if decision.failsafe and (self._last_decision is None or self._last_decision.failsafe != decision.failsafe):
             self.counters["neutral_failsafes"] += 1
-            self.log.warning("failsafe: %s (neutral on all axes)", decision.failsafe)
+            # A pilot who lets go of the sticks is ordinary; a lost link or a silent controller is not.
+            level = 20 if decision.failsafe in ("pilot_silent", "no_link") else 30
+            self.log.log(level, "failsafe: %s (neutral on all axes)", decision.failsafe)
         with self._lock:
             self._last_decision = decision
             self._last_sent = command
