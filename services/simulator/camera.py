@@ -118,34 +118,31 @@ class Camera:
         idx = np.flatnonzero(candidate)
         if idx.size == 0:
             return []
+        idx = idx[dist[idx] <= c.max_range_m]
+        if idx.size == 0:
+            return []
+        # 8 points on each footprint ellipse plus the top of the body, all organisms at once
         angles = np.linspace(0, 2 * np.pi, 8, endpoint=False)
-        ca, sa = np.cos(angles), np.sin(angles)
-        boxes: list[BoundingBox] = []
-        w_img, h_img = c.width, c.height
-        for i in idx:
-            if dist[i] > c.max_range_m:
-                continue
-            half_l, half_w = org.length[i] / 2, org.width[i] / 2
-            cy_, sy_ = math.cos(org.yaw[i]), math.sin(org.yaw[i])
-            lx, ly = half_l * ca, half_w * sa
-            pts_n = org.position[i, 0] + lx * cy_ - ly * sy_
-            pts_e = org.position[i, 1] + lx * sy_ + ly * cy_
-            top = floor - org.height[i] * (1.0 - org.buried[i])
-            pts = np.column_stack([np.concatenate([pts_n, [org.position[i, 0]]]),
-                                   np.concatenate([pts_e, [org.position[i, 1]]]),
-                                   np.concatenate([np.full(8, floor), [top]])])
-            cam = self.world_to_camera(pts, r_wc, centre)
-            if np.any(cam[:, 2] < 0.05):
-                continue
-            uv = self.project(cam)
-            x0, y0 = float(uv[:, 0].min()), float(uv[:, 1].min())
-            x1, y1 = float(uv[:, 0].max()), float(uv[:, 1].max())
-            full_area = max((x1 - x0) * (y1 - y0), 1e-6)
-            cx0, cy0, cx1, cy1 = max(x0, 0.0), max(y0, 0.0), min(x1, float(w_img)), min(y1, float(h_img))
-            if cx1 - cx0 < c.min_box_px or cy1 - cy0 < c.min_box_px:
-                continue
-            if (cx1 - cx0) * (cy1 - cy0) / full_area < 0.4:
-                continue
-            boxes.append(BoundingBox(x_min=cx0, y_min=cy0, x_max=cx1, y_max=cy1,
-                                     label=LABELS[org.label_index[i]], object_id=int(org.object_id[i])))
-        return boxes
+        lx = (org.length[idx, None] / 2) * np.cos(angles)[None, :]
+        ly = (org.width[idx, None] / 2) * np.sin(angles)[None, :]
+        cy_, sy_ = np.cos(org.yaw[idx])[:, None], np.sin(org.yaw[idx])[:, None]
+        pts_n = org.position[idx, 0:1] + lx * cy_ - ly * sy_
+        pts_e = org.position[idx, 1:2] + lx * sy_ + ly * cy_
+        top = floor - org.height[idx] * (1.0 - org.buried[idx])
+        pts = np.empty((idx.size, 9, 3))
+        pts[:, :8, 0], pts[:, :8, 1], pts[:, :8, 2] = pts_n, pts_e, floor
+        pts[:, 8, 0], pts[:, 8, 1], pts[:, 8, 2] = org.position[idx, 0], org.position[idx, 1], top
+        cam = (pts - centre) @ r_wc
+        in_front = np.all(cam[..., 2] >= 0.05, axis=1)
+        uv = self.project(cam)
+        x0, y0 = uv[..., 0].min(axis=1), uv[..., 1].min(axis=1)
+        x1, y1 = uv[..., 0].max(axis=1), uv[..., 1].max(axis=1)
+        full_area = np.maximum((x1 - x0) * (y1 - y0), 1e-6)
+        w_img, h_img = float(c.width), float(c.height)
+        cx0, cy0 = np.maximum(x0, 0.0), np.maximum(y0, 0.0)
+        cx1, cy1 = np.minimum(x1, w_img), np.minimum(y1, h_img)
+        keep = (in_front & (cx1 - cx0 >= c.min_box_px) & (cy1 - cy0 >= c.min_box_px)
+                & ((cx1 - cx0) * (cy1 - cy0) / full_area >= 0.4))
+        return [BoundingBox(x_min=float(cx0[k]), y_min=float(cy0[k]), x_max=float(cx1[k]), y_max=float(cy1[k]),
+                            label=LABELS[org.label_index[idx[k]]], object_id=int(org.object_id[idx[k]]))
+                for k in np.flatnonzero(keep)]

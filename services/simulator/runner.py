@@ -32,6 +32,7 @@ from services.simulator.transport import DEFAULT_ENDPOINT, Endpoint, Transports
 from services.simulator.world import World, WorldConfig
 
 log = logging.getLogger("trepang.simulator")
+cv2.setNumThreads(1)  # the simulator is specified (and benchmarked) on one core
 
 
 @dataclass

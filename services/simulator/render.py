@@ -1,0 +1,416 @@
+"""Underwater image formation, vectorised with numpy/OpenCV (a 640x480 frame in a few ms).
+
+Image model (per colour channel c, per pixel at range r along its ray), the simplified
+Jaffe-McGlamery model as revised by Akkaynak & Treibitz (CVPR 2018, eq. 1):
+
+    I_c = J_c * exp(-beta_c r) + B_c (1 - exp(-beta_c r))
+
+where the scene radiance J_c is the seabed albedo (a texture) lit by the daylight left at
+that depth, ``E0_c exp(-K_c d)``, modulated by caustics near the surface, plus the
+vehicle's spotlights, ``S_c cone(theta) exp(-beta_c r) / r^2`` (light travels out and
+back). B_c is the veiling light (water colour); the lamps add a forward-lit haze near
+the camera. Then vignetting, marine snow (particles lit by the lamps), sensor noise
+(Gaussian, scaled with brightness as shot noise is) and a slight blur (forward
+scattering and the optics).
+
+How it stays fast: the seabed is a plane, so the textured floor is one
+``cv2.warpPerspective`` of a texture pyramid level chosen by the ground sample
+distance; every smooth field (range, attenuation, lighting, caustics, haze) is computed
+on a quarter-resolution grid and upsampled; the per-pixel work is a multiply-add.
+
+Texture: sand (low-frequency albedo variation, ripples, grain), rocks, empty shells,
+organisms drawn at their true size and heading (sea cucumbers: elongated, dark, with
+papillae; urchins: dark test with radial spines; scallops: ribbed fan with a hinge), a
+buried part covered with sand, and sea-grass tufts drawn last so they occlude. The
+texture resolution is 5 mm per pixel (``resolution_m``).
+
+Water and light parameters are a :class:`WaterStyle`; :func:`random_style` draws the
+domain-randomised ones the dataset export uses.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from services.simulator.camera import Camera
+from services.simulator.scene import Scene
+
+
+@dataclass
+class WaterStyle:
+    """Water optics and lighting. Channel order is BGR throughout."""
+
+    beta: tuple[float, float, float] = (0.13, 0.09, 0.38)        # attenuation 1/m (greenish coastal water)
+    veil: tuple[float, float, float] = (0.34, 0.40, 0.12)        # veiling light B_c, 0..1
+    daylight: tuple[float, float, float] = (1.15, 1.25, 0.95)    # E0_c at the surface
+    daylight_k: tuple[float, float, float] = (0.12, 0.09, 0.40)  # diffuse attenuation of daylight, 1/m
+    lamp: float = 2.0                                            # spotlight intensity at 1 m
+    lamp_cone_deg: float = 35.0
+    lamp_color: tuple[float, float, float] = (0.95, 1.0, 1.0)
+    caustics: float = 0.5                                        # strength at the surface
+    snow: int = 120                                              # marine-snow particles around the camera
+    noise: float = 2.5                                           # sensor noise, 8-bit levels at mid grey
+    blur: float = 0.7                                            # Gaussian sigma, px (0: none)
+    exposure: float = 1.0
+
+
+def random_style(rng: np.random.Generator) -> WaterStyle:
+    """Domain randomisation: water colour, turbidity, light (dataset export)."""
+    turbidity = rng.uniform(0.6, 2.2)
+    hue = rng.uniform(-1, 1)   # -1 blue ocean .. +1 green coastal
+    beta = np.array([0.12 + 0.06 * hue, 0.10, 0.45 + 0.15 * hue]) * turbidity
+    veil = np.array([0.50 - 0.12 * hue, 0.48 + 0.05 * hue, 0.12 + 0.06 * rng.uniform()]) * rng.uniform(0.6, 1.2)
+    return WaterStyle(
+        beta=tuple(float(x) for x in beta),
+        veil=tuple(float(np.clip(x, 0.02, 0.9)) for x in veil),
+        daylight=tuple(float(x) for x in np.array([0.85, 0.9, 0.6]) * rng.uniform(0.3, 1.3)),
+        lamp=float(rng.uniform(0.3, 2.0)),
+        lamp_cone_deg=float(rng.uniform(25, 50)),
+        caustics=float(rng.uniform(0.0, 0.8)),
+        snow=int(rng.integers(0, 300)),
+        noise=float(rng.uniform(1.0, 6.0)),
+        blur=float(rng.uniform(0.0, 1.4)),
+        exposure=float(rng.uniform(0.8, 1.25)),
+    )
+
+
+# Organism albedo palettes (BGR, 0..255) drawn from URPC imagery impressions
+_CUCUMBER = [(40, 55, 70), (55, 70, 95), (35, 45, 50), (60, 80, 85)]
+_URCHIN = [(45, 25, 40), (30, 20, 25), (60, 35, 55)]
+_SCALLOP = [(120, 150, 190), (90, 120, 170), (160, 175, 200), (80, 100, 150)]
+
+
+class Renderer:
+    def __init__(self, scene: Scene, rng_texture: np.random.Generator, rng_render: np.random.Generator,
+                 resolution_m: float = 0.005, quality: str = "full", style: WaterStyle | None = None) -> None:
+        self.scene = scene
+        self.rng = rng_render
+        self.res = resolution_m
+        self.quality = quality
+        self.style = style or WaterStyle()
+        half = scene.half_size + 0.25
+        self.origin = (-half, -half)               # texture (row 0, col 0) = (north, east)
+        self.size_px = int(math.ceil(2 * half / resolution_m))
+        self._rng_tex = rng_texture
+        self.base = self._sand(self.size_px)
+        self._draw_distractors(self.base, kinds=(0, 1))
+        self.texture = self.base.copy()
+        self._organism_patches: dict[int, tuple[int, int, int, int, np.ndarray]] = {}
+        self._draw_organisms(self.texture)
+        self._draw_distractors(self.texture, kinds=(2,))
+        self.border = tuple(int(x) for x in self.base[::97, ::97].reshape(-1, 3).mean(axis=0))
+        self.levels = [self.texture]
+        for _ in range(2):
+            self.levels.append(cv2.pyrDown(self.levels[-1]))
+        self._grids: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        noise = self.rng.standard_normal((512 + 64, 640 + 64, 3)) * 2.5
+        self._noise_pos = np.clip(np.round(noise), 0, 255).astype(np.uint8)
+        self._noise_neg = np.clip(np.round(-noise), 0, 255).astype(np.uint8)
+        self._snow = np.zeros((0, 3))
+        self._snow_anchor = None
+        self._frame = 0
+
+    # ------------------------------------------------------------------ texture
+    def _sand(self, n: int) -> np.ndarray:
+        """Sand albedo: patchy low-frequency shading and ripples (made at half resolution), grain."""
+        rng = self._rng_tex
+        sand = np.asarray(self.scene.sand_color) * 255.0
+        m = (n + 1) // 2
+        low = cv2.resize(rng.standard_normal((max(4, n // 200),) * 2).astype(np.float32), (m, m),
+                         interpolation=cv2.INTER_CUBIC)
+        mid = cv2.resize(rng.standard_normal((max(8, n // 25),) * 2).astype(np.float32), (m, m),
+                         interpolation=cv2.INTER_LINEAR)
+        y = np.arange(m, dtype=np.float32)[:, None] * (2 * self.res)
+        x = np.arange(m, dtype=np.float32)[None, :] * (2 * self.res)
+        angle = rng.uniform(0, np.pi)
+        wavelength = rng.uniform(0.08, 0.2)
+        phase = (x * math.cos(angle) + y * math.sin(angle)) * np.float32(2 * np.pi / wavelength) + 1.5 * mid
+        ripple = np.sin(phase)
+        shade = 1.0 + 0.12 * low + 0.07 * mid + 0.03 * ripple * (0.5 + 0.5 * np.tanh(2 * low))
+        half = np.empty((m, m, 3), np.uint8)
+        for c in range(3):
+            half[..., c] = np.clip(sand[c] * shade, 0, 255).astype(np.uint8)
+        tex = cv2.resize(half, (n, n), interpolation=cv2.INTER_LINEAR)
+        grain = rng.integers(-12, 13, size=(n, n, 1), dtype=np.int16).astype(np.uint8)
+        grain_img = np.repeat(grain, 3, axis=2).view(np.int8)
+        return cv2.add(tex, grain_img, dtype=cv2.CV_8U) if False else \
+            np.clip(tex.astype(np.int16) + grain_img.astype(np.int16), 0, 255).astype(np.uint8)
+
+    def _px(self, north: float, east: float) -> tuple[float, float]:
+        return (east - self.origin[1]) / self.res, (north - self.origin[0]) / self.res
+
+    def _draw_distractors(self, tex: np.ndarray, kinds: tuple[int, ...]) -> None:
+        rng = self._rng_tex
+        d = self.scene.distractors
+        shift = 4
+        mul = 1 << shift
+        for i in range(len(d.kind)):
+            if d.kind[i] not in kinds:
+                continue
+            cx, cy = self._px(*d.position[i])
+            size_px = d.size[i] / self.res
+            if d.kind[i] == 0:   # rock: irregular grey-brown polygon, lighter top
+                n = int(rng.integers(6, 11))
+                ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+                rad = size_px / 2 * rng.uniform(0.6, 1.0, n)
+                pts = np.stack([cx + rad * np.cos(ang), cy + rad * np.sin(ang)], axis=1)
+                g = rng.uniform(70, 140)
+                color = (g * rng.uniform(0.9, 1.1), g * rng.uniform(0.9, 1.1), g * rng.uniform(0.9, 1.2))
+                cv2.fillPoly(tex, [np.round(pts * mul).astype(np.int32)], color, cv2.LINE_AA, shift)
+                inner = np.stack([cx + 0.55 * rad * np.cos(ang) - size_px * 0.08,
+                                  cy + 0.55 * rad * np.sin(ang) - size_px * 0.08], axis=1)
+                cv2.fillPoly(tex, [np.round(inner * mul).astype(np.int32)], tuple(min(255, c * 1.25) for c in color),
+                             cv2.LINE_AA, shift)
+            elif d.kind[i] == 1:  # empty shell fragment: small pale ellipse
+                axes = (max(1, int(size_px / 2 * mul)), max(1, int(size_px / 3 * mul)))
+                color = tuple(float(x) for x in rng.uniform(170, 235, 3))
+                cv2.ellipse(tex, (int(cx * mul), int(cy * mul)), axes, float(np.degrees(d.yaw[i])), 0, 360, color,
+                            -1, cv2.LINE_AA, shift)
+            else:                 # sea-grass tuft: curved green-olive blades
+                blades = int(rng.integers(4, 10))
+                for _ in range(blades):
+                    a = d.yaw[i] + rng.uniform(-0.8, 0.8)
+                    length = size_px * rng.uniform(0.5, 1.0)
+                    bend = rng.uniform(-0.6, 0.6)
+                    t = np.linspace(0, 1, 6)
+                    px = cx + length * t * np.cos(a + bend * t)
+                    py = cy + length * t * np.sin(a + bend * t)
+                    color = (rng.uniform(20, 50), rng.uniform(80, 130), rng.uniform(50, 90))
+                    pts = np.round(np.stack([px, py], 1) * mul).astype(np.int32)
+                    cv2.polylines(tex, [pts], False, color, max(1, int(0.006 / self.res)), cv2.LINE_AA, shift)
+
+    def _draw_organisms(self, tex: np.ndarray) -> None:
+        rng = self._rng_tex
+        org = self.scene.organisms
+        shift = 4
+        mul = 1 << shift
+        for i in range(len(org)):
+            cx, cy = self._px(*org.position[i])
+            half_l = org.length[i] / 2 / self.res
+            half_w = org.width[i] / 2 / self.res
+            # yaw is the heading of the long axis in NED; texture x = east, y = north
+            angle = math.degrees(math.atan2(math.cos(org.yaw[i]), math.sin(org.yaw[i])))
+            pad = int(half_l * 1.6) + 4
+            r0, r1 = max(0, int(cy) - pad), min(tex.shape[0], int(cy) + pad)
+            c0, c1 = max(0, int(cx) - pad), min(tex.shape[1], int(cx) + pad)
+            if r1 <= r0 or c1 <= c0:
+                continue
+            label = org.label_index[i]
+            centre = (int(cx * mul), int(cy * mul))
+            if label == 0:      # sea cucumber
+                color = np.array(_CUCUMBER[rng.integers(len(_CUCUMBER))], float) * rng.uniform(0.8, 1.2)
+                cv2.ellipse(tex, centre, (int(half_l * mul), int(half_w * mul)), angle, 0, 360,
+                            tuple(color * 0.7), -1, cv2.LINE_AA, shift)
+                cv2.ellipse(tex, centre, (int(half_l * 0.85 * mul), int(half_w * 0.6 * mul)), angle, 0, 360,
+                            tuple(color), -1, cv2.LINE_AA, shift)
+                n = int(8 + half_l * 0.6)
+                u = rng.uniform(-0.85, 0.85, n)
+                v = rng.uniform(-0.7, 0.7, n)
+                ca, sa = math.cos(math.radians(angle)), math.sin(math.radians(angle))
+                for k in range(n):
+                    px = cx + u[k] * half_l * ca - v[k] * half_w * sa
+                    py = cy + u[k] * half_l * sa + v[k] * half_w * ca
+                    rad = max(1, int(half_w * rng.uniform(0.12, 0.25) * mul))
+                    shade = color * rng.uniform(1.3, 1.8)
+                    cv2.circle(tex, (int(px * mul), int(py * mul)), rad, tuple(np.minimum(shade, 255)), -1,
+                               cv2.LINE_AA, shift)
+            elif label == 1:    # sea urchin: spines then test
+                color = np.array(_URCHIN[rng.integers(len(_URCHIN))], float) * rng.uniform(0.8, 1.2)
+                spines = int(36 + half_l * 1.5)
+                ang = rng.uniform(0, 2 * np.pi, spines)
+                length = half_l * rng.uniform(0.7, 1.0, spines)
+                for k in range(spines):
+                    p1 = (int((cx + length[k] * math.cos(ang[k])) * mul), int((cy + length[k] * math.sin(ang[k])) * mul))
+                    cv2.line(tex, centre, p1, tuple(color * rng.uniform(0.8, 1.4)), 1, cv2.LINE_AA, shift)
+                cv2.circle(tex, centre, int(half_l * 0.5 * mul), tuple(color * 0.8), -1, cv2.LINE_AA, shift)
+                cv2.circle(tex, (int((cx - half_l * 0.12) * mul), int((cy - half_l * 0.12) * mul)),
+                           int(half_l * 0.2 * mul), tuple(np.minimum(color * 1.6, 255)), -1, cv2.LINE_AA, shift)
+            else:               # scallop: ribbed fan with a hinge at one end of the long axis
+                color = np.array(_SCALLOP[rng.integers(len(_SCALLOP))], float) * rng.uniform(0.85, 1.15)
+                cv2.ellipse(tex, centre, (int(half_l * mul), int(half_w * mul)), angle, 0, 360,
+                            tuple(np.minimum(color, 255)), -1, cv2.LINE_AA, shift)
+                ca, sa = math.cos(math.radians(angle)), math.sin(math.radians(angle))
+                hx, hy = cx - 0.85 * half_l * ca, cy - 0.85 * half_l * sa
+                for t in np.linspace(-1.2, 1.2, 9):
+                    ex = cx + half_l * math.cos(t) * ca - half_w * math.sin(t) * sa
+                    ey = cy + half_l * math.cos(t) * sa + half_w * math.sin(t) * ca
+                    cv2.line(tex, (int(hx * mul), int(hy * mul)), (int(ex * mul), int(ey * mul)),
+                             tuple(color * 0.7), 1, cv2.LINE_AA, shift)
+                cv2.circle(tex, (int(hx * mul), int(hy * mul)), max(1, int(half_w * 0.25 * mul)),
+                           tuple(color * 0.8), -1, cv2.LINE_AA, shift)
+            # partly buried: sand over the far part of the body along its long axis
+            buried = org.buried[i]
+            if buried > 0.02:
+                rows, cols = np.mgrid[r0:r1, c0:c1]
+                ca, sa = math.cos(math.radians(angle)), math.sin(math.radians(angle))
+                along = ((cols - cx) * ca + (rows - cy) * sa) / max(half_l, 1.0)
+                edge = 1.0 - 2.0 * buried
+                wobble = 0.15 * np.sin((cols - cx) * 0.9 + (rows - cy) * 0.7)
+                alpha = np.clip((along - edge + wobble) * 4.0, 0.0, 1.0)[..., None]
+                patch = tex[r0:r1, c0:c1].astype(np.float32)
+                tex[r0:r1, c0:c1] = (patch * (1 - alpha) + self.base[r0:r1, c0:c1] * alpha).astype(np.uint8)
+            mask = np.zeros((r1 - r0, c1 - c0), np.uint8)
+            cv2.ellipse(mask, (int((cx - c0) * mul), int((cy - r0) * mul)),
+                        (int((half_l * 1.3 + 2) * mul), int((max(half_w, half_l if label else half_w) * 1.3 + 2) * mul)),
+                        angle, 0, 360, 255, -1, cv2.LINE_8, shift)
+            self._organism_patches[i] = (r0, r1, c0, c1, mask)
+
+    def remove_organism(self, index: int) -> None:
+        """Paint the sand back where a captured organism lay (and in the pyramid levels)."""
+        if index not in self._organism_patches:
+            return
+        r0, r1, c0, c1, mask = self._organism_patches.pop(index)
+        region = self.texture[r0:r1, c0:c1]
+        region[mask > 0] = self.base[r0:r1, c0:c1][mask > 0]
+        for level in range(1, len(self.levels)):
+            f = 1 << level
+            lr0, lr1, lc0, lc1 = r0 // f, -(-r1 // f), c0 // f, -(-c1 // f)
+            src = self.texture[lr0 * f:lr1 * f, lc0 * f:lc1 * f]
+            small = cv2.resize(src, (lc1 - lc0, lr1 - lr0), interpolation=cv2.INTER_AREA)
+            lvl = self.levels[level]
+            lvl[lr0:lr0 + small.shape[0], lc0:lc0 + small.shape[1]] = small[:lvl.shape[0] - lr0, :lvl.shape[1] - lc0]
+
+    # ------------------------------------------------------------------ frames
+    def _grid(self, camera: Camera, step: int) -> tuple[np.ndarray, np.ndarray]:
+        key = (id(camera), step)
+        if key not in self._grids:
+            c = camera.config
+            us = np.arange(step / 2, c.width, step, dtype=np.float64)
+            vs = np.arange(step / 2, c.height, step, dtype=np.float64)
+            uu, vv = np.meshgrid(us, vs)
+            pix = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+            rays = pix @ camera.K_inv.T
+            norm = np.linalg.norm(rays, axis=-1, keepdims=True)
+            dirs = rays / norm
+            cos_axis = dirs[..., 2]
+            r2 = ((uu - c.width / 2) / (c.width / 2)) ** 2 + ((vv - c.height / 2) / (c.height / 2)) ** 2
+            vignette = 1.0 - 0.25 * r2
+            self._grids[key] = (dirs.reshape(-1, 3), np.stack([cos_axis.ravel(), vignette.ravel()], 1))
+        return self._grids[key]
+
+    def render(self, camera: Camera, r_wc: np.ndarray, centre: np.ndarray, time_s: float,
+               vehicle_depth: float, style: WaterStyle | None = None) -> np.ndarray:
+        s = style or self.style
+        c = camera.config
+        w, h = c.width, c.height
+        floor = self.scene.floor_depth_m
+        step = 8
+        dirs_cam, extra = self._grid(camera, step)
+        gw, gh = len(np.arange(step / 2, w, step)), len(np.arange(step / 2, h, step))
+        dirs = dirs_cam @ r_wc.T
+        dz = dirs[:, 2]
+        height = floor - centre[2]
+        hit = (dz > 1e-3) & (height > 0)
+        rng_m = np.where(hit, height / np.maximum(dz, 1e-3), 1e3)
+        rng_m = np.minimum(rng_m, 1e3)
+        beta = np.asarray(s.beta)
+        trans = np.exp(-rng_m[:, None] * beta[None, :])                    # (N, 3)
+        depth_here = max(0.0, floor)
+        day = np.asarray(s.daylight) * np.exp(-np.asarray(s.daylight_k) * depth_here)
+        ambient = np.broadcast_to(day, trans.shape).copy()
+        caustic_strength = s.caustics * math.exp(-depth_here / 2.5)
+        if caustic_strength > 0.01 and self.quality == "full":
+            px = centre[0] + rng_m * dirs[:, 0]
+            py = centre[1] + rng_m * dirs[:, 1]
+            k = 2 * np.pi / 0.35
+            wave = (np.sin(k * px + 1.3 * time_s) + np.sin(k * 0.83 * py - 1.1 * time_s)
+                    + np.sin(k * 0.61 * (px + py) + 0.7 * time_s))
+            caustic = np.maximum(wave, 0.0) ** 2 / 4.5
+            ambient *= (1.0 + caustic_strength * (caustic - 0.35))[:, None]
+        cos_axis, vignette = extra[:, 0], extra[:, 1]
+        theta = np.arccos(np.clip(cos_axis, -1, 1))
+        cone = np.exp(-(theta / math.radians(s.lamp_cone_deg)) ** 2)
+        lamp = s.lamp * cone / np.maximum(rng_m, 0.3) ** 2
+        lamp_rgb = lamp[:, None] * np.asarray(s.lamp_color)[None, :] * trans   # out-leg attenuation
+        gain = (ambient + lamp_rgb) * trans * (vignette * s.exposure)[:, None]
+        gain[~hit] = 0.0
+        veil = np.asarray(s.veil)
+        # veiling light brighter towards the surface (rays looking up see the sunlit water)
+        up = np.clip(-dz, 0.0, 1.0)
+        veil_field = veil[None, :] * (0.75 + 0.5 * up)[:, None] * math.exp(-0.05 * max(vehicle_depth, 0.0))
+        haze = 1.0 - trans
+        lamp_haze = (s.lamp * 0.06 * cone)[:, None] * (1.0 - np.exp(-np.minimum(rng_m, 4.0)[:, None] * beta))
+        offset = (veil_field * haze + lamp_haze) * 255.0 * (vignette * s.exposure)[:, None]
+        # fields to uint8 (gain in 1/64 steps, up to 4x) and up to full resolution
+        gain_u8 = np.clip(gain * 64.0, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
+        offset_u8 = np.clip(offset, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
+        gain_img = cv2.resize(gain_u8, (w, h), interpolation=cv2.INTER_LINEAR)
+        offset_img = cv2.resize(offset_u8, (w, h), interpolation=cv2.INTER_LINEAR)
+
+        # textured floor through the homography, in horizontal bands, each from the pyramid level
+        # matching its pixel footprint (far bands read a small level: sharp enough and cache-friendly)
+        tex = np.empty((h, w, 3), np.uint8)
+        range_rows = np.where(hit, rng_m, np.nan).reshape(gh, gw)
+        bands = 3
+        for band in range(bands):
+            y0, y1 = band * h // bands, (band + 1) * h // bands
+            rows = range_rows[y0 // step:max(y0 // step + 1, y1 // step)]
+            finite = rows[np.isfinite(rows)]
+            if finite.size == 0:
+                tex[y0:y1] = self.border
+                continue
+            gsd = float(np.median(finite)) / camera.K[0, 0]
+            level = int(np.clip(math.floor(math.log2(max(gsd / self.res, 1.0)) + 0.7), 0, len(self.levels) - 1))
+            res = self.res * (1 << level)
+            hmat = camera.floor_homography(r_wc, centre, floor, (self.origin[0] + 0.5 * (res - self.res),
+                                                                 self.origin[1] + 0.5 * (res - self.res)), res)
+            shift_rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+            cv2.warpPerspective(self.levels[level], shift_rows @ hmat, (w, y1 - y0), dst=tex[y0:y1],
+                                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
+        img = cv2.multiply(tex, gain_img, scale=1.0 / 64.0)
+        cv2.add(img, offset_img, img)
+        if self.quality == "full":
+            self._marine_snow(img, camera, r_wc, centre, s)
+            if s.noise > 0:
+                # signed Gaussian noise as two saturating uint8 passes from a precomputed bank
+                oy, ox = (int(x) for x in self.rng.integers(0, 64, 2))
+                if h <= 512 and w <= 640:
+                    pos = self._noise_pos[oy:oy + h, ox:ox + w]
+                    neg = self._noise_neg[oy:oy + h, ox:ox + w]
+                else:
+                    n = self.rng.standard_normal((h, w, 3)) * 2.5
+                    pos, neg = np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)
+                scale = s.noise / 2.5
+                if abs(scale - 1.0) > 0.05:
+                    pos = cv2.convertScaleAbs(pos, alpha=scale)
+                    neg = cv2.convertScaleAbs(neg, alpha=scale)
+                cv2.add(img, pos, img)
+                cv2.subtract(img, neg, img)
+        out = img
+        if self.quality == "full" and s.blur > 0.05:
+            out = cv2.GaussianBlur(out, (3, 3), s.blur)
+        self._frame += 1
+        return out
+
+    def _marine_snow(self, img: np.ndarray, camera: Camera, r_wc: np.ndarray, centre: np.ndarray,
+                     s: WaterStyle) -> None:
+        if s.snow <= 0:
+            return
+        box = 3.0
+        if self._snow.shape[0] != s.snow or self._snow_anchor is None:
+            self._snow = self.rng.uniform(-box, box, size=(s.snow, 3))
+            self._snow_anchor = centre.copy()
+        # particles are fixed in the water (they drift slowly); wrap them around the camera
+        self._snow += self.rng.standard_normal(self._snow.shape) * 0.003
+        rel = self._snow - (centre - self._snow_anchor)
+        rel = (rel + box) % (2 * box) - box
+        cam = rel @ r_wc
+        front = (cam[:, 2] > 0.15) & (cam[:, 2] < 2.5)
+        if not front.any():
+            return
+        cam = cam[front]
+        uv = camera.project(cam)
+        w, h = camera.config.width, camera.config.height
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        for (u, v), z in zip(uv[inside], cam[inside, 2]):
+            brightness = min(255.0, s.lamp * 90.0 / (z * z + 0.3))
+            radius = max(1, int(round(2.0 / z)))
+            cv2.circle(img, (int(u), int(v)), radius, (brightness, brightness, brightness * 0.95), -1, cv2.LINE_AA)
+
+
+def with_overrides(style: WaterStyle, **kwargs) -> WaterStyle:
+    return replace(style, **kwargs)
