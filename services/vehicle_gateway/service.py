@@ -79,7 +79,7 @@ class GatewaySettings(ServiceSettings):
     heave_dead_zone: float = Field(0.25, ge=0, lt=1, description=(
         "hybrid: ArduSub's throttle dead zone as a fraction of half the stick travel (THR_DZ/400; "
         "default THR_DZ 100 -> 0.25); the depth approach commands at least this much heave"))
-    pump_method: Literal["button", "servo", "none"] = Field("button", description=(
+    pump_method: Literal["button", "servo", "none"] = Field("servo", description=(
         "how the pump/gripper is driven: 'button' holds a MANUAL_CONTROL button (ArduSub BTNn_FUNCTION, "
         "e.g. servo_1_max_momentary or relay_1_momentary), 'servo' sends MAV_CMD_DO_SET_SERVO"))
     pump_button: int = Field(9, ge=0, le=15, description="MANUAL_CONTROL button index of the pump")
