@@ -120,7 +120,7 @@ def standard_inputs(spread: float = 0.12, sigma: float = 0.22) -> list[InputSets
 
 # The template's shape per output, as a function of the rule's set centres (cx, cy).
 # Gains scale each output column; PSO (eq. 15-16) searches these four gains, one per DOF.
-TEMPLATE_GAINS = np.array([0.55, 0.35, 0.45, 0.45])
+TEMPLATE_GAINS = np.array([0.55, 0.35, 0.8, 0.45])
 
 
 def template_consequents(gains: np.ndarray | None = None) -> np.ndarray:
@@ -134,9 +134,14 @@ def template_consequents(gains: np.ndarray | None = None) -> np.ndarray:
     centers = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
     cx, cy = np.meshgrid(centers, centers, indexing="ij")
     cx, cy = cx.ravel(), cy.ravel()
-    surge = np.where(cy < 0, -cy, -0.6 * cy) * (1.0 - 0.6 * np.abs(cx))
+    # concave in |e_y|: a target just above the desired point still gets a real push
+    # (a small surge stalls against the current)
+    surge = np.where(cy < 0, np.sqrt(-cy), -0.6 * cy) * (1.0 - 0.6 * np.abs(cx))
     sway = cx * np.clip(0.5 + cy, 0.0, 1.0)
-    heave = -(1.0 - np.abs(cy)) * (1.0 - 0.5 * np.abs(cx)) * (cy > -0.75)  # descend when roughly aligned
+    # heave: descent authority (the depth error of eq. 8 decides the direction, see
+    # controller.CaptureController): full when the target is ahead and low enough
+    # in the image that descending (which lifts it in the image) keeps it in view
+    heave = -(1.0 - 0.7 * np.abs(cx)) * np.clip(1.25 + cy, 0.2, 1.0)
     yaw = cx * (1.0 - 0.3 * np.clip(cy, 0.0, 1.0))
     return np.clip(np.column_stack((surge, sway, heave, yaw)) * g, -1.0, 1.0)
 

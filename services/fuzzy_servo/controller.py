@@ -1,0 +1,585 @@
+"""The capture controller: target selection, the capture state machine and the
+steering policies (IT2 fuzzy, optionally learning; plain proportional IBVS).
+
+Plain Python + numpy, no bus: ``service.py`` feeds it detections and telemetry,
+``episodes.py`` feeds it the in-process simulator; both get the same behaviour.
+
+Inputs (paper 002, section IV.A and Fig. 12):
+
+* the selected target's detection: its centre's pixel error to the desired point
+  of the :class:`~services.fuzzy_servo.image_grid.ImageGrid` (normalised, the
+  fuzzy inputs ``e_x, e_y``), and its box size as a range cue;
+* depth and heading from telemetry (the search pattern turns by measured heading
+  and returns to the cruise depth after a capture), roll for the learning reward;
+* the errors of eq. 8 are reported: ``e_theta`` the bearing error to the desired
+  ray, ``e_d`` the estimated range minus the absorption range.
+
+Outputs: surge, sway, heave, yaw in [-1, 1] and the pump.
+
+State machine (phases of :class:`~shared.schemas.ServoState`):
+
+``search`` — no target: forward legs and measured turns at the cruise depth.
+``approach`` — a target is tracked: the policy steers it to the desired point
+while closing in (the fuzzy rules descend along the line of sight).
+``align`` — target in the desirable area and within the absorption range: the
+policy holds it there with little surge for ``align_hold_s``.
+``absorb`` — pump on, a short run forward and down over the target (it leaves
+the forward camera's view under the bow, as the pipe mouth passes over it).
+``confirm`` — pump on while waiting for the capture event; then on to the next
+target (``search``), having climbed back to the cruise depth.
+
+A target unseen for ``lost_timeout_s`` sends the machine back to ``search``;
+during that time and whenever detections are stale the command is neutral —
+never an old command. Detections with non-finite or absurd boxes are ignored
+and counted (``rejected``), never a crash.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from services.fuzzy_servo.image_grid import ImageGrid
+from services.fuzzy_servo.learning import FuzzyQLearner, normalised_firing
+from services.fuzzy_servo.rules import RuleSet
+
+AXES = ("surge", "sway", "heave", "yaw")
+NEUTRAL = np.zeros(4)
+
+# Effective size sqrt(length x width) of each class at its mean size (simulator and
+# URPC organisms), for range from box size: range ~ f * size / sqrt(box w * box h).
+CLASS_SIZE_M = {"sea_cucumber": 0.10, "sea_urchin": 0.075, "scallop": 0.085}
+
+
+@dataclass
+class Box:
+    """A detection box in pixels (a light copy of schemas.BoundingBox)."""
+
+    x_min: float
+    y_min: float
+    x_max: float
+    y_max: float
+    label: str = ""
+    score: float = 1.0
+    object_id: int | None = None
+
+    @property
+    def center(self) -> tuple[float, float]:
+        return 0.5 * (self.x_min + self.x_max), 0.5 * (self.y_min + self.y_max)
+
+    @property
+    def size(self) -> float:
+        return math.sqrt(max(self.x_max - self.x_min, 0.0) * max(self.y_max - self.y_min, 0.0))
+
+    @classmethod
+    def of(cls, b) -> "Box":
+        return cls(float(b.x_min), float(b.y_min), float(b.x_max), float(b.y_max), str(getattr(b, "label", "")),
+                   float(getattr(b, "score", 1.0)), getattr(b, "object_id", None))
+
+
+@dataclass
+class Frame:
+    """The detections of one image."""
+
+    boxes: list
+    width: int
+    height: int
+    stamp_s: float
+    seq: int = 0
+
+
+@dataclass
+class VehicleView:
+    depth_m: float | None = None
+    heading_deg: float | None = None
+    roll_rad: float | None = None
+    pitch_rad: float | None = None
+
+
+@dataclass
+class ServoConfig:
+    grid: ImageGrid = field(default_factory=ImageGrid)
+    camera_tilt_deg: float = 35.0     # forward camera, down from the vehicle's horizontal
+    camera_above_center_m: float = 0.05
+    mouth_below_center_m: float = 0.14
+    mouth_clearance_m: float = 0.15   # pipe mouth height above the seabed for the absorption run
+    depth_band_m: float = 0.3         # depth error that gives full heave authority
+    depth_tolerance_m: float = 0.1    # |e_d| below this counts as at capture depth
+    seabed_min_samples: int = 8
+    absorb_speed_mps: float = 0.155   # steady speed at absorb_surge (measured on the simulator)
+    absorb_lag_s: float = 0.5
+    absorb_overrun_m: float = 0.12
+    min_score: float = 0.35
+    lost_timeout_s: float = 1.2
+    stale_s: float = 0.6              # detections older than this are no detections
+    acquire_frames: int = 2
+    gate_fraction: float = 0.22       # tracking gate, fraction of the image diagonal
+    align_hold_s: float = 0.3
+    align_surge_scale: float = 0.5
+    absorb_max_s: float = 4.0
+    absorb_surge: float = 0.3
+    confirm_s: float = 1.0
+    search_surge: float = 0.35
+    search_yaw: float = 0.4
+    search_leg_s: float = 3.0
+    search_turn_deg: float = 75.0
+    rise_m: float = 0.8               # climb after a capture attempt (towards the cruise depth)
+    depth_p: float = 1.5
+    class_size_m: dict = field(default_factory=lambda: dict(CLASS_SIZE_M))
+    focal_px: float | None = None
+
+    def focal(self) -> float:
+        return self.focal_px or (self.grid.width / 2.0) / math.tan(math.radians(40.0))
+
+
+class Policy(Protocol):
+    name: str
+
+    def act(self, ex: float, ey: float) -> np.ndarray: ...
+
+    def feedback(self, reward: np.ndarray, ex: float, ey: float) -> None: ...
+
+    def reset_episode(self) -> None: ...
+
+
+class FuzzyPolicy:
+    """The IT2 fuzzy rules (eq. 10-14) on (e_x, e_y); optionally refined online by
+    Q-learning (eq. 20-23): each step the rules use their chosen candidate
+    consequents and the next step's reward updates the q-values."""
+
+    def __init__(self, rules: RuleSet, learning: bool = False, explore: float = 0.05, seed: int | None = None,
+                 learner: FuzzyQLearner | None = None) -> None:
+        self.rules = rules
+        self.name = f"fuzzy:{rules.name}" + ("+q" if learning else "")
+        self.fls = rules.build()
+        self.base = rules.consequent_array()
+        self.learning = learning
+        self.learner = learner or (FuzzyQLearner(self.base, explore=explore, seed=seed) if learning else None)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None   # (phi, choice) of the last step
+
+    def act(self, ex: float, ey: float) -> np.ndarray:
+        x = np.array([ex, ey])
+        if self.learner is not None:
+            choice = self.learner.choose()
+            self.fls.set_consequents(self.learner.candidate_consequents(choice))
+            result = self.fls.infer(x)
+            self._last = (normalised_firing(result.f_lower, result.f_upper), choice)
+            return result.output
+        return self.fls(x)
+
+    def feedback(self, reward: np.ndarray, ex: float, ey: float) -> None:
+        if self.learner is None or self._last is None:
+            return
+        f_lower, f_upper = self.fls.firing(np.array([ex, ey]))
+        phi, choice = self._last
+        self.learner.update(phi, choice, reward, normalised_firing(f_lower, f_upper))
+
+    def reset_episode(self) -> None:
+        self._last = None
+
+    def learned_rules(self, name: str = "learned", **provenance) -> RuleSet:
+        consequents = self.learner.consequents() if self.learner is not None else self.base
+        return self.rules.with_consequents(consequents, name, **provenance)
+
+
+class ProportionalPolicy:
+    """The plain proportional image-based visual servo baseline: each axis a gain
+    times one image error, clipped — yaw and sway from ``e_x``, surge from
+    ``-e_y`` — and full heave authority (the depth loop alone decides the descent)."""
+
+    name = "proportional"
+
+    def __init__(self, k_surge: float = 0.6, k_sway: float = 0.3, k_heave: float = 0.6, k_yaw: float = 0.6) -> None:
+        self.k = (k_surge, k_sway, k_heave, k_yaw)
+
+    def act(self, ex: float, ey: float) -> np.ndarray:
+        ks, kw, kh, ky = self.k
+        return np.clip(np.array([-ks * ey, kw * ex, -kh, ky * ex]), -1.0, 1.0)
+
+    def feedback(self, reward: np.ndarray, ex: float, ey: float) -> None:
+        pass
+
+    def reset_episode(self) -> None:
+        pass
+
+
+@dataclass
+class ServoOutput:
+    axes: np.ndarray            # surge, sway, heave, yaw in [-1, 1]
+    pump: bool
+    phase: str
+    target: Box | None = None
+    error_px: tuple[float, float] | None = None
+    error_norm: tuple[float, float] | None = None
+    e_theta: float | None = None     # eq. 8 orientation error (rad)
+    e_d: float | None = None         # eq. 8 depth error (m): desired capture depth - depth
+    range_m: float | None = None
+    seabed_depth_m: float | None = None
+    area: str = ""
+    captured: int = 0
+    fresh: bool = False         # this step used a new detection frame
+
+
+class SeabedEstimator:
+    """The seabed depth from the range cue: every fully visible box gives a range
+    ``R = f * size_class / sqrt(w h)`` and a depression ``theta = tilt + atan((v - c_y) / f)
+    - pitch``, so the seabed lies ``R sin(theta)`` below the camera. The median over
+    the last ``window`` boxes of all targets is robust to the size spread within a
+    class (the seabed of a net cage is flat; the estimate follows a slope slowly)."""
+
+    def __init__(self, window: int = 150) -> None:
+        self.samples: deque[float] = deque(maxlen=window)
+
+    def add(self, depth_camera_m: float, range_m: float, depression_rad: float) -> None:
+        if 0.05 < depression_rad < 1.55 and 0.05 < range_m < 10.0:
+            self.samples.append(depth_camera_m + range_m * math.sin(depression_rad))
+
+    def estimate(self, min_samples: int) -> float | None:
+        return float(np.median(self.samples)) if len(self.samples) >= min_samples else None
+
+
+class CaptureController:
+    """Target selection + the capture state machine around a steering policy.
+
+    The policy maps the normalised image errors to (surge, sway, heave authority,
+    yaw); the heave actually commanded is ``-authority * sat(e_d / depth_band)``
+    with ``e_d`` the depth error of eq. 8 (the desired capture depth — the pipe
+    mouth ``mouth_clearance_m`` above the estimated seabed — minus the depth from
+    telemetry); too deep always climbs. Our interpretation: the paper's rules act
+    on "current and expected states of depth and orientation of the pipe"; the
+    rules decide how hard to descend given where the target is in the image,
+    the depth error decides which way and how far.
+    """
+
+    def __init__(self, policy: Policy, config: ServoConfig | None = None) -> None:
+        self.policy = policy
+        self.config = config or ServoConfig()
+        self.rejected: Counter[str] = Counter()
+        self.captured = 0
+        self.attempts = 0
+        self.transitions: list[tuple[float, str, str, str]] = []   # (t, from, to, why)
+        self.seabed = SeabedEstimator()
+        self.reset()
+
+    # ------------------------------------------------------------------ lifecycle
+    def reset(self, phase: str = "idle") -> None:
+        self.phase = phase
+        self.phase_since = 0.0
+        self.target: Box | None = None
+        self.target_seen_s = -math.inf
+        self.acquire_count = 0
+        self.last_frame_key: tuple | None = None
+        self.last_errors: tuple[float, float] | None = None
+        self.last_roll: float | None = None
+        self.cruise_depth: float | None = None
+        self.leg_start_s: float | None = None
+        self.turn_start_heading: float | None = None
+        self.capture_pending = False
+        self.align_since: float | None = None
+        self.absorb_run_s = 0.0
+        self._last_axes = NEUTRAL
+        self.policy.reset_episode()
+
+    def enable(self, now_s: float, vehicle: VehicleView | None = None) -> None:
+        if self.phase == "idle":
+            self._go(now_s, "search", "enabled")
+            self.cruise_depth = vehicle.depth_m if vehicle else None
+
+    def disable(self, now_s: float) -> None:
+        if self.phase != "idle":
+            self._go(now_s, "idle", "disabled")
+        self.target = None
+
+    def notify_capture(self) -> None:
+        """A capture event arrived (simulator truth or a pipe sensor)."""
+        self.capture_pending = True
+
+    def _go(self, now_s: float, phase: str, why: str) -> None:
+        if phase != self.phase:
+            self.transitions.append((now_s, self.phase, phase, why))
+            self.phase, self.phase_since = phase, now_s
+            if phase in ("search", "idle"):
+                self.target = None
+                self.acquire_count = 0
+                self.last_errors = None
+                self.leg_start_s = now_s
+                self.turn_start_heading = None
+                self._last_axes = NEUTRAL
+                self.policy.reset_episode()
+            if phase == "align":
+                self.align_since = now_s
+
+    # ------------------------------------------------------------------ detections
+    def sanitize(self, frame: Frame) -> list[Box]:
+        """Valid boxes of a frame; the rest ignored and counted by reason."""
+        w, h = frame.width, frame.height
+        if not (isinstance(w, (int, float)) and isinstance(h, (int, float)) and 0 < w < 1e5 and 0 < h < 1e5):
+            self.rejected["bad image size"] += max(1, len(frame.boxes))
+            return []
+        out = []
+        for raw in frame.boxes:
+            try:
+                box = Box.of(raw)
+            except (TypeError, ValueError, AttributeError):
+                self.rejected["malformed box"] += 1
+                continue
+            coords = (box.x_min, box.y_min, box.x_max, box.y_max, box.score)
+            if not all(math.isfinite(v) for v in coords):
+                self.rejected["non-finite box"] += 1
+                continue
+            if box.x_max <= box.x_min or box.y_max <= box.y_min:
+                self.rejected["empty or inverted box"] += 1
+                continue
+            margin_w, margin_h = 0.1 * w, 0.1 * h
+            if box.x_min < -margin_w or box.y_min < -margin_h or box.x_max > w + margin_w or box.y_max > h + margin_h:
+                self.rejected["box outside the image"] += 1
+                continue
+            if (box.x_max - box.x_min) > 0.9 * w and (box.y_max - box.y_min) > 0.9 * h:
+                self.rejected["box covers the whole image"] += 1
+                continue
+            if not 0.0 <= box.score <= 1.0:
+                self.rejected["score outside [0, 1]"] += 1
+                continue
+            if box.score < self.config.min_score:
+                continue  # a weak detection, not a bad one: not counted
+            sx, sy = self.config.grid.width / w, self.config.grid.height / h
+            out.append(Box(box.x_min * sx, box.y_min * sy, box.x_max * sx, box.y_max * sy, box.label, box.score,
+                           box.object_id))
+        return out
+
+    def range_estimate(self, box: Box) -> float:
+        """Range from box size (the paper's range cue), m."""
+        size_m = self.config.class_size_m.get(box.label, 0.09)
+        return self.config.focal() * size_m / max(box.size, 1e-3)
+
+    def depression(self, v: float, vehicle: VehicleView) -> float:
+        cfg = self.config
+        pitch = vehicle.pitch_rad or 0.0
+        return math.radians(cfg.camera_tilt_deg) + math.atan((v - cfg.grid.height / 2.0) / cfg.focal()) - pitch
+
+    def _observe_seabed(self, boxes: list[Box], vehicle: VehicleView) -> None:
+        if vehicle.depth_m is None:
+            return
+        w, h = self.config.grid.width, self.config.grid.height
+        cam_depth = vehicle.depth_m - self.config.camera_above_center_m
+        for b in boxes:
+            if b.x_min <= 1 or b.y_min <= 1 or b.x_max >= w - 1 or b.y_max >= h - 1:
+                continue  # a clipped box understates the size
+            self.seabed.add(cam_depth, self.range_estimate(b), self.depression(b.center[1], vehicle))
+
+    def depth_error(self, vehicle: VehicleView) -> float | None:
+        """Eq. 8's depth error ``e_d = z_d - z``: the capture depth minus the depth."""
+        floor = self.seabed.estimate(self.config.seabed_min_samples)
+        if floor is None or vehicle.depth_m is None:
+            return None
+        cfg = self.config
+        return (floor - cfg.mouth_clearance_m - cfg.mouth_below_center_m) - vehicle.depth_m
+
+    def _select(self, boxes: list[Box]) -> Box | None:
+        grid = self.config.grid
+        if not boxes:
+            return None
+        du, dv = grid.desired_px
+        diag = math.hypot(grid.width, grid.height)
+        if self.target is not None:
+            tu, tv = self.target.center
+            gate = self.config.gate_fraction * diag + 0.5 * self.target.size
+            near = [(math.hypot(b.center[0] - tu, b.center[1] - tv), b) for b in boxes]
+            near = [(d, b) for d, b in near if d <= gate]
+            return min(near, key=lambda t: t[0])[1] if near else None
+
+        # New target: the nearest one (lowest in the image, largest), then the most central.
+        def cost(b: Box) -> float:
+            u, v = b.center
+            return abs(u - du) / grid.width + 0.7 * abs(v - dv) / grid.height - 0.5 * b.size / grid.height
+
+        return min(boxes, key=cost)
+
+    # ------------------------------------------------------------------ the step
+    def step(self, now_s: float, frame: Frame | None, vehicle: VehicleView | None = None) -> ServoOutput:
+        """One control step at time ``now_s`` (seconds, on the clock of the stamps).
+        ``frame``: the latest detections (may repeat the previous one, or be None)."""
+        cfg = self.config
+        vehicle = vehicle or VehicleView()
+        if self.phase == "idle":
+            return self._out(NEUTRAL, False)
+        if self.cruise_depth is None and vehicle.depth_m is not None:
+            self.cruise_depth = vehicle.depth_m
+
+        fresh = False
+        seen = None
+        stale = frame is None or now_s - frame.stamp_s > cfg.stale_s
+        if not stale:
+            key = (frame.seq, frame.stamp_s)
+            if key != self.last_frame_key:
+                self.last_frame_key = key
+                fresh = True
+                boxes = self.sanitize(frame)
+                self._observe_seabed(boxes, vehicle)
+                seen = self._select(boxes)
+        if seen is not None:
+            self.target, self.target_seen_s = seen, now_s
+        lost_for = now_s - self.target_seen_s
+
+        if self.phase in ("absorb", "confirm"):
+            return self._capture_run(now_s, vehicle, seen)
+
+        if self.phase == "search":
+            if seen is not None:
+                self.acquire_count += 1
+                if self.acquire_count < cfg.acquire_frames:
+                    return self._search(now_s, vehicle)
+                self._go(now_s, "approach", "target acquired")
+            else:
+                if fresh:
+                    self.acquire_count = 0
+                    self.target = None
+                return self._search(now_s, vehicle)
+
+        # approach / align
+        if lost_for > cfg.lost_timeout_s:
+            self._go(now_s, "search", f"target lost for {lost_for:.1f} s")
+            return self._search(now_s, vehicle)
+        if seen is None:
+            # Between two frames the command of the latest frame stands (it is fresh);
+            # a frame without the target, or stale detections, give neutral: never a
+            # command computed from an old image.
+            if fresh or stale:
+                self._last_axes = NEUTRAL
+            return self._out(self._last_axes, False)
+
+        u, v = seen.center
+        ex, ey = cfg.grid.normalised_error(u, v)
+        area = cfg.grid.area(u, v)
+        e_d = self.depth_error(vehicle)
+        self._learn(ex, ey, vehicle)
+        raw = np.clip(self.policy.act(ex, ey), -1.0, 1.0)
+        axes = raw.copy()
+        axes[2] = self._heave(raw[2], e_d)
+
+        at_depth = e_d is not None and abs(e_d) <= cfg.depth_tolerance_m
+        if self.phase == "approach" and at_depth and area == "desirable":
+            self._go(now_s, "align", "target in the desirable area at capture depth")
+        elif self.phase == "align" and (area != "desirable" or not at_depth):
+            self._go(now_s, "approach", "left the desirable area or the capture depth")
+        if self.phase == "align":
+            axes[0] *= cfg.align_surge_scale
+            if now_s - self.align_since >= cfg.align_hold_s:
+                self._start_absorb(now_s, seen, vehicle)
+                return self._capture_run(now_s, vehicle, seen)
+        self._last_axes = axes
+        return self._out(axes, False, seen, fresh=True, e_d=e_d)
+
+    def _heave(self, authority_axis: float, e_d: float | None) -> float:
+        """Heave from the rules' descent authority (``-heave`` consequent) and eq. 8's e_d."""
+        if e_d is None:
+            return 0.0  # no seabed estimate yet: hold the depth
+        sat = max(-1.0, min(1.0, e_d / self.config.depth_band_m))
+        if sat < 0:
+            return 0.6 * -sat  # too deep: climb, whatever the rules say
+        authority = max(0.0, -authority_axis)
+        return -authority * sat
+
+    def _start_absorb(self, now_s: float, seen: Box, vehicle: VehicleView) -> None:
+        """The run over the target: the camera height above the seabed and the target's
+        depression give the horizontal distance to cover; run time from the calibrated
+        speed at ``absorb_surge`` plus the start-up lag and an overrun margin."""
+        cfg = self.config
+        floor = self.seabed.estimate(cfg.seabed_min_samples)
+        theta = self.depression(seen.center[1], vehicle)
+        if floor is not None and vehicle.depth_m is not None:
+            height = max(0.05, floor - (vehicle.depth_m - cfg.camera_above_center_m))
+            distance = height / math.tan(max(theta, 0.2))
+        else:
+            distance = self.range_estimate(seen) * math.cos(theta)
+        self.absorb_run_s = min(cfg.absorb_max_s, cfg.absorb_lag_s + (distance + cfg.absorb_overrun_m)
+                                / cfg.absorb_speed_mps)
+        self.absorb_yaw = 0.0
+        self.attempts += 1
+        self._go(now_s, "absorb", f"aligned: absorbing, run {distance:.2f} m")
+
+    _last_axes = NEUTRAL
+
+    def _learn(self, ex: float, ey: float, vehicle: VehicleView) -> None:
+        """Reward of the last action (eq. 20's r(t+1)): the decrease of the image error
+        on the axes it drives, minus a penalty on roll changes (paper Fig. 17c/18c)."""
+        if self.last_errors is not None:
+            pex, pey = self.last_errors
+            horizontal = abs(pex) - abs(ex)
+            vertical = abs(pey) - abs(ey)
+            roll_pen = 0.0
+            if vehicle.roll_rad is not None and self.last_roll is not None:
+                roll_pen = 2.0 * abs(vehicle.roll_rad - self.last_roll)
+            reward = 10.0 * np.array([vertical, horizontal, vertical, horizontal]) - roll_pen
+            self.policy.feedback(reward, ex, ey)
+        self.last_errors = (ex, ey)
+        self.last_roll = vehicle.roll_rad
+
+    def _capture_run(self, now_s: float, vehicle: VehicleView, seen: Box | None) -> ServoOutput:
+        cfg = self.config
+        if self.phase == "absorb":
+            if self.capture_pending or now_s - self.phase_since >= self.absorb_run_s:
+                self._go(now_s, "confirm", "absorption run done")
+            else:
+                # Depth is held (ALT_HOLD) at the capture depth; the heading is held too:
+                # the target leaves the forward camera's view under the bow.
+                return self._out(np.array([cfg.absorb_surge, 0.0, 0.0, 0.0]), True, seen)
+        # confirm
+        if self.capture_pending:
+            self.capture_pending = False
+            self.captured += 1
+            self._go(now_s, "search", "capture confirmed")
+            return self._search(now_s, vehicle)
+        if now_s - self.phase_since >= cfg.confirm_s:
+            self._go(now_s, "search", "no capture: searching again")
+            return self._search(now_s, vehicle)
+        return self._out(NEUTRAL, True, seen)
+
+    def _search(self, now_s: float, vehicle: VehicleView) -> ServoOutput:
+        """Climb back up to ``rise_m`` above the capture depth, then forward legs and
+        turns of ``search_turn_deg`` measured on the heading from telemetry."""
+        cfg = self.config
+        heave = 0.0
+        if vehicle.depth_m is not None and self.cruise_depth is not None:
+            floor = self.seabed.estimate(cfg.seabed_min_samples)
+            search_depth = self.cruise_depth
+            if floor is not None:
+                search_depth = min(self.cruise_depth, floor - cfg.mouth_below_center_m - cfg.rise_m)
+            err = vehicle.depth_m - search_depth
+            heave = float(np.clip(cfg.depth_p * err, 0.0, 0.6)) if err > 0.15 else 0.0
+        if self.leg_start_s is None:
+            self.leg_start_s = now_s
+        if now_s - self.leg_start_s < cfg.search_leg_s:
+            axes = np.array([cfg.search_surge if heave <= 0.2 else 0.0, 0.0, heave, 0.0])
+        else:
+            if vehicle.heading_deg is None:
+                turned = (now_s - self.leg_start_s - cfg.search_leg_s) * 45.0  # ~45 deg/s at search_yaw
+            else:
+                if self.turn_start_heading is None:
+                    self.turn_start_heading = vehicle.heading_deg
+                turned = abs(((vehicle.heading_deg - self.turn_start_heading) + 180.0) % 360.0 - 180.0)
+            if turned >= cfg.search_turn_deg:
+                self.leg_start_s = now_s
+                self.turn_start_heading = None
+            axes = np.array([0.0, 0.0, heave, cfg.search_yaw])
+        return self._out(axes, False)
+
+    def _out(self, axes: np.ndarray, pump: bool, target: Box | None = None, fresh: bool = False,
+             e_d: float | None = None) -> ServoOutput:
+        cfg = self.config
+        out = ServoOutput(np.clip(np.asarray(axes, float), -1.0, 1.0), pump, self.phase, target or self.target,
+                          captured=self.captured, fresh=fresh, e_d=e_d,
+                          seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples))
+        t = out.target
+        if t is not None and self.phase not in ("idle", "search"):
+            u, v = t.center
+            out.error_px = cfg.grid.pixel_error(u, v)
+            out.error_norm = cfg.grid.normalised_error(u, v)
+            out.area = cfg.grid.area(u, v)
+            out.e_theta = cfg.grid.bearing_error_rad(u)
+            out.range_m = self.range_estimate(t)
+        return out

@@ -1,0 +1,174 @@
+"""Seeded capture episodes in the in-process simulator (``services.simulator.world``).
+
+One episode: a fresh world from a seed (currents and pushes on by default), the
+vehicle armed in ALT_HOLD at its start altitude, the capture controller
+enabled, and a control loop at ``control_hz`` on the simulated clock — faster
+than real time, as fast as the CPU renders and detects. Each control period the
+controller gets the detections of the current frame and the telemetry view
+(depth, heading, roll from the simulated sensors); its axes go to
+``set_pilot_input`` (ArduSub MANUAL_CONTROL meaning) and its pump to
+``set_pump``. The episode ends at the first capture or at ``max_time_s``.
+
+Detections come either from ground truth (``truth=True``: the simulator's truth
+boxes, no rendering — for quick tuning) or from the real pipeline: the frame is
+rendered and the shipped detector runs on it. Every result says which.
+
+Metrics (the issue's and paper Fig. 17/18's):
+success (a capture within ``max_time_s``), time to capture, RMS pixel error to
+the desired point while approaching (approach and align phases), roll
+fluctuation (standard deviation of roll, degrees), and the eq. 18 fitness along
+the approach (what PSO maximises, with the capture outcome).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from services.fuzzy_servo.controller import CaptureController, Frame, Policy, ServoConfig, VehicleView
+from services.fuzzy_servo.learning import sigmoid_fitness
+
+
+@dataclass
+class EpisodeSettings:
+    max_time_s: float = 60.0
+    control_hz: float = 10.0
+    currents: bool = True
+    pushes: bool = True
+    truth: bool = True
+    start_altitude_m: float = 1.5
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    policy: str
+    detections: str              # "truth" or the detector's model name
+    success: bool
+    time_to_capture_s: float | None
+    sim_time_s: float
+    rms_px: float | None         # while approaching / aligning
+    roll_std_deg: float
+    fitness_eq18: float          # mean eq. 18 fitness over approach steps
+    captures: int
+    attempts: int
+    rejected: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+    phases: dict = field(default_factory=dict)   # seconds spent per phase
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+DetectFn = Callable[[np.ndarray], list]
+
+
+def dof_errors(ex: float, ey: float) -> np.ndarray:
+    """The per-DOF errors eq. 18 compares each action with: the action that
+    reduces the error has the error's sign. Surge closes a target above the
+    desired point (``-e_y``), sway and yaw turn towards ``e_x``, heave descends
+    while the target sits on the desired row (the line-of-sight descent):
+    its error is ``-(1 - |e_y|)``."""
+    return np.array([-ey, ex, -(1.0 - abs(ey)), ex])
+
+
+def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = None,
+                servo_config: ServoConfig | None = None, detect: DetectFn | None = None,
+                detector_name: str = "detector", world_factory=None) -> EpisodeResult:
+    """Run one seeded capture episode. ``detect(image_bgr) -> boxes`` is used when
+    ``settings.truth`` is False."""
+    from services.simulator.world import World, WorldConfig
+
+    s = settings or EpisodeSettings()
+    if not s.truth and detect is None:
+        raise ValueError("an episode on detector boxes needs a detect function (or truth=True)")
+    t_wall = time.perf_counter()
+    config = WorldConfig(seed=seed, currents=s.currents, pushes=s.pushes, camera=not s.truth,
+                         start_altitude_m=s.start_altitude_m)
+    world = world_factory(config) if world_factory else World(config)
+    world.arm()
+    world.set_mode("ALT_HOLD")
+    cfg = servo_config or ServoConfig()
+    controller = CaptureController(policy, cfg)
+    dt = 1.0 / s.control_hz
+    view = VehicleView(world.depth_m, world.heading_deg, world.pose.roll)
+    controller.enable(world.time_s, view)
+    errors_sq: list[float] = []
+    fitness: list[float] = []
+    rolls: list[float] = []
+    phase_time: dict[str, float] = {}
+    prev_err: np.ndarray | None = None
+    captured_at = None
+    seq = 0
+    while world.time_s < s.max_time_s:
+        if s.truth:
+            boxes = world.truth_boxes()
+        else:
+            image, _truth = world.render()
+            boxes = detect(image)
+        frame = Frame(boxes, cfg.grid.width, cfg.grid.height, world.time_s, seq)
+        seq += 1
+        pose = world.pose
+        view = VehicleView(world.depth_m, world.heading_deg, pose.roll, pose.pitch)
+        out = controller.step(world.time_s, frame, view)
+        phase_time[out.phase] = phase_time.get(out.phase, 0.0) + dt
+        rolls.append(pose.roll)
+        if out.phase in ("approach", "align") and out.error_px is not None and out.fresh:
+            errors_sq.append(out.error_px[0] ** 2 + out.error_px[1] ** 2)
+            err = dof_errors(*out.error_norm)
+            d_err = np.zeros(4) if prev_err is None else (err - prev_err) / dt
+            fitness.append(float(sigmoid_fitness(err, d_err, out.axes)))
+            prev_err = err
+        world.set_pilot_input(*(float(a) for a in out.axes))
+        world.set_pump(out.pump)
+        world.step(dt)
+        if world.pop_captures():
+            controller.notify_capture()
+            if captured_at is None:
+                captured_at = world.time_s
+            break
+    return EpisodeResult(
+        seed=seed, policy=policy.name, detections="truth" if s.truth else detector_name,
+        success=captured_at is not None, time_to_capture_s=captured_at, sim_time_s=world.time_s,
+        rms_px=math.sqrt(float(np.mean(errors_sq))) if errors_sq else None,
+        roll_std_deg=math.degrees(float(np.std(rolls))) if rolls else 0.0,
+        fitness_eq18=float(np.mean(fitness)) if fitness else 0.0,
+        captures=1 if captured_at is not None else 0, attempts=controller.attempts,
+        rejected=dict(controller.rejected), wall_s=time.perf_counter() - t_wall,
+        phases={k: round(v, 2) for k, v in phase_time.items()})
+
+
+def episode_fitness(result: EpisodeResult, max_time_s: float = 60.0) -> float:
+    """What PSO maximises for one episode (our reading of eq. 17-19 for whole
+    episodes: the paper evaluates eq. 18 per control step, which by itself
+    rewards matching the sigmoid reference but not capturing): a capture is worth
+    2 plus the fraction of the time budget left, and the mean eq. 18 fitness of
+    the approach adds a shaping term (scaled to about 0..1)."""
+    shaping = 0.05 * min(result.fitness_eq18, 20.0)
+    if result.success and result.time_to_capture_s is not None:
+        return 2.0 + (max_time_s - result.time_to_capture_s) / max_time_s + shaping
+    return shaping
+
+
+def summarise(results: list[EpisodeResult]) -> dict:
+    """Aggregate metrics of a set of episodes."""
+    n = len(results)
+    ok = [r for r in results if r.success]
+    times = [r.time_to_capture_s for r in ok if r.time_to_capture_s is not None]
+    rms = [r.rms_px for r in results if r.rms_px is not None]
+    return {
+        "episodes": n,
+        "success_rate": len(ok) / n if n else 0.0,
+        "mean_time_to_capture_s": float(np.mean(times)) if times else None,
+        "median_time_to_capture_s": float(np.median(times)) if times else None,
+        "rms_px_approach": float(np.sqrt(np.mean(np.square(rms)))) if rms else None,
+        "roll_std_deg": float(np.mean([r.roll_std_deg for r in results])) if results else None,
+        "mean_fitness_eq18": float(np.mean([r.fitness_eq18 for r in results])) if results else None,
+        "rejected_boxes": int(sum(sum(r.rejected.values()) for r in results)),
+        "wall_s": float(sum(r.wall_s for r in results)),
+        "sim_s": float(sum(r.sim_time_s for r in results)),
+    }
