@@ -1,0 +1,17 @@
+"""Organism detector (paper 002 sec. III): VOC data, R-FCN / improved R-FCN / real-time
+CenterNet models, training, VOC evaluation by class and size, and the bus service.
+
+Kept import-light: no torch here (``trepang --help`` and the launcher import it).
+"""
+
+from shared.registry import ServiceSpec
+
+SERVICE = ServiceSpec(
+    name="detector",
+    module="services.detector.service",
+    description="organism detector on the forward camera (detections, crop requests; N processes share frames)",
+    order=30,
+    uses_torch=True,
+    cli="services.detector.cli:register",
+    ready_after_s=10.0,
+)

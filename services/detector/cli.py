@@ -1,0 +1,93 @@
+"""``trepang detector train|eval|dataset``. Heavy imports (torch) only inside the handlers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _train(args: argparse.Namespace) -> int:
+    from services.detector import train
+
+    model_cfg, cfg = train.from_args(args)
+    argv = [a for a in sys.argv[1:]]
+    recipe = " ".join(["trepang", *argv]) if argv[:2] == ["detector", "train"] else "trepang detector train"
+    try:
+        summary = train.train(model_cfg, cfg, args.resume, not args.no_progress, recipe)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"detector train: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from services.detector.data import DatasetError
+    from services.detector.evaluate import markdown_tables, run_eval
+    from services.detector.inference import CheckpointError
+
+    out = Path(args.report) if args.report else Path(args.model).with_suffix("").parent / f"report_{args.split}"
+    try:
+        result = run_eval(Path(args.model), Path(args.data), args.split, args.device, out, args.json,
+                          args.batch_size, not args.no_progress, args.limit)
+    except (CheckpointError, DatasetError) as exc:
+        print(f"detector eval: {exc}", file=sys.stderr)
+        return 2
+    print(markdown_tables(result, result["arch"]))
+    print(f"counting error (eq. 24): {result['counting']['error']:.4f}; report in {out}/report.md")
+    return 0
+
+
+def _dataset(args: argparse.Namespace) -> int:
+    """The synthetic set comes from the simulator's own export (`trepang sim dataset`)."""
+    from shared.cli import main as trepang
+
+    argv = ["sim", "dataset", "--out", str(args.out), "--images", str(args.images), "--seed", str(args.seed)]
+    if args.split:
+        argv += ["--split", args.split]
+    if args.overwrite:
+        argv.append("--overwrite")
+    return trepang(argv)
+
+
+def register(sub) -> None:
+    from services.detector.train import add_arguments
+
+    parser = sub.add_parser(
+        "detector", help="train, evaluate and make data for the organism detector",
+        description="The organism detector of paper 002: R-FCN, improved R-FCN (deformable conv, deformable "
+                    "PS-RoI pooling, 64^2..512^2 anchors) and the real-time CenterNet default. "
+                    "See docs/detector.md.")
+    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,dataset}", required=True)
+
+    tr = inner.add_parser("train", help="train a detector from a config (progress bar, periodic eval, resume)",
+                          description="Train on a PASCAL VOC folder. Checkpoints (last.pt, best.pt) carry their "
+                                      "config, classes and normalisation. On several GPUs run "
+                                      "`torchrun --nproc_per_node N -m services.detector.train ...` (DDP).")
+    add_arguments(tr)
+    tr.set_defaults(func=_train)
+
+    ev = inner.add_parser("eval", help="VOC mAP@0.5/0.7 by class and size, counting error, report",
+                          description="Evaluate a checkpoint like paper 002's Tables 1-2 and eq. 24; writes "
+                                      "report.md, pr_curve.png, examples.png and metrics.json.")
+    ev.add_argument("--model", required=True, help="checkpoint (.pt)")
+    ev.add_argument("--data", required=True, help="PASCAL VOC folder")
+    ev.add_argument("--split", default="test", help="split name in ImageSets/Main (default test; 'all')")
+    ev.add_argument("--json", type=Path, help="also write the metrics to this JSON file")
+    ev.add_argument("--report", type=Path, help="report folder (default: beside the checkpoint)")
+    ev.add_argument("--device", default="auto")
+    ev.add_argument("--batch-size", type=int, default=1)
+    ev.add_argument("--limit", type=int, help="evaluate only the first N images")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.set_defaults(func=_eval)
+
+    ds = inner.add_parser("dataset", help="make the synthetic VOC set with the simulator (`trepang sim dataset`)",
+                          description="Render the synthetic training set with the simulator's export.")
+    ds.add_argument("--out", required=True, type=Path)
+    ds.add_argument("--images", type=int, default=2000)
+    ds.add_argument("--seed", type=int, default=0)
+    ds.add_argument("--split", help="train,val,test fractions (simulator default 0.8,0.1,0.1)")
+    ds.add_argument("--overwrite", action="store_true")
+    ds.set_defaults(func=_dataset)

@@ -1,0 +1,185 @@
+"""``trepang detector eval``: run a checkpoint over a VOC split and report like paper 002.
+
+The report (a folder) holds:
+
+* ``report.md`` — Table 1 (mAP and AP per class at IoU 0.5 / 0.7), Table 2
+  (mAP by object size), the URPC counting error (eq. 24) over the split taken
+  as a video sequence in file order, and the speed measured while evaluating;
+* ``pr_curve.png`` — precision-recall curves per class at IoU 0.5 and 0.7;
+* ``examples.png`` — a page of example frames, ground truth green, detections
+  coloured by class;
+* ``metrics.json`` — the same numbers for programs (also ``--json FILE``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from services.detector.data import VOCDataset
+from services.detector.metrics import ImageDet, ImageGT, counting_error, evaluate, sequence_counts
+
+COUNT_SCORE_THRESHOLD = 0.5
+
+
+def detect_dataset(predict_batch, dataset: VOCDataset, batch_size: int = 1, progress: bool = True
+                   ) -> tuple[list[ImageGT], list[ImageDet], list[float]]:
+    """Run ``predict_batch(list of RGB frames) -> list[Prediction]`` over a dataset."""
+    from tqdm import tqdm
+
+    gts, dets, latencies = [], [], []
+    indices = list(range(len(dataset)))
+    bar = tqdm(total=len(indices), desc="evaluating", unit="img", disable=not progress, leave=False)
+    for start in range(0, len(indices), batch_size):
+        chunk = indices[start:start + batch_size]
+        samples = [dataset[i] for i in chunk]
+        preds = predict_batch([s.image for s in samples])
+        for s, p in zip(samples, preds):
+            gts.append(ImageGT(s.boxes, s.labels, s.difficult))
+            dets.append(ImageDet(p.boxes, p.scores, p.labels))
+            latencies.append(p.latency_ms / len(chunk))
+        bar.update(len(chunk))
+    bar.close()
+    return gts, dets, latencies
+
+
+def summarize(gts: Sequence[ImageGT], dets: Sequence[ImageDet], classes: Sequence[str],
+              latencies: Sequence[float] = (), count_threshold: float = COUNT_SCORE_THRESHOLD) -> dict:
+    result = evaluate(gts, dets, classes)
+    n = len(classes)
+    t = sequence_counts([d.labels[d.scores >= count_threshold] for d in dets], n)
+    g = sequence_counts([np.asarray(gt.labels)[~np.asarray(gt.difficult, bool)] if gt.difficult is not None
+                         else gt.labels for gt in gts], n)
+    result["counting"] = {"detected": t.tolist(), "labelled": g.tolist(), "score_threshold": count_threshold,
+                          "error": counting_error(t, g) if g.sum() > 0 else float("nan")}
+    if latencies:
+        lat = np.asarray(latencies)
+        result["latency_ms"] = {"mean": float(lat.mean()), "p50": float(np.percentile(lat, 50)),
+                                "p99": float(np.percentile(lat, 99))}
+    result["images"] = len(gts)
+    return result
+
+
+def _fmt(x: float) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}"
+
+
+def markdown_tables(result: dict, name: str) -> str:
+    classes = result["classes"]
+    i5, i7 = result["iou"]["0.5"], result["iou"]["0.7"]
+    lines = [f"| model | mAP@0.5 / 0.7 | " + " | ".join(f"{c} AP@0.5 / 0.7" for c in classes) + " |",
+             "|---|---|" + "---|" * len(classes),
+             f"| {name} | {_fmt(i5['mAP'])} / {_fmt(i7['mAP'])} | "
+             + " | ".join(f"{_fmt(i5['AP'][c])} / {_fmt(i7['AP'][c])}" for c in classes) + " |",
+             "",
+             "| model | small mAP@0.5 / 0.7 | medium | large |",
+             "|---|---|---|---|",
+             f"| {name} | " + " | ".join(f"{_fmt(i5['size'][b])} / {_fmt(i7['size'][b])}"
+                                      for b in ("small", "medium", "large")) + " |"]
+    return "\n".join(lines)
+
+
+def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | None = None,
+                 dets: Sequence[ImageDet] | None = None, n_examples: int = 6) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pr = result.get("pr", {})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    for ax, key in zip(axes, ("0.5", "0.7")):
+        for cls, curve in pr.get(key, {}).items():
+            ap = result["iou"][key]["AP"][cls]
+            ax.plot(curve["recall"], curve["precision"], label=f"{cls} (AP {_fmt(ap)})")
+        ax.set_title(f"precision-recall, IoU {key}")
+        ax.set_xlabel("recall")
+        ax.set_ylabel("precision")
+        ax.set_xlim(0, 1.0)
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out_dir / "pr_curve.png", dpi=90)
+    plt.close(fig)
+    if dataset is not None and dets is not None and len(dataset):
+        colors = {0: "tab:orange", 1: "tab:purple", 2: "tab:cyan"}
+        n = min(n_examples, len(dataset))
+        picks = np.linspace(0, len(dataset) - 1, n).astype(int)
+        cols = 3
+        rows = math.ceil(n / cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.3 * rows))
+        for ax in np.atleast_1d(axes).ravel():
+            ax.axis("off")
+        for ax, idx in zip(np.atleast_1d(axes).ravel(), picks):
+            sample = dataset[int(idx)]
+            ax.imshow(sample.image)
+            for b in sample.boxes:
+                ax.add_patch(plt.Rectangle((b[0], b[1]), b[2] - b[0], b[3] - b[1], fill=False, ec="lime", lw=1))
+            d = dets[int(idx)]
+            for b, s, label in zip(d.boxes, d.scores, d.labels):
+                if s < COUNT_SCORE_THRESHOLD:
+                    continue
+                c = colors.get(int(label), "red")
+                ax.add_patch(plt.Rectangle((b[0], b[1]), b[2] - b[0], b[3] - b[1], fill=False, ec=c, lw=1.2))
+                ax.text(b[0], b[1] - 2, f"{dataset.classes[int(label)]} {s:.2f}", color=c, fontsize=6)
+            ax.set_title(sample.image_id, fontsize=8)
+        fig.suptitle(f"{name}: ground truth green, detections >= {COUNT_SCORE_THRESHOLD} by class", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(out_dir / "examples.png", dpi=80)
+        plt.close(fig)
+    count = result["counting"]
+    lat = result.get("latency_ms", {})
+    text = [f"# Detector evaluation: {name}", "",
+            f"{result['images']} images. VOC AP (all-point), IoU 0.5 / 0.7, in percent as the paper's tables.", "",
+            markdown_tables(result, name), "",
+            "Object sizes: small area < 28^2 px, medium 28^2-49^2, large >= 49^2 (original frame pixels); "
+            f"ground-truth objects per bin at IoU 0.5: {result['iou']['0.5']['size_n_gt']}.", "",
+            f"URPC counting error (eq. 24, equal weights, detections with score >= {count['score_threshold']}, "
+            f"counted per frame over the split in order): **{count['error']:.4f}** "
+            f"(detected {count['detected']}, labelled {count['labelled']}).", ""]
+    if lat:
+        text.append(f"Inference latency while evaluating: mean {lat['mean']:.1f} ms, p50 {lat['p50']:.1f} ms, "
+                    f"p99 {lat['p99']:.1f} ms per image.")
+    text += ["", "![precision-recall](pr_curve.png)", "", "![examples](examples.png)", ""]
+    (out_dir / "report.md").write_text("\n".join(text))
+    slim = {k: v for k, v in result.items() if k != "pr"}
+    (out_dir / "metrics.json").write_text(json.dumps(slim, indent=2, default=float))
+    return out_dir / "report.md"
+
+
+def run_eval(model_path: Path, data: Path, split: str = "test", device: str = "auto", out_dir: Path | None = None,
+             json_path: Path | None = None, batch_size: int = 1, progress: bool = True,
+             limit: int | None = None) -> dict:
+    from services.detector.inference import Detector
+
+    detector = Detector(model_path, device=device)
+    # Evaluate at a low threshold: AP needs the whole precision-recall curve.
+    detector.score_threshold = min(detector.score_threshold, 0.01)
+    dataset = VOCDataset(data, split, tuple(detector.classes))
+    if limit:
+        dataset.ids, dataset.annotations = dataset.ids[:limit], dataset.annotations[:limit]
+    start = time.perf_counter()
+    gts, dets, latencies = detect_dataset(detector.predict_batch, dataset, batch_size, progress)
+    result = summarize(gts, dets, detector.classes, latencies)
+    result["model"] = str(model_path)
+    result["arch"] = detector.cfg.arch
+    result["data"] = str(data)
+    result["split"] = split
+    result["seconds"] = time.perf_counter() - start
+    if dataset.skipped:
+        result["skipped_objects"] = dict(dataset.skipped)
+    if out_dir is not None:
+        write_report(out_dir, result, detector.cfg.arch, dataset, dets)
+    if json_path is not None:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps({k: v for k, v in result.items() if k != "pr"}, indent=2,
+                                              default=float))
+    return result

@@ -1,0 +1,368 @@
+"""``trepang detector train``: the project's training recipe for every detector model.
+
+A run is described by one config file (TOML or JSON) with a ``[model]`` table
+(:class:`~services.detector.models.ModelConfig`) and a ``[train]`` table
+(:class:`TrainConfig`); command-line flags override the file. The run folder
+gets ``last.pt`` (every epoch, for ``--resume``), ``best.pt`` (best validation
+mAP@0.5) and ``log.jsonl`` (losses and evaluations).
+
+* Fixed seeds: Python, numpy and torch are seeded from ``seed``, and the
+  augmentation stream of each epoch from ``seed + epoch`` (so a resumed run
+  sees the same augmentations it would have).
+* Mixed precision (fp16 autocast + GradScaler) when training on CUDA.
+* Several GPUs: run under ``torchrun --nproc_per_node N -m services.detector.train ...``;
+  each rank trains on its shard (DistributedSampler) in DistributedDataParallel,
+  rank 0 evaluates and writes checkpoints. On CPU DDP uses the gloo backend.
+* ``max_minutes`` bounds the wall time (the benchmark's "same time budget").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset
+
+from services.detector.data import AugmentConfig, VOCDataset
+from services.detector.inference import PAD, load_checkpoint, save_checkpoint
+from services.detector.models import MEAN, STD, ModelConfig, build_model
+
+
+@dataclass
+class TrainConfig:
+    data: str = ""
+    out: str = "runs/detector"
+    train_split: str = "train"
+    val_split: str = "val"
+    epochs: int = 30
+    batch_size: int = 8
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    optimizer: str = "adamw"           # adamw | sgd
+    warmup_steps: int = 100
+    grad_clip: float = 10.0
+    seed: int = 0
+    eval_every: int = 5                # epochs
+    eval_limit: int = 200              # validation images per periodic evaluation
+    max_minutes: float = 0.0           # 0 = no limit
+    workers: int = 0
+    threads: int = 0                   # torch CPU threads (0 = torch's default)
+    device: str = "auto"
+    amp: bool = True                   # only takes effect on CUDA
+    augment: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown train config keys {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**data)
+
+
+def load_config(path: Path | None) -> tuple[ModelConfig, TrainConfig]:
+    data: dict = {}
+    if path is not None:
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"training config {path} does not exist")
+        text = path.read_text()
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    unknown = set(data) - {"model", "train"}
+    if unknown:
+        raise ValueError(f"{path}: unknown tables {sorted(unknown)} (expected [model] and [train])")
+    return ModelConfig.from_dict(data.get("model", {})), TrainConfig.from_dict(data.get("train", {}))
+
+
+class TensorDataset(Dataset):
+    """VOC samples scaled by the model's input scale, normalised, as tensors."""
+
+    def __init__(self, voc: VOCDataset, scale: float) -> None:
+        self.voc, self.scale = voc, scale
+        self.mean = np.asarray(MEAN, np.float32) * 255
+        self.std = np.asarray(STD, np.float32) * 255
+
+    def __len__(self) -> int:
+        return len(self.voc)
+
+    def __getitem__(self, index: int):
+        s = self.voc[index]
+        h, w = s.image.shape[:2]
+        nw, nh = int(round(w * self.scale)), int(round(h * self.scale))
+        image = cv2.resize(s.image, (nw, nh), interpolation=cv2.INTER_AREA)
+        x = torch.from_numpy(((image.astype(np.float32) - self.mean) / self.std)).permute(2, 0, 1)
+        boxes = torch.from_numpy(s.boxes * np.float32(nw / w)).reshape(-1, 4)
+        boxes[:, 1::2] = torch.from_numpy(s.boxes[:, 1::2] * np.float32(nh / h)).reshape(-1, 2)
+        return x, {"boxes": boxes, "labels": torch.from_numpy(s.labels)}
+
+
+def collate(batch):
+    h = max(x.shape[1] for x, _ in batch)
+    w = max(x.shape[2] for x, _ in batch)
+    h, w = math.ceil(h / PAD) * PAD, math.ceil(w / PAD) * PAD
+    images = torch.zeros(len(batch), 3, h, w)
+    for i, (x, _) in enumerate(batch):
+        images[i, :, : x.shape[1], : x.shape[2]] = x
+    return images, [t for _, t in batch]
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+class _ModelPredictor:
+    """Adapter so periodic evaluation uses the same code as ``trepang detector eval``."""
+
+    def __init__(self, model: torch.nn.Module, cfg: ModelConfig, device: torch.device) -> None:
+        self.model, self.cfg, self.device = model, cfg, device
+
+    @torch.inference_mode()
+    def __call__(self, images):
+        from services.detector.inference import Prediction, preprocess
+
+        was_training = self.model.training
+        self.model.eval()
+        start = time.perf_counter()
+        tensor, factors = preprocess(images, self.cfg.input_scale, self.device)
+        outs = self.model(tensor)
+        ms = (time.perf_counter() - start) * 1000
+        if was_training:
+            self.model.train()
+        preds = []
+        for out, (fx, fy, w, h) in zip(outs, factors):
+            b = out["boxes"].float().cpu().numpy().astype(np.float64).reshape(-1, 4)
+            b[:, [0, 2]] = np.clip(b[:, [0, 2]] * fx, 0, w)
+            b[:, [1, 3]] = np.clip(b[:, [1, 3]] * fy, 0, h)
+            preds.append(Prediction(b, out["scores"].float().cpu().numpy(), out["labels"].cpu().numpy(), ms))
+        return preds
+
+
+def evaluate_model(model, cfg: ModelConfig, voc: VOCDataset, device) -> dict:
+    from services.detector.evaluate import detect_dataset, summarize
+
+    predictor = _ModelPredictor(model, cfg, device)
+    old = getattr(model, "score_threshold", None)
+    if old is not None:
+        model.score_threshold = min(old, 0.01)
+    try:
+        gts, dets, lat = detect_dataset(predictor, voc, progress=False)
+    finally:
+        if old is not None:
+            model.score_threshold = old
+    return summarize(gts, dets, cfg.classes, lat)
+
+
+def _subset(voc: VOCDataset, limit: int) -> VOCDataset:
+    if not limit or len(voc) <= limit:
+        return voc
+    step = len(voc) / limit
+    keep = sorted({int(i * step) for i in range(limit)})
+    sub = VOCDataset.__new__(VOCDataset)
+    sub.__dict__.update(voc.__dict__)
+    sub.ids = [voc.ids[i] for i in keep]
+    sub.annotations = [voc.annotations[i] for i in keep]
+    return sub
+
+
+def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+    return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
+          recipe: str = "") -> dict:
+    """Train; returns the final summary (best mAP, paths). Works alone or under torchrun."""
+    from tqdm import tqdm
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if cfg.device == "auto":
+        device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(cfg.device)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed + rank)
+    if not cfg.data:
+        raise ValueError("no training data: give --data VOC_DIR (make one with `trepang detector dataset`)")
+    augment_cfg = AugmentConfig(**cfg.augment)
+    train_voc = VOCDataset(Path(cfg.data), cfg.train_split, tuple(model_cfg.classes), augment_cfg, cfg.seed)
+    val_voc = _subset(VOCDataset(Path(cfg.data), cfg.val_split, tuple(model_cfg.classes)), cfg.eval_limit)
+    model = build_model(model_cfg).to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    if cfg.optimizer == "sgd":
+        optimizer = torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+    elif cfg.optimizer == "adamw":
+        optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    else:
+        raise ValueError(f"unknown optimizer {cfg.optimizer!r} (adamw or sgd)")
+    use_amp = cfg.amp and device.type == "cuda"
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    start_epoch, step, best, history = 0, 0, -1.0, []
+    out = Path(cfg.out)
+    if resume is not None:
+        ckpt = load_checkpoint(resume, model_cfg.classes)
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()})
+        if "optimizer" in ckpt:
+            optimizer.load_state_dict(ckpt["optimizer"])
+        start_epoch, step = int(ckpt.get("epoch", 0)), int(ckpt.get("step", 0))
+        best = float(ckpt.get("best", -1.0))
+        history = list(ckpt.get("history", []))
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True)
+    tensors = TensorDataset(train_voc, model_cfg.input_scale)
+    sampler = torch.utils.data.distributed.DistributedSampler(tensors, world, rank, seed=cfg.seed) if world > 1 else None
+    generator = torch.Generator().manual_seed(cfg.seed)
+    loader = DataLoader(tensors, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
+                        num_workers=cfg.workers, collate_fn=collate, drop_last=len(tensors) > cfg.batch_size,
+                        generator=generator, persistent_workers=False,
+                        worker_init_fn=lambda wid: train_voc.reseed(cfg.seed * 1000 + wid + random.randint(0, 1 << 30)))
+    total_steps = cfg.epochs * max(1, len(loader))
+    deadline = time.monotonic() + cfg.max_minutes * 60 if cfg.max_minutes > 0 else float("inf")
+    out.mkdir(parents=True, exist_ok=True)
+    log_file = open(out / "log.jsonl", "a") if rank == 0 else None
+    t0 = time.monotonic()
+    stopped_early = False
+    epoch = start_epoch
+    last_eval: dict | None = None
+
+    def checkpoint(path: Path, epoch_done: int, metrics: dict | None) -> None:
+        save_checkpoint(path, model, model_cfg, {
+            "epoch": epoch_done, "step": step, "best": best, "history": history, "train": asdict(cfg),
+            "optimizer": optimizer.state_dict(), "metrics": metrics or {}, "recipe": recipe})
+
+    for epoch in range(start_epoch, cfg.epochs):
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        train_voc.reseed(cfg.seed * 1000 + epoch)
+        net.train()
+        sums: dict[str, float] = {}
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+                   disable=not progress or rank != 0, leave=False)
+        for images, targets in bar:
+            for g in optimizer.param_groups:
+                g["lr"] = lr_at(step, total_steps, cfg)
+            images = images.to(device, non_blocking=True)
+            with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
+                losses = net(images, targets)
+            loss = sum(losses.values())
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss is {loss.item()} at step {step}: lower the learning rate")
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            scaler.step(optimizer)
+            scaler.update()
+            step += 1
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            sums["total"] = sums.get("total", 0.0) + float(loss.detach())
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}", lr=f"{optimizer.param_groups[0]['lr']:.1e}")
+            if time.monotonic() > deadline:
+                stopped_early = True
+                break
+        bar.close()
+        n_batches = max(1, len(loader))
+        record = {"epoch": epoch + 1, "step": step, "minutes": (time.monotonic() - t0) / 60,
+                  **{f"loss_{k}": v / n_batches for k, v in sums.items()}}
+        final = stopped_early or epoch + 1 == cfg.epochs
+        if rank == 0 and ((epoch + 1) % max(1, cfg.eval_every) == 0 or final):
+            last_eval = evaluate_model(model, model_cfg, val_voc, device)
+            record["val_mAP50"] = last_eval["iou"]["0.5"]["mAP"]
+            record["val_mAP70"] = last_eval["iou"]["0.7"]["mAP"]
+            record["val_small50"] = last_eval["iou"]["0.5"]["size"]["small"]
+            m = record["val_mAP50"]
+            if not math.isnan(m) and m > best:
+                best = m
+                history.append(record)
+                checkpoint(out / "best.pt", epoch + 1, {k: v for k, v in last_eval.items() if k != "pr"})
+            else:
+                history.append(record)
+            tqdm.write(f"epoch {epoch + 1}: loss {record.get('loss_total', 0):.3f}  val mAP@0.5 "
+                       f"{record['val_mAP50']:.3f}  mAP@0.7 {record['val_mAP70']:.3f}  (best {best:.3f})",
+                       file=sys.stderr)
+        else:
+            history.append(record)
+        if rank == 0:
+            log_file.write(json.dumps(record) + "\n")
+            log_file.flush()
+            checkpoint(out / "last.pt", epoch + 1, {k: v for k, v in (last_eval or {}).items() if k != "pr"})
+        if stopped_early:
+            break
+    if log_file is not None:
+        log_file.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return {"best_mAP50": best, "epochs_done": epoch + 1 if cfg.epochs else 0, "steps": step,
+            "minutes": (time.monotonic() - t0) / 60, "stopped_by_time": stopped_early,
+            "best": str(out / "best.pt"), "last": str(out / "last.pt"), "history": history}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, help="TOML/JSON with [model] and [train] tables "
+                        "(examples in services/detector/configs/)")
+    parser.add_argument("--data", help="VOC folder to train on (overrides [train].data)")
+    parser.add_argument("--out", help="run folder for checkpoints and log.jsonl (overrides [train].out)")
+    parser.add_argument("--epochs", type=int)
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--max-minutes", type=float, help="stop after this much wall time (0: no limit)")
+    parser.add_argument("--device", help="auto, cpu, cuda, cuda:1 ...")
+    parser.add_argument("--threads", type=int, help="torch CPU threads")
+    parser.add_argument("--arch", help="override [model].arch (centernet, rfcn, rfcn_improved, frcnn_mnv3)")
+    parser.add_argument("--resume", type=Path, help="continue from this checkpoint (its last.pt)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:
+    model_cfg, cfg = load_config(args.config)
+    for name in ("data", "out", "epochs", "batch_size", "lr", "seed", "max_minutes", "device", "threads"):
+        value = getattr(args, name, None)
+        if value is not None:
+            setattr(cfg, name, value)
+    if getattr(args, "arch", None):
+        model_cfg.arch = args.arch
+    return model_cfg, cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.detector.train",
+                                     description="Train a Trepang detector (also under torchrun for DDP).")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    model_cfg, cfg = from_args(args)
+    recipe = " ".join(["trepang detector train", *(argv if argv is not None else sys.argv[1:])])
+    summary = train(model_cfg, cfg, args.resume, not args.no_progress, recipe)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,77 @@
+"""VOC AP, size bins and the counting error against hand-computed cases."""
+
+import math
+
+import numpy as np
+import pytest
+
+from services.detector.metrics import (SIZE_BINS, ImageDet, ImageGT, average_precision, box_iou, counting_error,
+                                       evaluate, sequence_counts, voc_ap)
+
+
+def test_iou_of_half_overlapping_boxes():
+    iou = box_iou(np.array([[0, 0, 10, 10]]), np.array([[5, 0, 15, 10], [20, 20, 30, 30]]))
+    assert iou[0, 0] == pytest.approx(50 / 150)
+    assert iou[0, 1] == 0.0
+
+
+def test_ap_hand_computed():
+    # One image, 3 ground-truth boxes of class 0; 4 detections sorted by score:
+    # TP, FP (no overlap), TP, duplicate of the first (FP).
+    gt = ImageGT(np.array([[0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 50]], float), np.array([0, 0, 0]))
+    det = ImageDet(np.array([[0, 0, 10, 10], [60, 60, 70, 70], [20, 20, 30, 30], [0, 0, 10, 10]], float),
+                   np.array([0.9, 0.8, 0.7, 0.6]), np.array([0, 0, 0, 0]))
+    r = average_precision([gt], [det], 0, 0.5)
+    # precision/recall after each: (1, 1/3), (1/2, 1/3), (2/3, 2/3), (1/2, 2/3)
+    # interpolated: p=1 on recall (0, 1/3], p=2/3 on (1/3, 2/3], 0 beyond -> AP = 1/3 + 2/9
+    assert r.ap == pytest.approx(1 / 3 + 2 / 9)
+    assert r.n_gt == 3
+    assert voc_ap(np.array([1.0]), np.array([1.0])) == 1.0
+
+
+def test_iou_threshold_07_is_stricter():
+    gt = ImageGT(np.array([[0, 0, 10, 10]], float), np.array([0]))
+    det = ImageDet(np.array([[0, 0, 10, 16]], float), np.array([0.9]), np.array([0]))   # IoU 100/160
+    assert average_precision([gt], [det], 0, 0.5).ap == 1.0
+    assert average_precision([gt], [det], 0, 0.7).ap == 0.0
+
+
+def test_difficult_boxes_are_neither_tp_nor_fp():
+    gt = ImageGT(np.array([[0, 0, 10, 10], [20, 20, 30, 30]], float), np.array([0, 0]), np.array([False, True]))
+    det = ImageDet(np.array([[20, 20, 30, 30], [0, 0, 10, 10]], float), np.array([0.9, 0.8]), np.array([0, 0]))
+    r = average_precision([gt], [det], 0, 0.5)
+    assert r.n_gt == 1 and r.ap == 1.0
+
+
+def test_size_bin_edges_match_the_paper():
+    # 28x28 = 784 is the first medium area; 27x29 = 783 is small; 49x49 = 2401 the first large.
+    assert SIZE_BINS["small"] == (0.0, 784.0)
+    assert SIZE_BINS["medium"] == (784.0, 2401.0)
+    assert SIZE_BINS["large"][0] == 2401.0
+    boxes = np.array([[0, 0, 27, 29], [100, 0, 128, 28], [200, 0, 248, 50], [300, 0, 349, 49]], float)
+    gt = ImageGT(boxes, np.zeros(4, int))
+    # The detector finds only the two boxes on either side of the small/medium edge ...
+    det = ImageDet(boxes[:2], np.array([0.9, 0.8]), np.zeros(2, int))
+    res = evaluate([gt], [det], ["sea_cucumber"])["iou"]["0.5"]
+    assert res["size_n_gt"] == {"small": 1, "medium": 2, "large": 1}   # 48x50 = 2400 is medium
+    assert res["size"]["small"] == 1.0
+    # medium: one of two found (the 28x28); the small box's detection is outside the bin and ignored
+    assert res["size"]["medium"] == pytest.approx(0.5)
+    assert res["size"]["large"] == 0.0
+    assert res["AP"]["sea_cucumber"] == pytest.approx(0.5)
+
+
+def test_mean_skips_classes_without_ground_truth():
+    gt = ImageGT(np.array([[0, 0, 10, 10]], float), np.array([0]))
+    det = ImageDet(np.array([[0, 0, 10, 10]], float), np.array([0.9]), np.array([0]))
+    res = evaluate([gt], [det], ["a", "b"])["iou"]["0.5"]
+    assert res["mAP"] == 1.0 and math.isnan(res["AP"]["b"])
+
+
+def test_counting_error_eq24():
+    # t = (10, 4, 6), g = (8, 5, 6), w = (0.5, 0.3, 0.2): (0.5*4 + 0.3*1 + 0) / 19
+    assert counting_error([10, 4, 6], [8, 5, 6], [0.5, 0.3, 0.2]) == pytest.approx(2.3 / 19)
+    assert counting_error([8, 5, 6], [8, 5, 6]) == 0.0
+    with pytest.raises(ValueError):
+        counting_error([1, 2, 3], [1, 2, 3], [0.5, 0.5, 0.5])
+    assert sequence_counts([[0, 0, 2], [1], []], 3).tolist() == [2, 1, 1]
