@@ -81,7 +81,7 @@ def random_style(rng: np.random.Generator) -> WaterStyle:
 # Organism albedo palettes (BGR, 0..255) drawn from URPC imagery impressions
 _CUCUMBER = [(40, 55, 70), (55, 70, 95), (35, 45, 50), (60, 80, 85)]
 _URCHIN = [(45, 25, 40), (30, 20, 25), (60, 35, 55)]
-_SCALLOP = [(120, 150, 190), (90, 120, 170), (160, 175, 200), (80, 100, 150)]
+_SCALLOP = [(150, 190, 235), (120, 160, 230), (200, 215, 240), (110, 140, 210)]
 
 
 class Renderer:
@@ -233,6 +233,8 @@ class Renderer:
                 color = np.array(_SCALLOP[rng.integers(len(_SCALLOP))], float) * rng.uniform(0.85, 1.15)
                 cv2.ellipse(tex, centre, (int(half_l * mul), int(half_w * mul)), angle, 0, 360,
                             tuple(np.minimum(color, 255)), -1, cv2.LINE_AA, shift)
+                cv2.ellipse(tex, centre, (int(half_l * mul), int(half_w * mul)), angle, 0, 360,
+                            tuple(color * 0.45), max(1, int(0.004 / self.res)), cv2.LINE_AA, shift)
                 ca, sa = math.cos(math.radians(angle)), math.sin(math.radians(angle))
                 hx, hy = cx - 0.85 * half_l * ca, cy - 0.85 * half_l * sa
                 for t in np.linspace(-1.2, 1.2, 9):
@@ -335,6 +337,8 @@ class Renderer:
         haze = 1.0 - trans
         lamp_haze = (s.lamp * 0.06 * cone)[:, None] * (1.0 - np.exp(-np.minimum(rng_m, 4.0)[:, None] * beta))
         offset = (veil_field * haze + lamp_haze) * 255.0 * (vignette * s.exposure)[:, None]
+        self.last_gain = gain.reshape(gh, gw, 3)
+        self.last_step = step
         # fields to uint8 (gain in 1/64 steps, up to 4x) and up to full resolution
         gain_u8 = np.clip(gain * 64.0, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
         offset_u8 = np.clip(offset, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
@@ -385,6 +389,24 @@ class Renderer:
             out = cv2.GaussianBlur(out, (3, 3), s.blur)
         self._frame += 1
         return out
+
+    def visible(self, boxes: list, min_gain: float = 0.1) -> list:
+        """The boxes of the last frame whose centre is lit well enough to be seen.
+
+        ``gain`` is the factor from albedo to pixel value (green channel); below ~0.1 an
+        organism is darker than 25/255 and drowns in the veiling light and noise.
+        """
+        if getattr(self, "last_gain", None) is None:
+            return boxes
+        gh, gw, _ = self.last_gain.shape
+        kept = []
+        for b in boxes:
+            cx, cy = b.center
+            i = min(gh - 1, max(0, int(cy // self.last_step)))
+            j = min(gw - 1, max(0, int(cx // self.last_step)))
+            if self.last_gain[i, j, 1] >= min_gain:
+                kept.append(b)
+        return kept
 
     def _marine_snow(self, img: np.ndarray, camera: Camera, r_wc: np.ndarray, centre: np.ndarray,
                      s: WaterStyle) -> None:

@@ -279,7 +279,7 @@ class World:
         cam = self._camera(camera)
         r_wc, centre = cam.pose(self.vehicle.state.position, self.vehicle.rotation())
         image = self._renderer.render(cam, r_wc, centre, self.time_s, self.vehicle.state.position[2])
-        return image, cam.truth_boxes(self.scene, r_wc, centre)
+        return image, self._renderer.visible(cam.truth_boxes(self.scene, r_wc, centre))
 
     def snapshot(self) -> dict[str, Any]:
         """A compact numeric state for determinism checks."""
