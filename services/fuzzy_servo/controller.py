@@ -119,6 +119,7 @@ class ServoConfig:
     acquire_frames: int = 2
     gate_fraction: float = 0.22       # tracking gate, fraction of the image diagonal
     align_hold_s: float = 0.3
+    pump_range_m: float = 0.7         # pump on while approaching closer than this at capture depth
     align_surge_scale: float = 0.5
     absorb_max_s: float = 4.0
     absorb_surge: float = 0.3
@@ -472,7 +473,10 @@ class CaptureController:
                 self._start_absorb(now_s, seen, vehicle)
                 return self._capture_run(now_s, vehicle, seen)
         self._last_axes = axes
-        return self._out(axes, False, seen, fresh=True, e_d=e_d)
+        # Capture zone: close and at capture depth the pump runs already — the target
+        # may pass under the mouth before the alignment is perfect.
+        pump = at_depth and self.range_estimate(seen) <= cfg.pump_range_m and area in ("desirable", "approaching")
+        return self._out(axes, pump, seen, fresh=True, e_d=e_d)
 
     def _heave(self, authority_axis: float, e_d: float | None) -> float:
         """Heave from the rules' descent authority (``-heave`` consequent) and eq. 8's e_d."""

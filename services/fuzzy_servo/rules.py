@@ -120,7 +120,7 @@ def standard_inputs(spread: float = 0.12, sigma: float = 0.22) -> list[InputSets
 
 # The template's shape per output, as a function of the rule's set centres (cx, cy).
 # Gains scale each output column; PSO (eq. 15-16) searches these four gains, one per DOF.
-TEMPLATE_GAINS = np.array([0.55, 0.35, 0.8, 0.45])
+TEMPLATE_GAINS = np.array([0.8, 0.35, 0.8, 0.45])
 
 
 def template_consequents(gains: np.ndarray | None = None) -> np.ndarray:
@@ -136,7 +136,7 @@ def template_consequents(gains: np.ndarray | None = None) -> np.ndarray:
     cx, cy = cx.ravel(), cy.ravel()
     # concave in |e_y|: a target just above the desired point still gets a real push
     # (a small surge stalls against the current)
-    surge = np.where(cy < 0, np.sqrt(-cy), -0.6 * cy) * (1.0 - 0.6 * np.abs(cx))
+    surge = np.where(cy < 0, np.sqrt(np.maximum(-cy, 0.0)), -0.6 * cy) * (1.0 - 0.6 * np.abs(cx))
     sway = cx * np.clip(0.5 + cy, 0.0, 1.0)
     # heave: descent authority (the depth error of eq. 8 decides the direction, see
     # controller.CaptureController): full when the target is ahead and low enough
