@@ -174,7 +174,11 @@ def test_bad_input_is_counted_never_sent(fresh):
     other = mavlink2.MAVLink(None, srcSystem=254, srcComponent=1)
     # a broken frame header swallows what follows it (as on a real link); the stream resyncs
     time.sleep(0.3)
-    s.tap.inject_to_gateway(bytes(mavlink2.MAVLink_manual_control_message(1, 800, 0, 500, 0, 0).pack(other)))
+    # the tap relays the vehicle's bytes in TCP chunks that may end mid-frame, so an injected frame can
+    # be spoilt by landing inside one; a second GCS sends continuously anyway
+    for _ in range(5):
+        s.tap.inject_to_gateway(bytes(mavlink2.MAVLink_manual_control_message(1, 800, 0, 500, 0, 0).pack(other)))
+        time.sleep(0.1)
     warning = wait_until(lambda: [w for w in s.warnings if w.code == "second_control_source"], 3)[0]
     assert "system 254" in warning.message
     # NaN and out-of-range commands on the bus

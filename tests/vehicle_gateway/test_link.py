@@ -69,11 +69,11 @@ def test_link_lost_after_silence_and_back(peer):
         wait_until(lambda: link.state() == "up", 5)
         peer.heartbeats.clear()
         stopped = time.monotonic()
-        wait_until(lambda: link.state() == "lost", 3, message="link lost")
+        wait_until(lambda: any(s == "lost" for _, s in states), 3, message="link lost reported")
         lost_at = next(t for t, s in states if s == "lost")
         assert 0.9 <= lost_at - stopped <= 1.0 + 0.25 + 0.1  # lost_after_s + heartbeat period + margin
         peer.heartbeats.set()
-        wait_until(lambda: link.state() == "up", 3, message="link back")
+        wait_until(lambda: len(states) == 3, 3, message="link back reported")
         assert [s for _, s in states] == ["up", "lost", "up"]
         assert link.monitor.lost_count == 1
     finally:

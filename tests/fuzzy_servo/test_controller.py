@@ -1,0 +1,203 @@
+"""The capture controller's state machine, input hygiene and failsafe behaviour."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.fuzzy_servo.controller import (CaptureController, Frame, FuzzyPolicy, ProportionalPolicy, ServoConfig,
+                                             VehicleView)
+from services.fuzzy_servo.image_grid import ImageGrid
+from services.fuzzy_servo.rules import fixed_rules
+from shared.schemas import BoundingBox
+
+
+def box(u, v, size=40.0, label="sea_urchin", score=0.9):
+    return BoundingBox(x_min=u - size / 2, y_min=v - size / 2, x_max=u + size / 2, y_max=v + size / 2,
+                       label=label, score=score)
+
+
+class Clock:
+    def __init__(self, controller):
+        self.c, self.t, self.seq = controller, 0.0, 0
+
+    def frame(self, boxes, dt=0.1, vehicle=None, width=640, height=480):
+        self.t += dt
+        self.seq += 1
+        return self.c.step(self.t, Frame(boxes, width, height, self.t, self.seq), vehicle or VehicleView(5.0, 90.0, 0.0))
+
+    def tick(self, dt=0.05, frame=None, vehicle=None):
+        self.t += dt
+        return self.c.step(self.t, frame, vehicle or VehicleView(5.0, 90.0, 0.0))
+
+
+def controller(**overrides):
+    c = CaptureController(FuzzyPolicy(fixed_rules()), ServoConfig(**overrides))
+    c.enable(0.0, VehicleView(5.0, 90.0, 0.0))
+    return c
+
+
+def test_idle_is_neutral_until_enabled():
+    c = CaptureController(FuzzyPolicy(fixed_rules()))
+    out = c.step(1.0, Frame([box(320, 300)], 640, 480, 1.0, 1), VehicleView(5.0, 0.0, 0.0))
+    assert out.phase == "idle" and not out.axes.any() and not out.pump
+
+
+def test_search_acquire_approach_and_steer_towards_the_target():
+    c = controller()
+    clock = Clock(c)
+    assert clock.frame([]).phase == "search"
+    assert clock.frame([box(500, 200)]).phase == "search"       # one frame is not enough
+    out = clock.frame([box(505, 202)])
+    assert out.phase == "approach" and out.target is not None
+    surge, sway, heave, yaw = out.axes
+    assert yaw > 0.1 and sway > 0 and surge > 0.1              # target ahead and to the right
+    assert out.error_px[0] > 0 and out.error_px[1] < 0
+    assert out.area in ("safe", "approaching", "dangerous")
+    out = clock.frame([box(120, 200)])                          # outside the tracking gate: not the target
+    assert out.axes.tolist() == [0.0, 0.0, 0.0, 0.0]
+    out = clock.frame([box(140, 200), box(512, 204)])           # the tracked target wins over a new one
+    assert out.target.center[0] == pytest.approx(512)
+
+
+def test_lost_target_gives_neutral_then_search_never_an_old_command():
+    c = controller(lost_timeout_s=1.0)
+    clock = Clock(c)
+    clock.frame([box(500, 200)])
+    out = clock.frame([box(500, 200)])
+    assert out.phase == "approach" and np.abs(out.axes).max() > 0.1
+    # Between frames the latest fresh frame's command stands ...
+    assert np.array_equal(clock.tick(0.02, Frame([box(500, 200)], 640, 480, clock.t - 0.02, clock.seq)).axes, out.axes)
+    # ... a frame without the target gives neutral at once
+    out = clock.frame([])
+    assert out.phase == "approach" and not out.axes.any()
+    # detections stop arriving: neutral, and after the lost timeout, search
+    frame = Frame([], 640, 480, clock.t, clock.seq)
+    for _ in range(10):
+        out = clock.tick(0.05, frame)
+        assert not out.axes.any() or out.phase == "search"
+    out = clock.tick(1.0, None)
+    assert out.phase == "search"
+    assert ("approach", "search") in [(a, b) for _, a, b, _ in c.transitions]
+
+
+def test_stale_detections_are_no_detections():
+    c = controller(stale_s=0.5)
+    clock = Clock(c)
+    clock.frame([box(500, 200)])
+    clock.frame([box(500, 200)])
+    old = Frame([box(500, 200)], 640, 480, clock.t, 999)
+    out = c.step(clock.t + 0.8, old, VehicleView(5.0, 90.0, 0.0))       # a new seq but an old stamp
+    assert not out.axes.any()
+
+
+@pytest.mark.parametrize("bad, reason", [
+    (dict(x_min=math.nan, y_min=10, x_max=50, y_max=60), "non-finite box"),
+    (dict(x_min=10, y_min=10, x_max=math.inf, y_max=60), "non-finite box"),
+    (dict(x_min=50, y_min=10, x_max=20, y_max=60), "empty or inverted box"),
+    (dict(x_min=-5000, y_min=10, x_max=20, y_max=60), "box outside the image"),
+    (dict(x_min=0, y_min=0, x_max=640, y_max=480), "box covers the whole image"),
+    (dict(x_min=10, y_min=10, x_max=50, y_max=60, score=3.0), "score outside [0, 1]"),
+])
+def test_nan_and_absurd_detections_are_ignored_and_counted(bad, reason):
+    class Raw:  # what a buggy in-process detector could hand over (pydantic would refuse it on the wire)
+        def __init__(self, **kw):
+            self.label, self.score, self.object_id = "scallop", 0.9, None
+            self.__dict__.update(kw)
+
+    c = controller()
+    clock = Clock(c)
+    for _ in range(5):
+        out = clock.frame([Raw(**bad)])
+        assert out.phase == "search"
+    assert c.rejected[reason] == 5
+    # a good box next to the bad ones is still used
+    clock.frame([Raw(**bad), box(400, 250)])
+    assert clock.frame([Raw(**bad), box(400, 250)]).phase == "approach"
+
+
+def test_detections_for_a_different_image_size_are_rescaled():
+    c = controller()
+    clock = Clock(c)
+    clock.frame([box(1000, 400, 80)], width=1280, height=960)
+    out = clock.frame([box(1000, 400, 80)], width=1280, height=960)
+    assert out.target.center == pytest.approx((500, 200))
+
+
+def test_align_absorb_confirm_and_next_target():
+    cfg = ServoConfig(seabed_min_samples=3)
+    c = CaptureController(FuzzyPolicy(fixed_rules()), cfg)
+    c.enable(0.0, VehicleView(5.0, 90.0, 0.0))
+    clock = Clock(c)
+    du, dv = cfg.grid.desired_px
+    # Seabed 5.0 + camera offset + range * sin(depression) below: put the vehicle at capture depth.
+    target = box(du, dv - 10, 90, label="sea_urchin")
+    probe = CaptureController(FuzzyPolicy(fixed_rules()), cfg)
+    theta = probe.depression(dv - 10, VehicleView())
+    rng = probe.range_estimate(probe.sanitize(Frame([target], 640, 480, 0, 0))[0])
+    floor = 5.0 - cfg.camera_above_center_m + rng * math.sin(theta)
+    capture_depth = floor - cfg.mouth_clearance_m - cfg.mouth_below_center_m
+    at_depth = VehicleView(capture_depth, 90.0, 0.0)
+    phases = [clock.frame([target], vehicle=at_depth) for _ in range(9)]
+    names = [p.phase for p in phases]
+    order = [n for i, n in enumerate(names) if i == 0 or names[i - 1] != n]
+    assert order == ["search", "approach", "align", "absorb"], names
+    absorb = phases[-1]
+    assert absorb.pump and absorb.axes[0] > 0 and absorb.axes[2] == 0.0
+    # The target leaves the view under the bow: that is expected, the run goes on.
+    outs = [clock.frame([], vehicle=at_depth) for _ in range(3)]
+    assert all(o.phase == "absorb" and o.pump for o in outs)
+    c.notify_capture()
+    out = clock.frame([], vehicle=at_depth)
+    out = clock.frame([], vehicle=at_depth)
+    assert out.phase == "search" and out.captured == 1 and not out.pump
+    # Searching climbs back up and looks for the next one.
+    assert out.axes[2] > 0
+    clock.frame([box(200, 150)], vehicle=at_depth)
+    assert clock.frame([box(202, 150)], vehicle=at_depth).phase == "approach"
+    reasons = [why for *_, why in c.transitions]
+    assert "capture confirmed" in reasons
+
+
+def test_failed_absorption_goes_back_to_search():
+    c = controller()
+    c.phase, c.phase_since, c.absorb_run_s = "absorb", 0.0, 1.0
+    assert c.step(0.5, None, VehicleView(5.0, 90.0, 0.0)).pump
+    assert c.step(1.1, None, VehicleView(5.0, 90.0, 0.0)).phase == "confirm"
+    out = c.step(2.5, None, VehicleView(5.0, 90.0, 0.0))
+    assert out.phase == "search" and not out.pump and c.captured == 0
+
+
+def test_search_pattern_turns_by_measured_heading():
+    c = controller(search_leg_s=1.0, search_turn_deg=60.0)
+    clock = Clock(c)
+    heading = 10.0
+    yawing = []
+    for _ in range(60):
+        out = clock.frame([], vehicle=VehicleView(5.0, heading, 0.0))
+        if out.axes[3] > 0:
+            heading += 5.0
+        yawing.append(out.axes[3] > 0)
+    # legs (surge) and turns (yaw) alternate; each turn ends after 60 degrees of measured heading
+    assert any(yawing) and not all(yawing)
+    turns = "".join("y" if y else "s" for y in yawing).split("s")
+    assert max(len(t) for t in turns) == 13   # 12 steps of 5 degrees, and the step that measures 60
+
+
+def test_grid_areas():
+    g = ImageGrid()
+    du, dv = g.desired_px
+    assert g.area(du, dv) == "desirable"
+    assert g.area(5, 5) == "dangerous" and g.area(635, 240) == "dangerous"
+    assert g.area(du, 100) == "approaching"
+    assert g.area(80, 200) == "safe"
+    assert g.normalised_error(0, 0) == (-1.0, -1.0) and g.normalised_error(640, 480) == (1.0, 1.0)
+    assert g.cell(639, 479) == (31, 23)
+
+
+def test_proportional_baseline_steers_the_same_way():
+    p = ProportionalPolicy()
+    surge, sway, heave, yaw = p.act(0.5, -0.5)
+    assert surge > 0 and sway > 0 and yaw > 0 and heave < 0
