@@ -43,6 +43,13 @@ Our choices where the sources leave it open (stated, not hidden):
   centre of pressure of the translational drag at the height of the horizontal
   thrusters (z = 0.085 m, most of the frame's drag area — battery tube, skids, thrusters —
   is below the CG), so steady surge is level and only accelerating pitches it.
+* **Munk moment.** The ideal-fluid added-mass moment v x (M_A v) (Fossen 2021, eq. 6.43)
+  with the paper's Z_w_dot - X_u_dot = 12.3 kg exceeds the 1.3 N m/rad righting moment
+  at cruise and makes the 6-thruster frame (no pitch authority) tumble; on open-frame
+  ROVs flow separation removes most of it. We keep ``munk_factor`` = 30 %.
+* In MANUAL a step to full surge still pitches the vehicle nose-up by up to ~25 deg for
+  about a second (the thrust acts 8.5 cm below the CG while the vehicle accelerates);
+  STABILIZE and ALT_HOLD hold it level on the Heavy frame.
 * The attitude is a unit quaternion (no gimbal lock when a push rolls the vehicle).
 * Floor contact is a stiff spring-damper with Coulomb-like friction, so the vehicle can
   land on the seabed as the operator of paper 000 does before closing the manipulator.
@@ -205,6 +212,7 @@ class BlueROV2Params:
     added_mass: tuple[float, ...] = (6.36, 7.12, 18.68, 0.189, 0.135, 0.222)
     linear_damping: tuple[float, ...] = (13.7, 0.0, 33.0, 0.0, 0.8, 0.0)
     quadratic_damping: tuple[float, ...] = (141.0, 217.0, 190.0, 1.19, 0.47, 1.5)
+    munk_factor: float = 0.3             # share of the ideal-fluid Munk moment kept (see module docstring)
     water_density: float = SEA_WATER_DENSITY
     net_buoyancy_n: float = 2.0          # B - W, slightly positive
     thruster_tau_s: float = 0.05
@@ -312,7 +320,7 @@ class BlueROV2:
 
         # Coriolis and centripetal terms (Fossen 2021, eqs. 3.56 and 6.43, r_g = 0 form + lever term).
         f_c = p.mass * cross(w, v) + cross(w, self._ma_lin * v_r)
-        m_c = cross(w, self._inertia * w) + cross(v_r, self._ma_lin * v_r) + cross(w, self._ma_ang * w)
+        m_c = cross(w, self._inertia * w) + p.munk_factor * cross(v_r, self._ma_lin * v_r) + cross(w, self._ma_ang * w)
         if any(p.r_g):
             f_c = f_c + p.mass * cross(w, cross(w, self._r_g))
             m_c = m_c + p.mass * cross(self._r_g, cross(w, v))

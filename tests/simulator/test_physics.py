@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from services.simulator.environment import PushConfig
 from services.simulator.vehicle import BlueROV2
 from services.simulator.world import World, WorldConfig
 
@@ -137,8 +138,8 @@ def test_pilot_axes_move_the_vehicle_the_right_way():
 
 def test_same_seed_and_inputs_give_the_same_trajectory_bit_for_bit():
     def run(camera: bool):
-        world = World(WorldConfig(seed=11, currents=True, pushes=True, camera=camera))
-        world.push_rate = 6.0
+        world = World(WorldConfig(seed=11, currents=True, pushes=True, camera=camera,
+                                  push=PushConfig(rate_per_min=30.0)))
         world.arm()
         world.set_mode("STABILIZE")
         trace = []
@@ -155,6 +156,7 @@ def test_same_seed_and_inputs_give_the_same_trajectory_bit_for_bit():
     a, pushes_a = run(camera=False)
     b, pushes_b = run(camera=False)
     c, _ = run(camera=True)
+    assert pushes_a == pushes_b and pushes_a > 0
     assert np.array_equal(a, b)
     assert np.array_equal(a, c), "rendering must not change the trajectory"
     other = World(WorldConfig(seed=12, camera=False))
