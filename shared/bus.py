@@ -111,6 +111,9 @@ def _short_reason(exc: Exception) -> str:
         errors = exc.errors()
         first = errors[0] if errors else {}
         loc = ".".join(str(p) for p in first.get("loc", ())) or "<root>"
+        if loc == "schema_version" and first.get("type") == "less_than_equal":
+            return (f"{exc.title}: schema_version {first.get('input')} is newer than the "
+                    f"v{first.get('ctx', {}).get('le')} this service knows; upgrade it")
         return f"{exc.title}: {loc}: {first.get('msg', str(exc))} ({len(errors)} error(s))"
     return f"{type(exc).__name__}: {exc}"
 

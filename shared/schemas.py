@@ -25,7 +25,7 @@ import time
 from enum import Enum
 from typing import Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
     "Message", "now_ns",
@@ -45,28 +45,27 @@ def now_ns() -> int:
 
 
 class Message(BaseModel):
-    """Envelope every bus message shares. Subclasses set ``SCHEMA_VERSION``."""
+    """Envelope every bus message shares.
+
+    A model whose shape changes redeclares its version, for example
+    ``schema_version: int = Field(default=2, ge=1, le=2)``: a receiver that
+    knows only version 1 then drops (and counts) version-2 messages instead of
+    misreading them. (A per-class bound rather than a Python validator: it is
+    checked inside pydantic-core, which keeps decoding a command at a few µs.)
+    """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=False)
 
     SCHEMA_VERSION: ClassVar[int] = 1
 
-    schema_version: int = Field(default=1, ge=1, description="version of this model's shape")
+    schema_version: int = Field(default=1, ge=1, le=1, description="version of this model's shape")
     stamp_ns: int = Field(default=0, ge=0, description="source time stamp, ns since the epoch (or simulated epoch)")
     seq: int = Field(default=0, ge=0, description="per-publisher sequence number, assigned by the bus")
 
-    def __init__(self, **data: Any) -> None:
-        data.setdefault("schema_version", type(self).SCHEMA_VERSION)
-        super().__init__(**data)
-
-    @field_validator("schema_version")
     @classmethod
-    def _known_version(cls, value: int) -> int:
-        if value > cls.SCHEMA_VERSION:
-            raise ValueError(
-                f"schema_version {value} is newer than {cls.__name__} v{cls.SCHEMA_VERSION} known here; upgrade this service"
-            )
-        return value
+    def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
+        super().__pydantic_init_subclass__(**kwargs)
+        cls.SCHEMA_VERSION = int(cls.model_fields["schema_version"].default)
 
 
 # --------------------------------------------------------------------------- camera

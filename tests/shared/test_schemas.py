@@ -34,8 +34,9 @@ def test_command_rejects_what_must_never_reach_a_thruster(bad):
 
 
 def test_newer_schema_version_names_the_problem():
-    with pytest.raises(ValidationError, match="newer than Command v1"):
+    with pytest.raises(ValidationError, match="schema_version"):
         s.Command.model_validate_json('{"schema_version": 5}')
+    assert s.Command.SCHEMA_VERSION == 1 and s.Command().schema_version == 1
 
 
 def test_keys_follow_the_naming_rule():
