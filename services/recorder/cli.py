@@ -161,6 +161,8 @@ def _replay(args: argparse.Namespace) -> int:
         print(f"trepang replay: {exc}", file=sys.stderr)
         return 3
     stop = _stop_event()
+    # Let the session learn the routes to the subscribers before the first message goes out.
+    stop.wait(args.warmup)
     print(f"replaying {', '.join(args.files)} at x{args.speed:g}" + (" (looped)" if args.loop else "")
           + (f" onto vehicle {args.vehicle}" if args.vehicle else ""), file=sys.stderr)
     try:
@@ -239,6 +241,8 @@ def register(sub) -> None:
     rep.add_argument("--vehicle", help="publish onto this vehicle id instead of the recorded one")
     rep.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh endpoint")
     rep.add_argument("--report", metavar="FILE.json", help="write counts and per-message lateness here")
+    rep.add_argument("--warmup", type=float, default=0.5, metavar="S",
+                     help="wait this long after joining the bus before the first message")
     rep.set_defaults(func=_replay)
 
     exp = sub.add_parser("export", help="recordings to a training dataset (episodes, phases, train/test split)",

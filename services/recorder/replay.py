@@ -17,6 +17,7 @@ boundaries do not cost lateness. Each send's lateness is kept for the report.
 from __future__ import annotations
 
 import queue
+import sys
 import threading
 import time
 from array import array
@@ -28,6 +29,7 @@ from services.recorder import keyexpr
 from services.recorder.reader import iter_messages
 
 _END = object()
+READ_AHEAD = 1024  # messages decoded ahead of the sender
 
 
 @dataclass
@@ -68,12 +70,23 @@ class ReplayStats:
                                 "max": round(self.lateness_ms(1.0), 3)}}
 
 
-def _reader(paths: list[Path], out: "queue.Queue", stop: threading.Event, errors: list) -> None:
+def _reader(paths: list[Path], out: "queue.Queue", stop: threading.Event, errors: list,
+            patterns: tuple[str, ...], start_s: float) -> None:
+    base = None
     try:
         for message in iter_messages(paths):
+            if base is None:
+                base = message.log_time + int(start_s * 1e9)
+                out.put(base)
+            if message.log_time < base or (patterns and not keyexpr.matches_any(patterns, message.key)):
+                continue
+            try:
+                item = (message.key, message.log_time, *message.wire())
+            except Exception:
+                item = (message.key, message.log_time, None, None)
             while not stop.is_set():
                 try:
-                    out.put(message, timeout=0.1)
+                    out.put(item, timeout=0.1)
                     break
                 except queue.Full:
                     continue
@@ -108,15 +121,28 @@ def replay(paths: Iterable[Path | str], put: Callable[[str, bytes, bytes | None]
     options = options or ReplayOptions()
     stop = stop or threading.Event()
     paths = [Path(p) for p in paths]
-    patterns = tuple(options.topics)
     stats = ReplayStats()
     started = time.perf_counter()
+    # The reader thread holds the GIL while it parses; a short switch interval lets the
+    # sender take it back within ~1 ms of its due time instead of the default 5 ms.
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    try:
+        _passes(paths, put, options, stop, on_message, stats)
+    finally:
+        sys.setswitchinterval(switch)
+    stats.duration_s = time.perf_counter() - started
+    return stats
+
+
+def _passes(paths, put, options, stop, on_message, stats) -> None:
+    patterns = tuple(options.topics)
     while not stop.is_set():
-        feed: queue.Queue = queue.Queue(maxsize=4096)
+        feed: queue.Queue = queue.Queue(maxsize=READ_AHEAD)
         errors: list = []
         reader_stop = threading.Event()
-        thread = threading.Thread(target=_reader, args=(paths, feed, reader_stop, errors), daemon=True,
-                                  name="replay-reader")
+        thread = threading.Thread(target=_reader, args=(paths, feed, reader_stop, errors, patterns, options.start_s),
+                                  daemon=True, name="replay-reader")
         thread.start()
         base = None
         t0 = 0
@@ -124,25 +150,27 @@ def replay(paths: Iterable[Path | str], put: Callable[[str, bytes, bytes | None]
         try:
             while not stop.is_set():
                 try:
-                    message = feed.get(timeout=0.2)
+                    item = feed.get(timeout=0.2)
                 except queue.Empty:
                     continue
-                if message is _END:
+                if item is _END:
                     break
                 if base is None:
-                    base = message.log_time + int(options.start_s * 1e9)
+                    base = item
+                    # Start the clock once the read-ahead is full: the reader's burst of
+                    # parsing then does not compete with the first sends.
+                    deadline = time.monotonic() + 3.0
+                    while feed.qsize() < feed.maxsize - 1 and thread.is_alive() and time.monotonic() < deadline:
+                        time.sleep(0.01)
                     t0 = time.perf_counter_ns()
-                if message.log_time < base:
                     continue
-                if patterns and not keyexpr.matches_any(patterns, message.key):
-                    continue
-                try:
-                    payload, attachment = message.wire()
-                except Exception:
+                key, log_time, payload, attachment = item
+                if payload is None:
                     stats.bad += 1
                     continue
-                key = keyexpr.with_vehicle(message.key, options.vehicle) if options.vehicle else message.key
-                target = t0 + int((message.log_time - base) / options.speed)
+                if options.vehicle:
+                    key = keyexpr.with_vehicle(key, options.vehicle)
+                target = t0 + int((log_time - base) / options.speed)
                 _wait_until(target, stop)
                 if stop.is_set():
                     break
@@ -162,5 +190,3 @@ def replay(paths: Iterable[Path | str], put: Callable[[str, bytes, bytes | None]
             break
         if options.max_loops is not None and stats.passes >= options.max_loops:
             break
-    stats.duration_s = time.perf_counter() - started
-    return stats
