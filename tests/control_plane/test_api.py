@@ -45,6 +45,7 @@ def test_read_only_calls_need_no_token_and_status_lists_services(plane):
     assert client.get("/mode").json()["mode"] == "pilot"
     assert client.get("/../../docs").status_code == 200
     assert "paths" in client.get("/../../openapi.json").json()
+    assert "operator console" in client.get("/../../").text
 
 
 @pytest.mark.parametrize("method,path,body", [
