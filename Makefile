@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench bench-bus bench-sim bench-loop bench-recorder bench-detector bench-servo clean
+.PHONY: demo test bench bench-bus bench-services bench-sim bench-loop bench-recorder bench-detector bench-servo clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,8 +21,14 @@ test: $(STAMP)
 bench-bus: $(STAMP)
 	@$(PY) bench/bus.py
 
+bench-services: $(STAMP)
+	@$(PY) bench/services.py
+
 clean:
 	rm -rf $(VENV) .pytest_cache
 
 bench-servo: $(STAMP)
 	@$(PY) bench/servo.py
+
+bench-loop: $(STAMP)
+	@$(PY) bench/loop.py
