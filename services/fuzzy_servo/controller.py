@@ -262,7 +262,7 @@ class CaptureController:
         self.rejected: Counter[str] = Counter()
         self.captured = 0
         self.attempts = 0
-        self.transitions: list[tuple[float, str, str, str]] = []   # (t, from, to, why)
+        self.transitions: deque[tuple[float, str, str, str]] = deque(maxlen=500)   # (t, from, to, why)
         self.seabed = SeabedEstimator()
         self.reset()
 

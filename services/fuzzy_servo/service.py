@@ -1,0 +1,187 @@
+"""Fuzzy servo service: wires the capture controller (controller.py) to the bus.
+
+Inputs (explicit policies): the latest ``detector/detections``, the latest
+``vehicle/telemetry`` and the latest ``control/mode``, each with its age on this
+host's clock (a silent source ages even if its stamps lie); ``capture/event``
+as a callback (the capture confirmation).
+
+Outputs: ``cmd/servo`` (Command, source ``servo``) at ``rate_hz`` (20 Hz by
+default) — the controller's command only while the mode is autonomous with the
+fuzzy controller and fresh, neutral otherwise; ``servo/state`` (ServoState:
+phase, target, pixel errors, grid area, captures) at the same rate.
+
+Run alone: ``python -m services.fuzzy_servo.service`` (``trepang run fuzzy_servo``).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+from pydantic import Field
+
+from services.fuzzy_servo.controller import CaptureController, Frame, FuzzyPolicy, ServoConfig, VehicleView
+from services.fuzzy_servo.image_grid import ImageGrid
+from services.fuzzy_servo.rules import RuleSet
+from shared import topics
+from shared.runtime import Service, run_service
+from shared.schemas import BoundingBox, Command, CommandSource, Controller, OperatingMode, ServoState
+from shared.settings import ServiceSettings, write_atomic
+
+
+class FuzzyServoSettings(ServiceSettings):
+    SERVICE_NAME: ClassVar[str] = "fuzzy_servo"
+
+    rate_hz: float = Field(20.0, ge=20.0, le=100.0, description="command and state publication rate (>= 20 Hz)")
+    rules: Path | None = Field(None, description="rule set file (JSON from `trepang servo tune`); "
+                                                 "default: the shipped services/fuzzy_servo/rules/default.json")
+    learning: bool = Field(False, description="refine the rule consequents online by Q-learning (eq. 20-23)")
+    explore: float = Field(0.05, ge=0.0, le=1.0, description="exploration rate of online learning")
+    save_learned_s: float = Field(30.0, gt=0.0, description="with learning on, save the refined rules this often "
+                                                          "to <state_dir>/fuzzy_servo/learned.json")
+    mode_stale_s: float = Field(3.0, gt=0.0, description="a mode older than this is no mode: neutral")
+    telemetry_stale_s: float = Field(1.0, gt=0.0, description="telemetry older than this is not used")
+    detections_stale_s: float = Field(0.6, gt=0.0, description="detections older than this are no detections")
+    lost_timeout_s: float = Field(1.2, gt=0.0, description="target unseen this long: back to search")
+    desired_v: float = Field(0.88, gt=0.0, lt=1.0, description="desired image row of the target, fraction of height")
+
+
+class FuzzyServoService(Service):
+    """IT2 fuzzy visual servo (paper 002 section IV): detections + telemetry -> cmd/servo."""
+
+    Settings = FuzzyServoSettings
+
+    def start(self) -> None:
+        s: FuzzyServoSettings = self.settings
+        self.rules = RuleSet.load_or_default(s.rules)
+        self.policy = FuzzyPolicy(self.rules, learning=s.learning, explore=s.explore)
+        config = ServoConfig(grid=ImageGrid(desired_v=s.desired_v), stale_s=s.detections_stale_s,
+                             lost_timeout_s=s.lost_timeout_s)
+        self.controller = CaptureController(self.policy, config)
+        self._lock = threading.Lock()
+        self._captures_pending = 0
+        self.detections = self.bus.latest(topics.DETECTIONS)
+        self.telemetry = self.bus.latest(topics.TELEMETRY)
+        self.mode = self.bus.latest(topics.MODE)
+        self.bus.subscribe(topics.CAPTURE, self._on_capture)
+        self.cmd_pub = self.bus.publisher(topics.CMD_SERVO)
+        self.state_pub = self.bus.publisher(topics.SERVO_STATE)
+        self.detections_key = self.bus.key(topics.DETECTIONS)
+        self.commands = 0
+        self.active_commands = 0
+        self._reported_rejects: dict[str, int] = {}
+        self.log.info("rule set %r (%d rules), online learning %s", self.rules.name, self.policy.fls.n_rules,
+                      "on" if s.learning else "off")
+
+    def _on_capture(self, event) -> None:
+        with self._lock:
+            self._captures_pending += 1
+
+    def _active(self) -> bool:
+        mode = self.mode.fresh(self.settings.mode_stale_s)
+        return mode is not None and mode.mode is OperatingMode.autonomous and mode.controller is Controller.fuzzy
+
+    def _vehicle(self) -> VehicleView:
+        tele = self.telemetry.fresh(self.settings.telemetry_stale_s)
+        if tele is None:
+            return VehicleView()
+        return VehicleView(tele.depth_m, tele.heading_deg, tele.roll_rad, tele.pitch_rad)
+
+    def step(self, now: float) -> tuple[Command, ServoState]:
+        """One control period: the command and the state to publish."""
+        active = self._active()
+        vehicle = self._vehicle()
+        c = self.controller
+        with self._lock:
+            pending, self._captures_pending = self._captures_pending, 0
+        if not active:
+            c.disable(now)
+            command = Command(source=CommandSource.servo)
+            return command, ServoState(phase="idle", captured=c.captured)
+        c.enable(now, vehicle)
+        for _ in range(pending):
+            c.notify_capture()
+        det, age = self.detections.get_with_age()
+        frame = None
+        if det is not None:
+            frame = Frame(det.boxes, det.width, det.height, now - age, det.seq)
+        out = c.step(now, frame, vehicle)
+        self._report_rejects()
+        axes = out.axes
+        if not np.all(np.isfinite(axes)):  # cannot happen by construction; never send it if it does
+            self.bus.count_drop("fuzzy_servo/output", "non-finite command replaced by neutral")
+            axes = np.zeros(4)
+        command = Command(surge=float(axes[0]), sway=float(axes[1]), heave=float(axes[2]), yaw=float(axes[3]),
+                          pump=bool(out.pump), source=CommandSource.servo)
+        target = None
+        if out.target is not None:
+            t = out.target
+            target = BoundingBox(x_min=t.x_min, y_min=t.y_min, x_max=t.x_max, y_max=t.y_max, label=t.label or "unknown",
+                                 score=min(1.0, max(0.0, t.score)))
+        state = ServoState(phase=out.phase, target=target if out.phase not in ("search", "idle") else None,
+                           error_x_px=None if out.error_px is None else float(out.error_px[0]),
+                           error_y_px=None if out.error_px is None else float(out.error_px[1]),
+                           area=out.area, captured=out.captured)
+        return command, state
+
+    def _report_rejects(self) -> None:
+        for reason, count in self.controller.rejected.items():
+            new = count - self._reported_rejects.get(reason, 0)
+            for _ in range(new):
+                self.bus.count_drop(self.detections_key, reason)
+            self._reported_rejects[reason] = count
+
+    def run(self, stop: threading.Event) -> None:
+        period = 1.0 / self.settings.rate_hz
+        next_tick = time.monotonic()
+        last_save = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            try:
+                command, state = self.step(now)
+                self.cmd_pub.put(command)
+                self.state_pub.put(state)
+                self.commands += 1
+                if state.phase != "idle":
+                    self.active_commands += 1
+            except Exception:
+                self.log.exception("control step failed; publishing neutral")
+                self.cmd_pub.put(Command(source=CommandSource.servo))
+            if self.settings.learning and now - last_save >= self.settings.save_learned_s:
+                self._save_learned()
+                last_save = now
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay < -period:  # fell behind (CPU starved): do not burst to catch up
+                next_tick = time.monotonic()
+                delay = 0.0
+            stop.wait(max(0.0, delay))
+
+    def _save_learned(self) -> None:
+        try:
+            path = Path(self.settings.state_dir) / "fuzzy_servo" / "learned.json"
+            learned = self.policy.learned_rules("learned-online", method="online Q-learning (eq. 20-23)",
+                                                base=self.rules.name, updates=self.policy.learner.updates)
+            write_atomic(path, learned.model_dump_json(indent=2))
+        except Exception:
+            self.log.exception("could not save the learned rules")
+
+    def close(self) -> None:
+        if getattr(self, "policy", None) is not None and self.settings.learning and self.policy.learner.updates:
+            self._save_learned()
+
+    def stats_detail(self) -> dict[str, Any]:
+        if not hasattr(self, "controller"):
+            return {}
+        c = self.controller
+        return {"phase": c.phase, "captured": c.captured, "attempts": c.attempts, "rules": self.rules.name,
+                "learning": self.settings.learning, "commands": self.commands,
+                "active_commands": self.active_commands, "rejected": dict(c.rejected)}
+
+
+if __name__ == "__main__":
+    sys.exit(run_service(FuzzyServoService))
