@@ -1,0 +1,120 @@
+"""The fuzzy servo service on the real bus: a real router, the real service process."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from shared import schemas as s, topics as t
+from tests.helpers import wait_until
+
+
+def boxes_at(u, v, size=30.0, label="sea_urchin"):
+    return [s.BoundingBox(x_min=u - size / 2, y_min=v - size / 2, x_max=u + size / 2, y_max=v + size / 2,
+                          label=label, score=0.9)]
+
+
+class Recorder:
+    def __init__(self):
+        self.items = []
+
+    def __call__(self, msg):
+        self.items.append((time.monotonic(), msg))
+
+    def since(self, t0):
+        return [m for ts, m in self.items if ts >= t0]
+
+
+@pytest.fixture
+def servo(spawn, make_bus, vehicle):
+    proc = spawn(["services.fuzzy_servo.service"], name="fuzzy_servo")
+    bus = make_bus("tester")
+    wait_until(lambda: bus.alive("fuzzy_servo"), 20, message="fuzzy_servo health token")
+    return proc, bus
+
+
+def test_commands_only_in_autonomous_fuzzy_and_neutral_when_detections_stop(servo):
+    proc, bus = servo
+    commands, states, stats = Recorder(), Recorder(), Recorder()
+    bus.subscribe(t.CMD_SERVO, commands)
+    bus.subscribe(t.SERVO_STATE, states)
+    bus.subscribe(t.STATS, stats)
+    mode_pub, tele_pub, det_pub = bus.publisher(t.MODE), bus.publisher(t.TELEMETRY), bus.publisher(t.DETECTIONS)
+    tele = s.Telemetry(link=s.LinkState.up, armed=True, depth_m=5.0, heading_deg=90.0, roll_rad=0.0, pitch_rad=0.0)
+
+    # Pilot mode: the servo publishes neutral, at 20 Hz or more.
+    mode_pub.put(s.ModeState(mode=s.OperatingMode.pilot))
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    time.sleep(2.0)
+    window = commands.since(t0)
+    # 20 Hz nominal; a margin for a 2-core machine shared with other tests
+    assert len(window) >= 2.0 * 15, f"only {len(window)} commands in 2 s"
+    assert all(c.source is s.CommandSource.servo and c.is_neutral() and not c.pump for c in window)
+    assert states.since(t0)[-1].phase == "idle"
+
+    # Autonomous with the fuzzy controller: a target ahead-right is steered towards.
+    def feed(duration, make_boxes, mode=s.OperatingMode.autonomous, controller=s.Controller.fuzzy):
+        end = time.monotonic() + duration
+        seq = 0
+        while time.monotonic() < end:
+            mode_pub.put(s.ModeState(mode=mode, controller=controller))
+            tele_pub.put(tele.model_copy())
+            boxes = make_boxes()
+            if boxes is not None:
+                det_pub.put(s.Detections(image_seq=seq, image_stamp_ns=s.now_ns(), width=640, height=480, boxes=boxes))
+            seq += 1
+            time.sleep(0.1)
+
+    t1 = time.monotonic()
+    feed(1.5, lambda: boxes_at(500, 200))
+    steering = [c for c in commands.since(t1 + 0.5)]
+    assert steering and all(c.yaw > 0.05 and c.surge > 0.05 for c in steering[-10:])
+    state = states.since(t1)[-1]
+    assert state.phase == "approach" and state.target is not None
+    assert state.error_x_px > 100 and state.error_y_px < 0 and state.area
+
+    # Detections stop: once the last one is older than detections_stale_s (0.6 s) the
+    # command is neutral — never the old command — and after the lost timeout, search.
+    t2 = time.monotonic()
+    feed(2.5, lambda: None)
+    timed = [(ts, c) for ts, c in commands.items if ts >= t2]
+    neutral_at = next(ts for ts, c in timed if c.is_neutral())
+    assert neutral_at - t2 < 1.0
+    late = [c for ts, c in timed if ts > t2 + 1.0]
+    assert late and not any(c.yaw == steering[-1].yaw and c.surge == steering[-1].surge for c in late)
+    assert states.since(t2)[-1].phase == "search"
+
+    # Absurd boxes (valid on the wire, nonsense as boxes) and garbage bytes: ignored and counted.
+    t3 = time.monotonic()
+    absurd = [s.BoundingBox(x_min=400, y_min=300, x_max=100, y_max=50, label="scallop", score=0.9),
+              s.BoundingBox(x_min=-9000, y_min=10, x_max=-8000, y_max=60, label="scallop", score=0.9)]
+    feed(1.0, lambda: absurd)
+    for _ in range(5):
+        bus.put_raw(bus.key(t.DETECTIONS), b"\x00garbage{not json")
+    time.sleep(1.5)
+    assert states.since(t3)[-1].phase == "search"
+    key = bus.key(t.DETECTIONS)
+    wait_until(lambda: [st for st in stats.since(t3) if st.service == "fuzzy_servo" and st.dropped.get(key, 0) >= 25],
+               5, message="dropped detections counted in the servo's stats")
+    assert proc.poll() is None
+
+    # Autonomous but with the policy controller, or back to pilot: neutral and idle.
+    t4 = time.monotonic()
+    feed(1.0, lambda: boxes_at(500, 200), controller=s.Controller.policy)
+    assert all(c.is_neutral() for c in commands.since(t4 + 0.3))
+    assert states.since(t4)[-1].phase == "idle"
+
+
+def test_a_bad_rule_set_file_stops_the_service_with_a_clear_error(spawn, tmp_path):
+    bad = tmp_path / "rules.json"
+    bad.write_text(json.dumps({"version": 1, "inputs": [], "consequents": [[0.0]]}))
+    proc = spawn(["services.fuzzy_servo.service"], env={"TREPANG_FUZZY_SERVO_RULES": str(bad)}, name="bad_rules")
+    assert proc.wait(timeout=30) != 0
+    assert "not a valid rule set" in proc.log_path.read_text()
+    missing = spawn(["services.fuzzy_servo.service"], env={"TREPANG_FUZZY_SERVO_RULES": str(tmp_path / "no.json")},
+                    name="missing_rules")
+    assert missing.wait(timeout=30) != 0
+    assert "does not exist" in missing.log_path.read_text()
