@@ -102,6 +102,9 @@ class BusBackend:
 
     def extra_routes(self, app: FastAPI, require_token) -> None:
         """Routes other capabilities add to the control plane (recording, servo state)."""
+        from services.recorder.api_routes import add_routes as add_recording_routes
+
+        add_recording_routes(app, require_token, self.bus)
 
 
 class ControlPlaneService(Service):

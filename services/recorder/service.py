@@ -193,7 +193,7 @@ class RecorderService(Service):
             recording.deadline = time.monotonic() + duration_s if duration_s else None
             self._recording = recording
             self._last = None
-        self.log.info("recording %s to %s", ", ".join(full), path)
+        self.log.info("recording %s to %s", ", ".join(recording.patterns), path)
         self.publish_status()
         return recording
 
