@@ -71,7 +71,7 @@ class GatewaySettings(ServiceSettings):
     autonomous_ardusub_mode: Literal["ALT_HOLD", "STABILIZE", "MANUAL", "POSHOLD"] = Field(
         "ALT_HOLD", description="ArduSub mode in autonomous mode")
     manage_ardusub_mode: bool = Field(True, description="set ArduSub's flight mode to follow Trepang's mode")
-    water: str = Field("fresh", description="water density for pressure depth: fresh (997), sea (1025) or kg/m^3")
+    water: str = Field("sea", description="water density for pressure depth: sea (1025), fresh (997) or kg/m^3")
     surface_pressure_hpa: float = Field(1013.25, gt=500, lt=1200, description=(
         "air pressure at the surface, hPa (pressure depth = (p - this) / (rho g))"))
     depth_gain: float = Field(0.6, gt=0, description="hybrid: heave per metre of depth error")
