@@ -128,6 +128,8 @@ class ServoConfig:
     search_yaw: float = 0.4
     search_leg_s: float = 3.0
     search_turn_deg: float = 75.0
+    search_descend_after_s: float = 8.0
+    search_descend: float = 0.35      # heave while searching with no seabed estimate yet
     rise_m: float = 0.8               # climb after a capture attempt (towards the cruise depth)
     depth_p: float = 1.5
     class_size_m: dict = field(default_factory=lambda: dict(CLASS_SIZE_M))
@@ -555,6 +557,10 @@ class CaptureController:
                 search_depth = min(self.cruise_depth, floor - cfg.mouth_below_center_m - cfg.rise_m)
             err = vehicle.depth_m - search_depth
             heave = float(np.clip(cfg.depth_p * err, 0.0, 0.6)) if err > 0.15 else 0.0
+            if floor is None and now_s - self.phase_since > cfg.search_descend_after_s:
+                # Nothing seen yet: the seabed may be beyond the camera's range. Sink slowly
+                # until organisms come into view (the vehicle rests on sand if it gets there).
+                heave = -cfg.search_descend
         if self.leg_start_s is None:
             self.leg_start_s = now_s
         if now_s - self.leg_start_s < cfg.search_leg_s:
