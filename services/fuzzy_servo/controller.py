@@ -90,6 +90,7 @@ class Frame:
     height: int
     stamp_s: float
     seq: int = 0
+    key: tuple | None = None   # identity of the message (a repeated message is not a new frame)
 
 
 @dataclass
@@ -417,7 +418,7 @@ class CaptureController:
         seen = None
         stale = frame is None or now_s - frame.stamp_s > cfg.stale_s
         if not stale:
-            key = (frame.seq, frame.stamp_s)
+            key = frame.key if frame.key is not None else (frame.seq, frame.stamp_s)
             if key != self.last_frame_key:
                 self.last_frame_key = key
                 fresh = True

@@ -108,7 +108,8 @@ class FuzzyServoService(Service):
         det, age = self.detections.get_with_age()
         frame = None
         if det is not None:
-            frame = Frame(det.boxes, det.width, det.height, now - age, det.seq)
+            frame = Frame(det.boxes, det.width, det.height, now - age, det.seq,
+                          key=(det.detector, det.seq, det.stamp_ns, det.image_seq))
         out = c.step(now, frame, vehicle)
         self._report_rejects()
         axes = out.axes

@@ -201,3 +201,14 @@ def test_proportional_baseline_steers_the_same_way():
     p = ProportionalPolicy()
     surge, sway, heave, yaw = p.act(0.5, -0.5)
     assert surge > 0 and sway > 0 and yaw > 0 and heave < 0
+
+
+def test_a_repeated_message_is_not_a_new_frame():
+    c = controller()
+    f1 = Frame([box(500, 200)], 640, 480, 0.1, 7, key=("det-a", 7))
+    f1_again = Frame([box(500, 200)], 640, 480, 0.1000000001, 7, key=("det-a", 7))
+    assert c.step(0.1, f1, VehicleView(5.0, 90.0, 0.0)).phase == "search"
+    for t in (0.15, 0.2, 0.25):  # the same message read again at 20 Hz does not acquire the target
+        assert c.step(t, f1_again, VehicleView(5.0, 90.0, 0.0)).phase == "search"
+    f2 = Frame([box(500, 200)], 640, 480, 0.3, 8, key=("det-a", 8))
+    assert c.step(0.3, f2, VehicleView(5.0, 90.0, 0.0)).phase == "approach"
