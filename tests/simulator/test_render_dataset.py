@@ -1,0 +1,140 @@
+"""Rendering and projection, and the PASCAL VOC export read back with a standard VOC reader."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from services.simulator.dataset import voc_xml
+from services.simulator.world import World, WorldConfig
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def looking_at_organism(seed: int = 3) -> tuple[World, int]:
+    """A world whose vehicle hovers 1.2 m up, 1.5 m behind organism 0, facing it."""
+    world = World(WorldConfig(seed=seed, currents=False, start_altitude_m=1.2, start_heading_deg=0.0))
+    org = world.scene.organisms
+    target = org.position[0]
+    world.vehicle.state.position = np.array([target[0] - 1.5, target[1], world.scene.floor_depth_m - 1.2])
+    return world, int(org.object_id[0])
+
+
+def test_render_gives_a_640x480_bgr_image_with_truth_boxes():
+    world, object_id = looking_at_organism()
+    image, boxes = world.render()
+    assert image.shape == (480, 640, 3) and image.dtype == np.uint8
+    assert 10 < image.mean() < 200 and image.std() > 3
+    assert object_id in [b.object_id for b in boxes]
+    for b in boxes:
+        assert 0 <= b.x_min < b.x_max <= 640 and 0 <= b.y_min < b.y_max <= 480
+        assert b.label in ("sea_cucumber", "sea_urchin", "scallop")
+
+
+def test_an_organism_projected_from_the_truth_lands_inside_its_box_and_is_drawn_there():
+    world, object_id = looking_at_organism()
+    image, boxes = world.render()
+    box = next(b for b in boxes if b.object_id == object_id)
+    org = world.scene.organisms
+    cam = world.camera
+    r_wc, centre = cam.pose(world.vehicle.state.position, world.vehicle.rotation())
+    point = np.array([[org.position[0, 0], org.position[0, 1], world.scene.floor_depth_m]])
+    u, v = cam.project(cam.world_to_camera(point, r_wc, centre))[0]
+    assert box.x_min <= u <= box.x_max and box.y_min <= v <= box.y_max
+    # the organism is really in the picture: remove it and the pixels inside the box change
+    world.scene.organisms.alive[0] = False
+    world._renderer.remove_organism(0)
+    after, after_boxes = world.render()
+    assert object_id not in [b.object_id for b in after_boxes]
+    x0, y0, x1, y1 = int(box.x_min), int(box.y_min), int(box.x_max) + 1, int(box.y_max) + 1
+    inside = np.abs(image[y0:y1, x0:x1].astype(int) - after[y0:y1, x0:x1].astype(int)).mean()
+    outside = np.abs(image[:40].astype(int) - after[:40].astype(int)).mean()
+    assert inside > outside + 3, (inside, outside)
+
+
+def test_rendering_is_deterministic_and_the_down_camera_works():
+    a = World(WorldConfig(seed=8, down_camera=True))
+    b = World(WorldConfig(seed=8, down_camera=True))
+    for w in (a, b):
+        w.step(0.5)
+    assert np.array_equal(a.render()[0], b.render()[0])
+    down, _ = a.render("down")
+    assert down.shape == (480, 640, 3)
+    with pytest.raises(RuntimeError):
+        World(WorldConfig(seed=8, camera=False)).render()
+    with pytest.raises(ValueError):
+        World(WorldConfig(seed=8, camera=False)).truth_boxes("down")
+
+
+def test_voc_xml_round_trips_through_torchvision_voc_reader():
+    from torchvision.datasets import VOCDetection
+
+    world, _ = looking_at_organism()
+    _, boxes = world.render()
+    assert boxes
+    tree = ET.fromstring(voc_xml("x", 640, 480, boxes))
+    parsed = VOCDetection.parse_voc_xml(tree)["annotation"]
+    assert parsed["size"] == {"width": "640", "height": "480", "depth": "3"}
+    objects = parsed["object"]
+    assert len(objects) == len(boxes)
+    for obj, truth in zip(objects, boxes):
+        bb = obj["bndbox"]
+        assert obj["name"] == truth.label
+        # VOC: 1-based inclusive; xmin - 1 recovers the 0-based box within a pixel
+        assert abs(int(bb["xmin"]) - 1 - truth.x_min) <= 1 and abs(int(bb["xmax"]) - truth.x_max) <= 1
+        assert abs(int(bb["ymin"]) - 1 - truth.y_min) <= 1 and abs(int(bb["ymax"]) - truth.y_max) <= 1
+
+
+def _export(out: Path, seed: int) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "shared.cli", "sim", "dataset", "--out", str(out), "--images", "12",
+                           "--seed", str(seed), "--images-per-scene", "6"], cwd=REPO, capture_output=True,
+                          text=True, timeout=240)
+
+
+def test_dataset_export_is_a_voc_folder_with_matching_boxes(tmp_path):
+    from torchvision.datasets import VOCDetection
+
+    out = tmp_path / "voc"
+    result = _export(out, 4)
+    assert result.returncode == 0, result.stderr
+    ids = sorted(p.stem for p in (out / "JPEGImages").glob("*.jpg"))
+    assert len(ids) == 12
+    assert sorted(p.stem for p in (out / "Annotations").glob("*.xml")) == ids
+    splits = {name: (out / "ImageSets" / "Main" / f"{name}.txt").read_text().split() for name in ("train", "val", "test")}
+    assert sorted(splits["train"] + splits["val"] + splits["test"]) == ids
+    summary = json.loads((out / "dataset.json").read_text())
+    counts = {"sea_cucumber": 0, "sea_urchin": 0, "scallop": 0}
+    for image_id in ids:
+        image = cv2.imread(str(out / "JPEGImages" / f"{image_id}.jpg"))
+        assert image.shape == (480, 640, 3)
+        ann = VOCDetection.parse_voc_xml(ET.parse(out / "Annotations" / f"{image_id}.xml").getroot())
+        objects = ann["annotation"].get("object", [])
+        for obj in objects:
+            counts[obj["name"]] += 1
+            bb = {k: int(v) for k, v in obj["bndbox"].items()}
+            assert 1 <= bb["xmin"] <= bb["xmax"] <= 640 and 1 <= bb["ymin"] <= bb["ymax"] <= 480
+    assert counts == summary["objects"] and sum(counts.values()) >= 12
+    # same seed -> the same bytes
+    again = tmp_path / "again"
+    assert _export(again, 4).returncode == 0
+    first = ids[5]
+    assert (again / "JPEGImages" / f"{first}.jpg").read_bytes() == (out / "JPEGImages" / f"{first}.jpg").read_bytes()
+
+
+def test_dataset_export_refuses_bad_arguments_clearly(tmp_path):
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("keep me")
+    result = subprocess.run([sys.executable, "-m", "shared.cli", "sim", "dataset", "--out", str(tmp_path / "full"),
+                             "--images", "2"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "not empty" in result.stderr
+    result = subprocess.run([sys.executable, "-m", "shared.cli", "sim", "dataset", "--out", str(tmp_path / "o"),
+                             "--images", "2", "--split", "a,b"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "--split" in result.stderr
+    assert (tmp_path / "full" / "x").read_text() == "keep me"
