@@ -236,8 +236,11 @@ class MavlinkLink:
                     backoff = 0.2
                 except Exception as exc:  # refused, no such device: retry with backoff
                     self.stats["connect_failures"] += 1
-                    if self.stats["connect_failures"] in (1, 10) or self.stats["connect_failures"] % 100 == 0:
-                        log.warning("cannot open %s: %s (retrying)", self.connection, exc)
+                    failures = self.stats["connect_failures"]
+                    if failures == 1:  # the vehicle may simply not be up yet
+                        log.info("cannot open %s yet: %s (retrying)", self.connection, exc)
+                    elif failures == 10 or failures % 100 == 0:
+                        log.warning("still cannot open %s after %d attempts: %s", self.connection, failures, exc)
                     self._stop.wait(backoff)
                     backoff = min(backoff * 2, 2.0)
                 continue

@@ -160,3 +160,40 @@ def test_second_source_warns_once_per_source_and_ignores_our_own():
     assert det.observe("MANUAL_CONTROL", 254, 1, 1.0) is None
     assert det.observe("RC_CHANNELS_OVERRIDE", 254, 1, 1.0)
     assert det.observe("MANUAL_CONTROL", 254, 1, 6.0)
+
+
+# ---------------------------------------------------------------------- vehicle state
+
+def _msg(kind, system=1, **fields):
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    cls = getattr(mavlink2, f"MAVLink_{kind.lower()}_message")
+    msg = cls(**fields)
+    msg._header = mavlink2.MAVLink_header(msg.id, srcSystem=system, srcComponent=1)
+    return msg
+
+
+def test_depth_from_pressure_until_the_estimator_has_an_origin():
+    from services.vehicle_gateway.vehicle_state import VehicleState
+
+    v = VehicleState(water_density=1025.0)
+    v.update(_msg("HEARTBEAT", type=12, autopilot=3, base_mode=128 | 1, custom_mode=2, system_status=5,
+                  mavlink_version=3))
+    assert v.armed and v.ardusub_mode == "ALT_HOLD" and v.system_status == "CRITICAL"
+    # the EKF without origin reports altitude 0 at 3 m: the pressure sensor wins
+    v.update(_msg("VFR_HUD", airspeed=0, groundspeed=0, heading=90, throttle=50, alt=0.0, climb=0))
+    v.update(_msg("SCALED_PRESSURE2", time_boot_ms=1, press_abs=1013.25 + 1025 * 9.80665 * 3 / 100,
+                  press_diff=0, temperature=1200))
+    depth, source = v.depth
+    assert source == "pressure" and depth == pytest.approx(3.0, abs=0.01)
+    v.update(_msg("GLOBAL_POSITION_INT", time_boot_ms=2, lat=0, lon=0, alt=-3100, relative_alt=-3100,
+                  vx=0, vy=0, vz=0, hdg=9000))
+    assert v.depth == (pytest.approx(3.1), "altitude")
+    # another system's telemetry is not this vehicle's
+    assert not v.update(_msg("ATTITUDE", system=42, time_boot_ms=3, roll=1, pitch=0, yaw=0, rollspeed=0,
+                             pitchspeed=0, yawspeed=0))
+    assert v.update(_msg("ATTITUDE", time_boot_ms=3, roll=0.1, pitch=0, yaw=-math.pi / 2, rollspeed=0,
+                         pitchspeed=0, yawspeed=0))
+    assert v.heading_deg == pytest.approx(270.0)
+    assert not v.update(_msg("ATTITUDE", time_boot_ms=4, roll=float("nan"), pitch=0, yaw=0, rollspeed=0,
+                             pitchspeed=0, yawspeed=0)) and v.bad_values == 1
