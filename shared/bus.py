@@ -359,9 +359,13 @@ class Bus:
     def publish(self, topic: t.Topic, msg: BaseModel, *suffix: str) -> None:
         self.publisher(topic, *suffix).put(msg)
 
-    def put_raw(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
-        """Publish bytes exactly as given (replay). Bypasses schemas on purpose."""
-        self.session.put(key, payload, attachment=attachment)
+    def put_raw(self, key: str, payload: bytes, attachment: bytes | None = None, block: bool = False) -> None:
+        """Publish bytes exactly as given (replay). Bypasses schemas on purpose.
+        ``block=True`` waits for room on a congested link instead of dropping (replay wants every message)."""
+        if block:
+            self.session.put(key, payload, attachment=attachment, congestion_control=zenoh.CongestionControl.BLOCK)
+        else:
+            self.session.put(key, payload, attachment=attachment)
 
     # ------------------------------------------------------------------ subscribe
     def _decoder(self, topic: t.Topic, deliver: Callable[..., None]) -> Callable[[Any], None]:
