@@ -32,3 +32,6 @@ bench-servo: $(STAMP)
 
 bench-loop: $(STAMP)
 	@$(PY) bench/loop.py
+
+bench-recorder: $(STAMP)
+	@$(PY) bench/recorder.py

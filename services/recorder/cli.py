@@ -166,7 +166,10 @@ def _replay(args: argparse.Namespace) -> int:
     print(f"replaying {', '.join(args.files)} at x{args.speed:g}" + (" (looped)" if args.loop else "")
           + (f" onto vehicle {args.vehicle}" if args.vehicle else ""), file=sys.stderr)
     try:
-        stats = replay(args.files, bus.put_raw, options, stop)
+        def put(key: str, payload: bytes, attachment: bytes | None) -> None:
+            bus.put_raw(key, payload, attachment, block=True)  # replay wants every message, never a drop
+
+        stats = replay(args.files, put, options, stop)
     except RecordingReadError as exc:
         print(f"trepang replay: {exc}", file=sys.stderr)
         return 1

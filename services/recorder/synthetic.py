@@ -40,6 +40,8 @@ class Rates:
     width: int = 640
     height: int = 480
     jpeg_quality: int = 80
+    variants: int = 8          # distinct camera frames, cycled
+    sensor_noise: float = 0.0  # per-frame noise (grey levels, std): makes frames as incompressible as real ones
 
 
 def phase_at(t_s: float, episode_s: float) -> tuple[int, str, float]:
@@ -52,7 +54,8 @@ def phase_at(t_s: float, episode_s: float) -> tuple[int, str, float]:
 class Scene:
     """Pre-rendered JPEG frames of a sandy seabed with a sea cucumber at a moving position."""
 
-    def __init__(self, rates: Rates, variants: int = 8, seed: int = 0) -> None:
+    def __init__(self, rates: Rates, variants: int | None = None, seed: int = 0) -> None:
+        variants = variants or rates.variants
         rng = np.random.default_rng(seed)
         h, w = rates.height, rates.width
         base = np.zeros((h, w, 3), np.uint8)
@@ -67,6 +70,9 @@ class Scene:
             ax, ay = w // 10, h // 16
             cv2.ellipse(img, (cx, cy), (ax, ay), 15.0 * i, 0, 360, (30, 40, 90), -1)
             cv2.putText(img, f"frame variant {i}", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2)
+            if rates.sensor_noise > 0:
+                noise = rng.normal(0, rates.sensor_noise, img.shape)
+                img = np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
             ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, rates.jpeg_quality])
             assert ok
             self.frames.append(jpg.tobytes())
@@ -88,11 +94,12 @@ def run(publish: Publish, publish_image: PublishImage, duration_s: float, episod
     rates = rates or Rates()
     stop = stop or threading.Event()
     scene = Scene(rates)
-    periods = {"camera": 1 / rates.camera_hz, "gaze": 1 / rates.gaze_hz, "telemetry": 1 / rates.telemetry_hz,
-               "pilot": 1 / rates.pilot_hz, "detections": 1 / rates.detections_hz, "extra": 0.1}
+    hz = {"camera": rates.camera_hz, "gaze": rates.gaze_hz, "telemetry": rates.telemetry_hz,
+          "pilot": rates.pilot_hz, "detections": rates.detections_hz, "extra": 10.0 if extra is not None else 0.0}
+    periods = {name: 1.0 / rate for name, rate in hz.items() if rate > 0}
     start = time.monotonic()
     due = {name: start for name in periods}
-    counts = {name: 0 for name in periods} | {"capture": 0}
+    counts = {name: 0 for name in hz} | {"capture": 0}
     captured = -1
     frame_seq = 0
     while not stop.is_set():
@@ -141,7 +148,8 @@ def run(publish: Publish, publish_image: PublishImage, duration_s: float, episod
                 boxes = [BoundingBox(x_min=x0, y_min=y0, x_max=x1, y_max=y1, label="sea_cucumber", score=0.9)]
             publish(t.DETECTIONS, Detections(image_seq=frame_seq, image_stamp_ns=time.time_ns(), width=rates.width,
                                              height=rates.height, boxes=boxes))
-        elif name == "extra" and extra is not None:
+        elif name == "extra":
+            assert extra is not None
             extra(t_s)
         counts[name] += 1
         due[name] = when + periods[name]
