@@ -190,3 +190,46 @@ def test_gcs_passthrough_forwards_both_ways_and_blocks_a_second_pilot(peer):
     finally:
         link.stop()
         gcs.close()
+
+
+def test_serial_device_link_over_a_pty():
+    """A serial vehicle (/dev/ttyACM0 on a real ROV): a pseudo-terminal pair stands in for the cable."""
+    import os
+    import threading
+
+    master, slave = os.openpty()
+    device = os.ttyname(slave)
+    vehicle = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    stop = threading.Event()
+    received = bytearray()
+
+    def autopilot():
+        while not stop.is_set():
+            beat = mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_SUBMARINE, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                      0, 19, mavlink2.MAV_STATE_STANDBY, 3)
+            os.write(master, b"\x00noise\xff" + bytes(beat.pack(vehicle)))
+            import select as _select
+            while _select.select([master], [], [], 0)[0]:
+                received.extend(os.read(master, 4096))
+            stop.wait(0.25)
+
+    thread = threading.Thread(target=autopilot, daemon=True)
+    thread.start()
+    link = make_link(device, baud=57600)
+    try:
+        wait_until(lambda: link.state() == "up", 5, message="serial link up")
+        link.send_manual_control(ManualControl(100, 0, 500, 0))
+        def manual_controls():
+            parser = mavlink2.MAVLink(None)
+            parser.robust_parsing = True
+            return [m for m in parser.parse_buffer(bytes(received)) or [] if m.get_type() == "MANUAL_CONTROL"]
+
+        sent = wait_until(manual_controls, 3, message="MANUAL_CONTROL on the serial line")
+        assert sent[0].x == 100 and sent[0].get_srcSystem() == 255
+        assert link.stats["bad_bytes"] > 0
+    finally:
+        stop.set()
+        thread.join(timeout=1)
+        link.stop()
+        os.close(master)
+        os.close(slave)
