@@ -35,3 +35,6 @@ bench-loop: $(STAMP)
 
 bench-recorder: $(STAMP)
 	@$(PY) bench/recorder.py
+
+bench-sim: $(STAMP)
+	@$(PY) bench/sim.py

@@ -10,8 +10,9 @@ that depth, ``E0_c exp(-K_c d)``, modulated by caustics near the surface, plus t
 vehicle's spotlights, ``S_c cone(theta) exp(-beta_c r) / r^2`` (light travels out and
 back). B_c is the veiling light (water colour); the lamps add a forward-lit haze near
 the camera. Then vignetting, marine snow (particles lit by the lamps), sensor noise
-(Gaussian, scaled with brightness as shot noise is) and a slight blur (forward
-scattering and the optics).
+(Gaussian) and blur: the texture level is chosen one notch coarser than the pixel
+footprint (a defocus-like softness at no cost), plus an optional Gaussian blur for
+strong forward scattering (``blur`` > 1 px, randomised in the dataset).
 
 How it stays fast: the seabed is a plane, so the textured floor is one
 ``cv2.warpPerspective`` of a texture pyramid level chosen by the ground sample
@@ -54,7 +55,7 @@ class WaterStyle:
     caustics: float = 0.5                                        # strength at the surface
     snow: int = 120                                              # marine-snow particles around the camera
     noise: float = 2.5                                           # sensor noise, 8-bit levels at mid grey
-    blur: float = 0.7                                            # Gaussian sigma, px (0: none)
+    blur: float = 0.0                                            # extra Gaussian blur, px (applied above 1.0)
     exposure: float = 1.0
 
 
@@ -73,7 +74,7 @@ def random_style(rng: np.random.Generator) -> WaterStyle:
         caustics=float(rng.uniform(0.0, 0.8)),
         snow=int(rng.integers(0, 300)),
         noise=float(rng.uniform(1.0, 6.0)),
-        blur=float(rng.uniform(0.0, 1.4)),
+        blur=float(rng.uniform(0.0, 1.8)),
         exposure=float(rng.uniform(0.8, 1.25)),
     )
 
@@ -349,7 +350,7 @@ class Renderer:
         # matching its pixel footprint (far bands read a small level: sharp enough and cache-friendly)
         tex = np.empty((h, w, 3), np.uint8)
         range_rows = np.where(hit, rng_m, np.nan).reshape(gh, gw)
-        bands = 3
+        bands = 2
         for band in range(bands):
             y0, y1 = band * h // bands, (band + 1) * h // bands
             rows = range_rows[y0 // step:max(y0 // step + 1, y1 // step)]
@@ -363,8 +364,11 @@ class Renderer:
             hmat = camera.floor_homography(r_wc, centre, floor, (self.origin[0] + 0.5 * (res - self.res),
                                                                  self.origin[1] + 0.5 * (res - self.res)), res)
             shift_rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+            # bilinear where the floor is near and magnified; nearest in the far, minified band
+            # (3x cheaper, and its aliasing drowns in the haze there)
+            interp = cv2.INTER_LINEAR if (band == bands - 1 or level == 0) else cv2.INTER_NEAREST
             cv2.warpPerspective(self.levels[level], shift_rows @ hmat, (w, y1 - y0), dst=tex[y0:y1],
-                                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
+                                flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
         img = cv2.multiply(tex, gain_img, scale=1.0 / 64.0)
         cv2.add(img, offset_img, img)
         if self.quality == "full":
@@ -385,8 +389,9 @@ class Renderer:
                 cv2.add(img, pos, img)
                 cv2.subtract(img, neg, img)
         out = img
-        if self.quality == "full" and s.blur > 0.05:
-            out = cv2.GaussianBlur(out, (3, 3), s.blur)
+        if self.quality == "full" and s.blur > 1.0:
+            # strong forward scattering / defocus; mild blur comes from the texture level bias
+            out = cv2.GaussianBlur(out, (3, 3), s.blur - 0.5)
         self._frame += 1
         return out
 
