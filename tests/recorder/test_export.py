@@ -1,0 +1,111 @@
+"""Export rules on recordings written directly (no bus): labels file, servo phases, no gaze, no capture."""
+
+import json
+
+import numpy as np
+import pytest
+
+from services.recorder import dataset as ds
+from services.recorder.export import ExportError, ExportOptions, export
+from services.recorder.synthetic import Rates, Scene
+from services.recorder.writer import McapRecorder, RecorderConfig
+from shared import schemas as s, topics as t
+
+V = "rov7"
+T0 = 1_800_000_000_000_000_000
+MS = 1_000_000
+
+
+@pytest.fixture(scope="module")
+def jpeg() -> bytes:
+    return Scene(Rates(width=160, height=120), variants=1).frames[0]
+
+
+def write(path, jpeg, seconds=6.0, gaze=True, captures=(), servo=None, camera_gap=None):
+    rec = McapRecorder(RecorderConfig(path=path, metadata={"vehicle": V, "recording_id": path.stem}))
+    rec.start()
+    header = s.ImageHeader(width=160, height=120)
+    events = []
+    for ms in range(0, int(seconds * 1000)):
+        ns = T0 + ms * MS
+        if ms % 33 == 0 and not (camera_gap and camera_gap[0] <= ms / 1000 < camera_gap[1]):
+            events.append((ns, t.CAMERA_FORWARD.key(V), jpeg, header.model_copy(update={"stamp_ns": ns})
+                           .model_dump_json().encode()))
+        if ms % 20 == 0:
+            events.append((ns, t.TELEMETRY.key(V), s.Telemetry(depth_m=ms / 1000, stamp_ns=ns).model_dump_json()
+                           .encode(), None))
+        if ms % 40 == 0:
+            events.append((ns, t.CMD_PILOT.key(V), s.Command(surge=0.5, heave=-0.5 if ms > 4000 else 0.0,
+                                                             stamp_ns=ns).model_dump_json().encode(), None))
+        if gaze and ms % 11 == 0:
+            events.append((ns, t.GAZE_SAMPLE.key(V), s.GazeSample(u=0.25, v=0.75, valid=ms % 2 == 0, stamp_ns=ns)
+                           .model_dump_json().encode(), None))
+        if servo and ms % 100 == 0:
+            phase = servo(ms / 1000)
+            events.append((ns, t.SERVO_STATE.key(V), s.ServoState(phase=phase, stamp_ns=ns).model_dump_json()
+                           .encode(), None))
+        if ms / 1000 in captures:
+            events.append((ns, t.CAPTURE.key(V), s.CaptureEvent(label="scallop").model_dump_json().encode(), None))
+    for ns, key, payload, attachment in events:
+        rec.add(key, payload, attachment, received_ns=ns)
+    rec.stop()
+    return path
+
+
+def test_labels_file_sets_episodes_and_phases(tmp_path, jpeg):
+    rec = write(tmp_path / "a.mcap", jpeg)
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps({"version": 1, "episodes": [
+        {"file": "a.mcap", "start_s": 0.5, "end_s": 2.5, "approaching_s": 1.0, "landing_s": 2.0},
+        {"file": "a.mcap", "start_s": 3.0, "end_s": 5.5, "success": False},
+        {"file": "other.mcap", "start_s": 0.0, "end_s": 1.0}]}))
+    info = export([rec], tmp_path / "ds", ExportOptions(labels=labels, test_fraction=0.0, progress=False, fps=10))
+    assert info["total_episodes"] == 2 and info["splits"] == {"train": "0:2"}
+    episodes = ds.read_episodes(tmp_path / "ds")
+    assert [e["phase_source"] for e in episodes] == ["labels", "labels"]
+    assert [e["success"] for e in episodes] == [True, False]
+    first = ds.load_episode(tmp_path / "ds", 0)
+    assert len(first["phase"]) == 21  # 0.5 .. 2.5 s at 10 fps
+    assert list(first["phase"][:5]) == [0] * 5 and list(first["phase"][-6:]) == [2] * 6
+    second = ds.load_episode(tmp_path / "ds", 1)
+    assert set(second["phase"]) == {1}  # no approaching_s: approaching from the start
+    # depth follows the recording (depth_m = seconds)
+    assert np.allclose(first["observation.depth"][:, 0], np.arange(0.5, 2.55, 0.1), atol=0.021)
+    # gaze: the last valid sample at most 0.1 s old
+    assert np.all(first["observation.gaze"][first["observation.gaze_valid"][:, 0] > 0] == [0.25, 0.75])
+
+
+def test_servo_phases_captures_and_missing_streams(tmp_path, jpeg):
+    def servo(ts):
+        return "search" if ts % 3 < 1 else "approach" if ts % 3 < 2 else "absorb"
+
+    rec = write(tmp_path / "b.mcap", jpeg, gaze=False, captures=(3.0,), servo=servo, camera_gap=(1.0, 1.5))
+    info = export([rec], tmp_path / "ds", ExportOptions(progress=False, keep_incomplete=True, seed=3))
+    assert "observation.gaze" not in info["features"] and info["gaze_path"] is None
+    assert info["total_episodes"] == 2 and info["splits"] == {"train": "0:1", "test": "1:2"}
+    episodes = ds.read_episodes(tmp_path / "ds")
+    by_success = {e["success"]: e for e in episodes}
+    assert by_success[True]["phase_source"] == "servo_state"
+    assert 7 <= by_success[True]["skipped_ticks"]["no_image"] <= 10  # 0.5 s gap, frames held 0.25 s
+    ep = ds.load_episode(tmp_path / "ds", by_success[True]["episode_index"])
+    assert set(np.unique(ep["phase"])) == {0, 1, 2} and np.all(np.diff(ep["phase"]) >= 0)
+    assert ep["next.done"][-1] and not ep["next.done"][:-1].any()
+    # --phases keeps only what is asked
+    info = export([rec], tmp_path / "ds2", ExportOptions(progress=False, phases=("approaching", "landing")))
+    ep = ds.load_episode(tmp_path / "ds2", 0)
+    assert 0 not in ep["phase"] and info["exported_phases"] == ["approaching", "landing"]
+
+
+def test_no_capture_is_one_unsuccessful_episode_and_errors_are_clear(tmp_path, jpeg):
+    rec = write(tmp_path / "c.mcap", jpeg, seconds=3.0)
+    export([rec], tmp_path / "ds", ExportOptions(progress=False))
+    (episode,) = ds.read_episodes(tmp_path / "ds")
+    assert episode["success"] is False and episode["phase_source"] == "heuristic"
+    with pytest.raises(ExportError, match="not empty"):
+        export([rec], tmp_path / "ds", ExportOptions(progress=False))
+    with pytest.raises(ExportError, match="no camera/down"):
+        export([rec], tmp_path / "ds3", ExportOptions(progress=False, camera="down"))
+    with pytest.raises(ValueError, match="unknown phase"):
+        ExportOptions(phases=("flying",))
+    with pytest.raises(ds.DatasetError, match="not a Trepang dataset"):
+        ds.read_info(tmp_path)
