@@ -114,6 +114,17 @@ def test_autonomous_uses_the_selected_controller():
     assert d.source == "servo" and d.command.surge == 0.3 and d.command.heave == -0.2
 
 
+def test_autonomous_policy_controller_reads_cmd_policy_only():
+    arb = Arbiter()
+    arb.follow(state("autonomous", 4, controller=Controller.policy), 0.0, True)
+    servo_only = inputs(servo=Command(surge=0.9))
+    d = arb.step(0.1, servo_only)
+    assert d.command.is_neutral() and d.failsafe == "policy_silent"
+    servo_only.commands["policy"] = (Command(yaw=-0.4, source="policy"), 0.02)
+    d = arb.step(0.14, servo_only)
+    assert d.source == "policy" and d.command.yaw == -0.4 and d.command.surge == 0.0
+
+
 def test_autonomous_pilot_override_hands_back_at_once():
     arb = Arbiter()
     arb.follow(state("autonomous", 3), 0.0, True)
