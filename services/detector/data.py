@@ -180,7 +180,9 @@ def random_crop_resize(image: np.ndarray, boxes: np.ndarray, labels: np.ndarray,
 
 
 def augment(image: np.ndarray, boxes: np.ndarray, labels: np.ndarray, cfg: AugmentConfig,
-            rng: random.Random) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            rng: random.Random, colour: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Crop-resize, flips and (unless ``colour`` is False: the caller jitters the
+    smaller, network-sized image itself) the photometric jitter."""
     if rng.random() < cfg.crop_prob:
         image, boxes, labels = random_crop_resize(image, boxes, labels, cfg, rng)
     h, w = image.shape[:2]
@@ -191,7 +193,9 @@ def augment(image: np.ndarray, boxes: np.ndarray, labels: np.ndarray, cfg: Augme
     if cfg.vflip and rng.random() < 0.5:
         image = image[::-1]
         boxes[:, [1, 3]] = h - boxes[:, [3, 1]]
-    image = photometric(np.ascontiguousarray(image), cfg, rng)
+    image = np.ascontiguousarray(image)
+    if colour:
+        image = photometric(image, cfg, rng)
     return image, boxes, labels
 
 
@@ -215,6 +219,7 @@ class VOCDataset:
     augment_cfg: AugmentConfig | None = None
     seed: int = 0
     skipped: collections.Counter = field(default_factory=collections.Counter)
+    colour_jitter: bool = True     # False: the training pipeline jitters after downscaling
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -250,7 +255,8 @@ class VOCDataset:
             # Difficult objects are not trained on (VOC convention); dropping them first
             # keeps the augmentation's box bookkeeping simple.
             keep = ~difficult
-            image, boxes, labels = augment(image, boxes[keep], labels[keep], self.augment_cfg, self._rng)
+            image, boxes, labels = augment(image, boxes[keep], labels[keep], self.augment_cfg, self._rng,
+                                           self.colour_jitter)
             difficult = np.zeros(len(boxes), bool)
         return Sample(image, boxes.astype(np.float32), labels.astype(np.int64), difficult, ann.image_id)
 

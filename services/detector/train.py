@@ -35,7 +35,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
-from services.detector.data import AugmentConfig, VOCDataset
+from services.detector.data import AugmentConfig, VOCDataset, photometric
 from services.detector.inference import PAD, load_checkpoint, save_checkpoint
 from services.detector.models import MEAN, STD, ModelConfig, build_model
 
@@ -56,7 +56,8 @@ class TrainConfig:
     seed: int = 0
     eval_every: int = 5                # epochs
     eval_limit: int = 200              # validation images per periodic evaluation
-    max_minutes: float = 0.0           # 0 = no limit
+    max_minutes: float = 0.0           # 0 = no limit; the cosine schedule then runs on elapsed time
+    train_limit: int = 0               # use only the first N training images (0 = all)
     workers: int = 0
     threads: int = 0                   # torch CPU threads (0 = torch's default)
     device: str = "auto"
@@ -91,6 +92,8 @@ class TensorDataset(Dataset):
 
     def __init__(self, voc: VOCDataset, scale: float) -> None:
         self.voc, self.scale = voc, scale
+        # Colour jitter after downscaling: the same jitter on a quarter of the pixels.
+        voc.colour_jitter = False
         self.mean = np.asarray(MEAN, np.float32) * 255
         self.std = np.asarray(STD, np.float32) * 255
 
@@ -101,7 +104,9 @@ class TensorDataset(Dataset):
         s = self.voc[index]
         h, w = s.image.shape[:2]
         nw, nh = int(round(w * self.scale)), int(round(h * self.scale))
-        image = cv2.resize(s.image, (nw, nh), interpolation=cv2.INTER_AREA)
+        image = cv2.resize(s.image, (nw, nh), interpolation=cv2.INTER_AREA) if (nw, nh) != (w, h) else s.image
+        if self.voc.augment_cfg is not None:
+            image = photometric(image, self.voc.augment_cfg, self.voc._rng)
         x = torch.from_numpy(((image.astype(np.float32) - self.mean) / self.std)).permute(2, 0, 1)
         boxes = torch.from_numpy(s.boxes * np.float32(nw / w)).reshape(-1, 4)
         boxes[:, 1::2] = torch.from_numpy(s.boxes[:, 1::2] * np.float32(nh / h)).reshape(-1, 2)
@@ -178,10 +183,13 @@ def _subset(voc: VOCDataset, limit: int) -> VOCDataset:
     return sub
 
 
-def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
+def lr_at(step: int, total: int, cfg: TrainConfig, time_fraction: float = 0.0) -> float:
+    """Linear warm-up, then cosine decay to 2 % over the run. Under a time budget the
+    progress is the larger of the step and the time fraction, so a run cut by
+    ``max_minutes`` still ends at a low learning rate."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
-    progress = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+    progress = max(time_fraction, (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
@@ -208,6 +216,9 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
         raise ValueError("no training data: give --data VOC_DIR (make one with `trepang detector dataset`)")
     augment_cfg = AugmentConfig(**cfg.augment)
     train_voc = VOCDataset(Path(cfg.data), cfg.train_split, tuple(model_cfg.classes), augment_cfg, cfg.seed)
+    if cfg.train_limit and len(train_voc) > cfg.train_limit:
+        train_voc.ids = train_voc.ids[: cfg.train_limit]
+        train_voc.annotations = train_voc.annotations[: cfg.train_limit]
     val_voc = _subset(VOCDataset(Path(cfg.data), cfg.val_split, tuple(model_cfg.classes)), cfg.eval_limit)
     model = build_model(model_cfg).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -264,7 +275,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                    disable=not progress or rank != 0, leave=False)
         for images, targets in bar:
             for g in optimizer.param_groups:
-                g["lr"] = lr_at(step, total_steps, cfg)
+                g["lr"] = lr_at(step, total_steps, cfg, (time.monotonic() - t0) / (cfg.max_minutes * 60)
+                                if cfg.max_minutes > 0 else 0.0)
             images = images.to(device, non_blocking=True)
             with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
                 losses = net(images, targets)

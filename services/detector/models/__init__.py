@@ -35,6 +35,7 @@ class ModelConfig:
     input_scale: float = 0.5           # frames are scaled by this before the network (640x480 -> 320x240)
     backbone: str = "resnet18"         # R-FCN only
     widths: list[int] = field(default_factory=lambda: [24, 48, 96, 160])   # CenterNet only
+    blocks: list[int] = field(default_factory=lambda: [1, 1, 1])           # CenterNet residual blocks per stage
     head_channels: int = 64
     score_threshold: float = 0.05
     max_detections: int = 100
@@ -88,7 +89,8 @@ def build_model(cfg: ModelConfig) -> nn.Module:
     if cfg.arch == "centernet":
         from services.detector.models.centernet import CenterNet
 
-        return CenterNet(n, tuple(cfg.widths), cfg.head_channels, cfg.score_threshold, cfg.max_detections)
+        return CenterNet(n, tuple(cfg.widths), cfg.head_channels, cfg.score_threshold, cfg.max_detections,
+                         tuple(cfg.blocks))
     if cfg.arch in ("rfcn", "rfcn_improved"):
         from services.detector.models.rfcn import IMPROVED_ANCHORS, PLAIN_ANCHORS, RFCN
 

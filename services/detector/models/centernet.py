@@ -9,7 +9,9 @@ per output cell,
 * a heatmap per class (sigmoid), trained with the penalty-reduced focal loss
   against Gaussian peaks at the box centres (radius from the box size, as in
   CornerNet's ``gaussian_radius``);
-* the box width and height in input pixels (L1, weight 0.1 as in CenterNet);
+* the box width and height as ``log(size / stride)`` (L1, weight 1). CenterNet
+  regresses raw pixels with weight 0.1; the log form treats a 3-pixel error on
+  a 10-pixel urchin as the big error it is, and converges faster on small sets;
 * the sub-cell centre offset (L1).
 
 Decoding keeps 3x3 local maxima of the heatmap (the network's NMS), the top
@@ -41,15 +43,16 @@ class Residual(nn.Module):
 
 
 class LightBackbone(nn.Module):
-    """Stem at stride 2, then stages at strides 4, 8, 16 (one residual block each)."""
+    """Stem at stride 2, then stages at strides 4, 8, 16: a strided 3x3 conv and
+    ``blocks[i]`` residual blocks each (few at high resolution, where they cost most)."""
 
-    def __init__(self, widths: tuple[int, int, int, int]) -> None:
+    def __init__(self, widths: tuple[int, int, int, int], blocks: tuple[int, int, int] = (1, 1, 1)) -> None:
         super().__init__()
         w0, w1, w2, w3 = widths
         self.stem = conv_bn(3, w0, 2)
-        self.stage1 = nn.Sequential(conv_bn(w0, w1, 2), Residual(w1))
-        self.stage2 = nn.Sequential(conv_bn(w1, w2, 2), Residual(w2))
-        self.stage3 = nn.Sequential(conv_bn(w2, w3, 2), Residual(w3))
+        self.stage1 = nn.Sequential(conv_bn(w0, w1, 2), *[Residual(w1) for _ in range(blocks[0])])
+        self.stage2 = nn.Sequential(conv_bn(w1, w2, 2), *[Residual(w2) for _ in range(blocks[1])])
+        self.stage3 = nn.Sequential(conv_bn(w2, w3, 2), *[Residual(w3) for _ in range(blocks[2])])
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         c1 = self.stage1(self.stem(x))
@@ -76,12 +79,13 @@ class CenterNet(nn.Module):
     stride = 4
 
     def __init__(self, num_classes: int, widths: tuple[int, int, int, int] = (24, 48, 96, 160),
-                 head_channels: int = 64, score_threshold: float = 0.05, max_detections: int = 100) -> None:
+                 head_channels: int = 64, score_threshold: float = 0.05, max_detections: int = 100,
+                 blocks: tuple[int, int, int] = (1, 1, 1)) -> None:
         super().__init__()
         self.num_classes = num_classes
         self.score_threshold = score_threshold
         self.max_detections = max_detections
-        self.backbone = LightBackbone(widths)
+        self.backbone = LightBackbone(widths, blocks)
         _, w1, w2, w3 = widths
         h = head_channels
         self.lat3 = nn.Conv2d(w3, h, 1)
@@ -89,7 +93,9 @@ class CenterNet(nn.Module):
         self.lat1 = nn.Conv2d(w1, h, 1)
         self.smooth = conv_bn(h, h)
         self.heatmap = nn.Sequential(conv_bn(h, h), nn.Conv2d(h, num_classes, 1))
-        self.size = nn.Sequential(conv_bn(h, h), nn.Conv2d(h, 2, 1))
+        # size and offset read the shared stride-4 features through a 1x1 conv (cheaper than
+        # CenterNet's 3x3 branch per head; the heatmap keeps its own 3x3 conv)
+        self.size = nn.Conv2d(h, 2, 1)
         self.offset = nn.Conv2d(h, 2, 1)
         # Focal-loss prior: every cell starts at p = 0.1 (CenterNet's -2.19 bias).
         nn.init.constant_(self.heatmap[-1].bias, -2.19)
@@ -134,7 +140,7 @@ class CenterNet(nn.Module):
                 heat[i, label] = torch.maximum(heat[i, label], g)
                 index.append(iy * w + ix)
                 batch_i.append(i)
-                size_t.append([bw, bh])
+                size_t.append([math.log(bw / self.stride), math.log(bh / self.stride)])
                 offset_t.append([cx - ix, cy - iy])
         return (heat, torch.tensor(batch_i, device=device, dtype=torch.long),
                 torch.tensor(index, device=device, dtype=torch.long),
@@ -163,7 +169,7 @@ class CenterNet(nn.Module):
         else:
             size_loss = size.sum() * 0.0
             off_loss = offset.sum() * 0.0
-        return {"heatmap": heat_loss, "size": 0.1 * size_loss, "offset": off_loss}
+        return {"heatmap": heat_loss, "size": size_loss, "offset": off_loss}
 
     # ---------------------------------------------------------------- inference
     def decode(self, heat_logits, size, offset) -> list[dict[str, torch.Tensor]]:
@@ -181,7 +187,8 @@ class CenterNet(nn.Module):
             off = offset[i].float().flatten(1)[:, cell[i]]
             cx = (xs[i] + off[0]) * self.stride
             cy = (ys[i] + off[1]) * self.stride
-            bw, bh = sz[0].clamp(min=1.0), sz[1].clamp(min=1.0)
+            bw = torch.exp(sz[0].clamp(-4.0, 6.0)) * self.stride
+            bh = torch.exp(sz[1].clamp(-4.0, 6.0)) * self.stride
             boxes = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], 1)
             keep = scores[i] >= self.score_threshold
             out.append({"boxes": boxes[keep], "scores": scores[i][keep], "labels": labels[i][keep]})
