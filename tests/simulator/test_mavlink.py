@@ -237,3 +237,43 @@ def test_pilot_input_failsafe_then_gcs_failsafe_disarms(gcs):
                   and not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, 9)
     elapsed = time.monotonic() - silent_since
     assert 5.5 <= elapsed <= 7.3, elapsed
+
+
+def test_speedup_runs_simulated_time_k_times_faster(tmp_path):
+    port = free_port()
+    log = open(tmp_path / "fast.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "services.simulator.service", "--no-bus", "--no-camera",
+                             "--speedup", "4", "--mavlink", f"tcp:127.0.0.1:{port}"], cwd=REPO, stdout=log,
+                            stderr=subprocess.STDOUT)
+    try:
+        wait_port("127.0.0.1", port, timeout=20)
+        conn = connect(port)
+        first = wait_for(conn, "ATTITUDE")
+        wall0 = time.monotonic()
+        time.sleep(2.0)
+        last = None
+        while True:   # drain to the newest ATTITUDE
+            msg = conn.recv_match(type="ATTITUDE", blocking=True, timeout=0.3)
+            if msg is None:
+                break
+            last = msg
+            if time.monotonic() - wall0 > 2.5:
+                break
+        wall = time.monotonic() - wall0
+        ratio = (last.time_boot_ms - first.time_boot_ms) / 1000.0 / wall
+        assert 3.4 <= ratio <= 4.3, ratio
+        conn.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        log.close()
+
+
+def test_bad_endpoint_and_busy_port_fail_with_a_clear_message(sim):
+    bad = subprocess.run([sys.executable, "-m", "services.simulator.service", "--no-bus", "--no-camera",
+                          "--mavlink", "serial:/dev/ttyS0"], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and "bad MAVLink endpoint" in bad.stderr
+    busy = subprocess.run([sys.executable, "-m", "services.simulator.service", "--no-bus", "--no-camera",
+                           "--mavlink", f"tcp:127.0.0.1:{sim['tcp']}"], cwd=REPO, capture_output=True, text=True,
+                          timeout=30)
+    assert busy.returncode == 2 and "Address already in use" in busy.stderr
