@@ -38,3 +38,6 @@ bench-recorder: $(STAMP)
 
 bench-sim: $(STAMP)
 	@$(PY) bench/sim.py
+
+bench-detector: $(STAMP)
+	@$(PY) bench/detector.py
