@@ -115,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
                             "worst_deviation": max(abs(i - 40.0) for i in intervals)},
             "rate_hz": len(times) / (times[-1] - times[0]) if len(times) > 1 else float("nan"),
         }
+        for row in launcher.status():
+            if row["name"] == "vehicle_gateway":  # CPU averaged since start, RSS now
+                figures["gateway_cpu_pct"], figures["gateway_rss_mb"] = row["cpu_pct"], row["rss_mb"]
         lat, itv = figures["latency_ms"], figures["interval_ms"]
         print("\nvehicle gateway loop (command on the bus -> MANUAL_CONTROL on the wire)")
         print(f"  samples {len(sent)}, unmatched {missing}")
@@ -123,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  interval  mean {itv['mean']:.2f} ms   stdev {itv['stdev']:.2f} ms   p1 {itv['p1']:.1f}   "
               f"p99 {itv['p99']:.1f}   worst |dev| {itv['worst_deviation']:.1f} ms   rate {figures['rate_hz']:.2f} Hz "
               f"(target 25 Hz)")
+        if figures.get("gateway_rss_mb") is not None:
+            print(f"  gateway process: {figures['gateway_cpu_pct']:.1f} % of one core (mean since start), "
+                  f"RSS {figures['gateway_rss_mb']:.0f} MB")
         if args.json:
             args.json.write_text(json.dumps(figures, indent=2))
         return 0 if missing == 0 else 1

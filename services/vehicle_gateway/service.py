@@ -125,6 +125,7 @@ class VehicleGatewayService(Service):
         self._last_telemetry = 0.0
         self._pump_request: bool | None = None
         self._pump_sent: bool | None = None
+        self._pump_attempt_at = 0.0
         self._ardusub_override: str | None = None
         self._mode_worker: threading.Thread | None = None
         self._mode_attempt_at = 0.0
@@ -212,6 +213,8 @@ class VehicleGatewayService(Service):
         self.counters["requests"] += 1
         retries = self.settings.command_retries
         if request.action in ("arm", "disarm"):
+            if request.action == "disarm":
+                self._pump_request = None  # the operator's pump latch ends with the dive
             outcome = self.link.command_long(MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if request.action == "arm" else 0.0,),
                                              request.timeout_s, retries)
         elif request.action == "set_ardusub_mode":
@@ -251,6 +254,9 @@ class VehicleGatewayService(Service):
                                          timeout_s, cfg.command_retries)
         if outcome.ok:
             self._pump_sent = on
+        else:  # try again on a later tick (at most once a second)
+            self._pump_sent = None
+            self.log.warning("pump %s refused: %s %s", "on" if on else "off", outcome.result, outcome.message)
         return outcome
 
     # ------------------------------------------------------------------ ArduSub mode following
@@ -322,8 +328,10 @@ class VehicleGatewayService(Service):
         buttons = (1 << self.settings.pump_button) if (pump and self.settings.pump_method == "button") else 0
         manual = ardusub.to_manual_control(command, buttons)
         self.link.send_manual_control(manual)
-        if self.settings.pump_method == "servo" and self._pump_sent is not pump and link_up:
+        if (self.settings.pump_method == "servo" and self._pump_sent is not pump and link_up
+                and now - self._pump_attempt_at >= (1.0 if self._pump_sent is None else 0.0)):
             self._pump_sent = pump
+            self._pump_attempt_at = now
             threading.Thread(target=self._send_pump_servo, args=(pump,), daemon=True).start()
         if decision.failsafe and (self._last_decision is None or self._last_decision.failsafe != decision.failsafe):
             self.counters["neutral_failsafes"] += 1
