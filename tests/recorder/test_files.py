@@ -128,3 +128,33 @@ def test_a_full_queue_counts_instead_of_blocking(tmp_path, jpeg):
     summary = rec.stop()
     assert summary["overflow"] == results.count(False) and summary["messages"] == results.count(True)
     assert rec.add(t.CAMERA_FORWARD.key(V), jpeg, header) is False  # stopped
+
+
+def test_replay_loops_scales_time_and_skips_the_offset(tmp_path, jpeg):
+    from services.recorder.replay import ReplayOptions, replay
+
+    samples = _samples(40, jpeg)  # 40 telemetry + images + garbage, 1 ms apart
+    rec = McapRecorder(RecorderConfig(path=tmp_path / "r.mcap"))
+    rec.start()
+    base = time.time_ns()
+    for i, sample in enumerate(samples):
+        rec.add(*sample, received_ns=base + i * 5_000_000)  # 5 ms apart: span (n-1) * 5 ms
+    rec.stop()
+    span_s = (len(samples) - 1) * 0.005
+    sent: list = []
+
+    def put(key, payload, attachment):
+        sent.append((time.perf_counter(), key, payload, attachment))
+
+    stats = replay([tmp_path / "r.mcap"], put, ReplayOptions(loop=True, max_loops=2))
+    assert stats.passes == 2 and [x[1:] for x in sent] == samples + samples
+    sent.clear()
+    stats = replay([tmp_path / "r.mcap"], put, ReplayOptions(speed=2.0, vehicle="other"))
+    took = sent[-1][0] - sent[0][0]
+    assert abs(took - span_s / 2) < 0.05 and all(x[1].startswith("trepang/other/") for x in sent)
+    sent.clear()
+    replay([tmp_path / "r.mcap"], put, ReplayOptions(start_s=0.1, topics=("trepang/*/vehicle/*",)))
+    # messages from 0.1 s on (index 20 at 5 ms apart), telemetry only
+    assert [x[2] for x in sent] == [p for k, p, a in samples[20:] if k.endswith("/vehicle/telemetry")]
+    with pytest.raises(ValueError, match="speed"):
+        ReplayOptions(speed=0)
