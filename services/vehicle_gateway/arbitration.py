@@ -160,7 +160,7 @@ class Arbiter:
         self._pilot_was_yawing = False
         return changed and mode_changed
 
-    def _hand_back(self, reason: str, now: float) -> ModeChange:
+    def hand_back(self, reason: str, now: float) -> ModeChange:
         change = ModeChange(self.mode, OperatingMode.pilot, reason)
         self.mode = OperatingMode.pilot
         self._ignore_upto = self.revision
@@ -175,9 +175,9 @@ class Arbiter:
         changes: list[ModeChange] = []
         if self.mode is not OperatingMode.pilot:
             if not inputs.link_up:
-                changes.append(self._hand_back(f"vehicle link lost: {self.mode.value} suspended", now))
+                changes.append(self.hand_back(f"vehicle link lost: {self.mode.value} suspended", now))
             elif inputs.mode_age_s > cfg.mode_stale_s:
-                changes.append(self._hand_back(f"no mode from the control plane for {inputs.mode_age_s:.1f} s: "
+                changes.append(self.hand_back(f"no mode from the control plane for {inputs.mode_age_s:.1f} s: "
                                                f"{self.mode.value} suspended", now))
 
         pilot, pilot_fresh = self._fresh("pilot", inputs)
@@ -186,7 +186,7 @@ class Arbiter:
             source = controller_source(self.controller)
             if pilot_fresh and not pilot.is_neutral(cfg.override_dead_band):
                 axis, value = max(((k, getattr(pilot, k)) for k in NEUTRAL_AXES), key=lambda kv: abs(kv[1]))
-                changes.append(self._hand_back(f"pilot override ({axis} {value:+.2f} beyond the "
+                changes.append(self.hand_back(f"pilot override ({axis} {value:+.2f} beyond the "
                                                f"{cfg.override_dead_band:.2f} dead-band)", now))
             else:
                 command, fresh = self._fresh(source, inputs)
@@ -196,7 +196,7 @@ class Arbiter:
                 if fresh:
                     return Decision(self._as(command, source), source, "", changes)
                 if silent_for > cfg.autonomous_suspend_s:
-                    changes.append(self._hand_back(f"{source} command silent for {silent_for:.1f} s: "
+                    changes.append(self.hand_back(f"{source} command silent for {silent_for:.1f} s: "
                                                    "autonomous suspended", now))
                 else:
                     return Decision(self._neutral(), "none", f"{source}_silent", changes)

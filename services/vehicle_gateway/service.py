@@ -39,6 +39,7 @@ from shared.settings import ServiceSettings
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_SET_SERVO = 183
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
 
 
 class GatewaySettings(ServiceSettings):
@@ -91,6 +92,11 @@ class GatewaySettings(ServiceSettings):
     passthrough_control: Literal["block", "allow"] = Field("block", description=(
         "MANUAL_CONTROL / RC_CHANNELS_OVERRIDE from the pass-through GCS: block (warn) or allow (warn)"))
     command_retries: int = Field(3, ge=1, le=10, description="COMMAND_LONG attempts before TIMEOUT")
+    stream_rates_hz: dict[str, float] = Field(
+        default_factory=lambda: {"ATTITUDE": 10.0, "VFR_HUD": 4.0, "GLOBAL_POSITION_INT": 5.0,
+                                 "SCALED_PRESSURE2": 5.0, "SYS_STATUS": 1.0},
+        description=("telemetry the gateway asks the vehicle for (MAV_CMD_SET_MESSAGE_INTERVAL, per link, each "
+                     "time the link comes up): ArduSub's stream rates on a fresh port may be 0; {} asks nothing"))
     telemetry_max_hz: float = Field(50.0, gt=0, description="telemetry publish rate cap")
     telemetry_idle_s: float = Field(0.25, gt=0, description="telemetry is republished at least this often")
 
@@ -168,7 +174,23 @@ class VehicleGatewayService(Service):
                                     f"on {self.settings.connection}")
         elif new == "up" and old == "lost":
             self.log.info("vehicle link back; staying in pilot mode until told otherwise")
+        if new == "up" and self.settings.stream_rates_hz:
+            threading.Thread(target=self._request_streams, name="stream-rates", daemon=True).start()
         self._publish_telemetry(time.monotonic())
+
+    def _request_streams(self) -> None:
+        """Ask for the telemetry the holds and the operator need, at known rates."""
+        refused = []
+        for name, hz in self.settings.stream_rates_hz.items():
+            message_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name.upper()}", None)
+            if message_id is None or hz <= 0:
+                refused.append(f"{name} (unknown)")
+                continue
+            outcome = self.link.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, (float(message_id), 1e6 / hz), 1.5, 2)
+            if not outcome.ok:
+                refused.append(f"{name} ({outcome.result})")
+        if refused:
+            self.log.warning("the vehicle did not set these stream rates: %s", ", ".join(refused))
 
     def _on_gcs_control(self, msg: Any) -> bool:
         warning = self.second_source.observe(msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent(),
@@ -310,7 +332,7 @@ class VehicleGatewayService(Service):
             self._ardusub_override = None
         changes: list[ModeChange] = []
         if self._mode_refused and self.arbiter.mode is not OperatingMode.pilot:
-            changes.append(self.arbiter._hand_back(self._mode_refused, now))
+            changes.append(self.arbiter.hand_back(self._mode_refused, now))
         self._mode_refused = None
         with self._lock:
             depth, _ = self.vehicle.depth

@@ -68,3 +68,10 @@ def test_gateway_follows_the_mode_into_ardusub_modes(plane, peer):
     wait_until(lambda: peer.custom_mode == 2, 4, message="ALT_HOLD requested for hybrid")
     assert plane.put("/api/v1/mode", json={"mode": "pilot"}).status_code == 200
     wait_until(lambda: peer.custom_mode == 19, 4, message="MANUAL for pilot")
+
+
+def test_gateway_asks_for_its_telemetry_streams_when_the_link_comes_up(plane, peer):
+    wait_until(lambda: len({int(m.param1) for _, m in peer.messages("COMMAND_LONG") if m.command == 511}) >= 5, 5)
+    requests = {int(m.param1): m.param2 for _, m in peer.messages("COMMAND_LONG") if m.command == 511}
+    assert requests[30] == 100_000          # ATTITUDE at 10 Hz
+    assert requests[137] == 200_000         # SCALED_PRESSURE2 at 5 Hz
