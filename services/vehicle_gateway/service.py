@@ -330,6 +330,7 @@ class VehicleGatewayService(Service):
                 self._publish_telemetry(now)
         if self.arbiter.mode is not previous:
             self._ardusub_override = None
+            self._mode_attempt_at = 0.0  # the new mode's ArduSub mode now, not after the retry pause
         changes: list[ModeChange] = []
         if self._mode_refused and self.arbiter.mode is not OperatingMode.pilot:
             changes.append(self.arbiter.hand_back(self._mode_refused, now))
@@ -367,6 +368,7 @@ class VehicleGatewayService(Service):
             self.counters["mode_events"] += 1
             self.log.warning("mode %s -> %s: %s", change.from_mode.value, change.to_mode.value, change.reason)
             self._ardusub_override = None
+            self._mode_attempt_at = 0.0
             self._event_pub.put(ModeEvent(from_mode=change.from_mode, to_mode=change.to_mode, reason=change.reason))
         if decision.changes:
             self._publish_telemetry(now)
