@@ -125,6 +125,7 @@ def test_pilot_override_in_autonomous_hands_control_back(fresh):
                message="autonomous granted")
     t0 = time.monotonic()
     wait_until(lambda: any(m.x == 300 for _, m in s.tap.sent("MANUAL_CONTROL", t0)), 3)
+    wait_until(lambda: s.tele().ardusub_mode == "ALT_HOLD", 2, message="ALT_HOLD in autonomous")
     assert s.pilot(sway=0.1).status_code == 200          # inside the dead-band: ignored
     time.sleep(0.2)
     assert s.tele().mode == "autonomous"
@@ -137,6 +138,7 @@ def test_pilot_override_in_autonomous_hands_control_back(fresh):
     assert event.from_mode.value == "autonomous" and event.to_mode.value == "pilot"
     wait_until(lambda: s.status()["mode"]["mode"] == "pilot", 3, message="control plane follows")
     assert "pilot override" in s.status()["mode"]["reason"]
+    wait_until(lambda: s.tele().ardusub_mode == "MANUAL", 2, message="ArduSub back in MANUAL for the pilot")
 
 
 def test_link_cut_is_lost_within_3_5_s_and_reconnects_staying_in_pilot(fresh):
