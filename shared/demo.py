@@ -41,7 +41,13 @@ from typing import Any, Callable
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 
-NEEDED = ("simulator", "vehicle_gateway", "control_plane")
+# The services the mission starts and settings for them. A later phase that needs more
+# (the capture of issue 7: detector, fuzzy_servo, the camera on) extends these and PHASES.
+NEEDED = ["simulator", "vehicle_gateway", "control_plane"]
+STACK_ENV = {
+    "TREPANG_VEHICLE_GATEWAY_WATER": "sea",
+    "TREPANG_SIMULATOR_CAMERA": "false",   # issue 4's phases need no images: spare the 2 cores
+}
 
 TARGET_DEPTH_M = 2.0
 DISTANCE_M = 5.0
@@ -326,8 +332,7 @@ def main(args) -> int:
         "TREPANG_STATE_DIR": state_dir,
         "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mavlink_port}"]),
         "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mavlink_port}",
-        "TREPANG_VEHICLE_GATEWAY_WATER": "sea",
-        "TREPANG_SIMULATOR_CAMERA": "false",   # issue 4's mission needs no images: spare the 2 cores
+        **STACK_ENV,
     }
     timeout = float(getattr(args, "timeout", 240.0) or 240.0)
     vehicle = "demo"
