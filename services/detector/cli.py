@@ -40,6 +40,24 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    """Strip the optimiser state and store the weights as float16 (the shipped model)."""
+    from services.detector.inference import CheckpointError, load_checkpoint, model_from_checkpoint, save_checkpoint
+
+    try:
+        ckpt = load_checkpoint(Path(args.model))
+        model, cfg = model_from_checkpoint(ckpt)
+    except CheckpointError as exc:
+        print(f"detector export: {exc}", file=sys.stderr)
+        return 2
+    keep = {k: ckpt[k] for k in ("epoch", "step", "metrics", "recipe", "train") if k in ckpt}
+    keep["exported_from"] = str(args.model)
+    save_checkpoint(Path(args.out), model, cfg, keep, half=not args.float32)
+    size = Path(args.out).stat().st_size / 2**20
+    print(f"wrote {args.out} ({size:.1f} MiB, {cfg.arch}, classes {cfg.classes})")
+    return 0
+
+
 def _dataset(args: argparse.Namespace) -> int:
     """The synthetic set comes from the simulator's own export (`trepang sim dataset`)."""
     from shared.cli import main as trepang
@@ -60,7 +78,7 @@ def register(sub) -> None:
         description="The organism detector of paper 002: R-FCN, improved R-FCN (deformable conv, deformable "
                     "PS-RoI pooling, 64^2..512^2 anchors) and the real-time CenterNet default. "
                     "See docs/detector.md.")
-    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,dataset}", required=True)
+    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,export,dataset}", required=True)
 
     tr = inner.add_parser("train", help="train a detector from a config (progress bar, periodic eval, resume)",
                           description="Train on a PASCAL VOC folder. Checkpoints (last.pt, best.pt) carry their "
@@ -82,6 +100,14 @@ def register(sub) -> None:
     ev.add_argument("--limit", type=int, help="evaluate only the first N images")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=_eval)
+
+    ex = inner.add_parser("export", help="make a shippable checkpoint (no optimiser state, float16 weights)",
+                          description="Write a checkpoint without optimiser state, weights as float16 (loaded "
+                                      "back as float32): how services/detector/models/default.pt is made.")
+    ex.add_argument("--model", required=True, help="trained checkpoint (best.pt)")
+    ex.add_argument("--out", required=True, help="output .pt")
+    ex.add_argument("--float32", action="store_true", help="keep float32 weights")
+    ex.set_defaults(func=_export)
 
     ds = inner.add_parser("dataset", help="make the synthetic VOC set with the simulator (`trepang sim dataset`)",
                           description="Render the synthetic training set with the simulator's export.")

@@ -58,6 +58,8 @@ class TrainConfig:
     eval_limit: int = 200              # validation images per periodic evaluation
     max_minutes: float = 0.0           # 0 = no limit; the cosine schedule then runs on elapsed time
     train_limit: int = 0               # use only the first N training images (0 = all)
+    train_crop: list[int] | None = None  # [w, h]: train on random crops of the scaled frames (objects keep
+                                         # their test-time scale; far cheaper steps on a CPU)
     workers: int = 0
     threads: int = 0                   # torch CPU threads (0 = torch's default)
     device: str = "auto"
@@ -90,8 +92,8 @@ def load_config(path: Path | None) -> tuple[ModelConfig, TrainConfig]:
 class TensorDataset(Dataset):
     """VOC samples scaled by the model's input scale, normalised, as tensors."""
 
-    def __init__(self, voc: VOCDataset, scale: float) -> None:
-        self.voc, self.scale = voc, scale
+    def __init__(self, voc: VOCDataset, scale: float, crop: list[int] | None = None) -> None:
+        self.voc, self.scale, self.crop = voc, scale, crop
         # Colour jitter after downscaling: the same jitter on a quarter of the pixels.
         voc.colour_jitter = False
         self.mean = np.asarray(MEAN, np.float32) * 255
@@ -110,7 +112,34 @@ class TensorDataset(Dataset):
         x = torch.from_numpy(((image.astype(np.float32) - self.mean) / self.std)).permute(2, 0, 1)
         boxes = torch.from_numpy(s.boxes * np.float32(nw / w)).reshape(-1, 4)
         boxes[:, 1::2] = torch.from_numpy(s.boxes[:, 1::2] * np.float32(nh / h)).reshape(-1, 2)
-        return x, {"boxes": boxes, "labels": torch.from_numpy(s.labels)}
+        labels = torch.from_numpy(s.labels)
+        if self.crop:
+            x, boxes, labels = self._random_crop(x, boxes, labels)
+        return x, {"boxes": boxes, "labels": labels}
+
+    def _random_crop(self, x: torch.Tensor, boxes: torch.Tensor, labels: torch.Tensor):
+        """A crop of ``self.crop`` pixels, centred near a random object 70 % of the time
+        (so crops are rarely empty); boxes whose centre leaves the crop are dropped."""
+        cw, ch = self.crop
+        _, h, w = x.shape
+        cw, ch = min(cw, w), min(ch, h)
+        rng = self.voc._rng
+        if len(boxes) and rng.random() < 0.7:
+            b = boxes[rng.randrange(len(boxes))]
+            cx = float(b[0] + b[2]) / 2 + rng.uniform(-cw / 3, cw / 3)
+            cy = float(b[1] + b[3]) / 2 + rng.uniform(-ch / 3, ch / 3)
+            x0 = int(min(max(0, cx - cw / 2), w - cw))
+            y0 = int(min(max(0, cy - ch / 2), h - ch))
+        else:
+            x0, y0 = rng.randint(0, w - cw), rng.randint(0, h - ch)
+        x = x[:, y0:y0 + ch, x0:x0 + cw]
+        if len(boxes):
+            centre = (boxes[:, :2] + boxes[:, 2:]) / 2
+            keep = (centre[:, 0] >= x0) & (centre[:, 0] < x0 + cw) & (centre[:, 1] >= y0) & (centre[:, 1] < y0 + ch)
+            boxes, labels = boxes[keep].clone(), labels[keep]
+            boxes[:, 0::2] = (boxes[:, 0::2] - x0).clamp(0, cw)
+            boxes[:, 1::2] = (boxes[:, 1::2] - y0).clamp(0, ch)
+        return x, boxes, labels
 
 
 def collate(batch):
@@ -244,7 +273,7 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[local_rank] if device.type == "cuda" else None, find_unused_parameters=True)
-    tensors = TensorDataset(train_voc, model_cfg.input_scale)
+    tensors = TensorDataset(train_voc, model_cfg.input_scale, cfg.train_crop)
     sampler = torch.utils.data.distributed.DistributedSampler(tensors, world, rank, seed=cfg.seed) if world > 1 else None
     generator = torch.Generator().manual_seed(cfg.seed)
     loader = DataLoader(tensors, batch_size=cfg.batch_size, shuffle=sampler is None, sampler=sampler,
