@@ -17,7 +17,7 @@ strong forward scattering (``blur`` > 1 px, randomised in the dataset).
 How it stays fast: the seabed is a plane, so the textured floor is one
 ``cv2.warpPerspective`` of a texture pyramid level chosen by the ground sample
 distance; every smooth field (range, attenuation, lighting, caustics, haze) is computed
-on a quarter-resolution grid and upsampled; the per-pixel work is a multiply-add.
+on a 1/16-resolution grid (40 x 30 for 640 x 480) and upsampled; the per-pixel work is a multiply-add.
 
 Texture: sand (low-frequency albedo variation, ripples, grain), rocks, empty shells,
 organisms drawn at their true size and heading (sea cucumbers: elongated, dark, with
@@ -295,13 +295,21 @@ class Renderer:
             self._grids[key] = (dirs.reshape(-1, 3), np.stack([cos_axis.ravel(), vignette.ravel()], 1))
         return self._grids[key]
 
+    def _cone(self, camera: Camera, step: int, cos_axis: np.ndarray, cone_deg: float) -> np.ndarray:
+        """Lamp beam profile per grid ray; fixed in the camera frame, so cached per camera."""
+        key = ("cone", id(camera), step, cone_deg)
+        if key not in self._grids:
+            theta = np.arccos(np.clip(cos_axis, -1, 1))
+            self._grids[key] = np.exp(-(theta / math.radians(cone_deg)) ** 2)
+        return self._grids[key]
+
     def render(self, camera: Camera, r_wc: np.ndarray, centre: np.ndarray, time_s: float,
                vehicle_depth: float, style: WaterStyle | None = None) -> np.ndarray:
         s = style or self.style
         c = camera.config
         w, h = c.width, c.height
         floor = self.scene.floor_depth_m
-        step = 8
+        step = 16
         dirs_cam, extra = self._grid(camera, step)
         gw, gh = len(np.arange(step / 2, w, step)), len(np.arange(step / 2, h, step))
         dirs = dirs_cam @ r_wc.T
@@ -324,9 +332,8 @@ class Renderer:
                     + np.sin(k * 0.61 * (px + py) + 0.7 * time_s))
             caustic = np.maximum(wave, 0.0) ** 2 / 4.5
             ambient *= (1.0 + caustic_strength * (caustic - 0.35))[:, None]
-        cos_axis, vignette = extra[:, 0], extra[:, 1]
-        theta = np.arccos(np.clip(cos_axis, -1, 1))
-        cone = np.exp(-(theta / math.radians(s.lamp_cone_deg)) ** 2)
+        vignette = extra[:, 1]
+        cone = self._cone(camera, step, extra[:, 0], s.lamp_cone_deg)
         lamp = s.lamp * cone / np.maximum(rng_m, 0.3) ** 2
         lamp_rgb = lamp[:, None] * np.asarray(s.lamp_color)[None, :] * trans   # out-leg attenuation
         gain = (ambient + lamp_rgb) * trans * (vignette * s.exposure)[:, None]
@@ -366,7 +373,7 @@ class Renderer:
             shift_rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
             # bilinear where the floor is near and magnified; nearest in the far, minified band
             # (3x cheaper, and its aliasing drowns in the haze there)
-            interp = cv2.INTER_LINEAR if (band == bands - 1 or level == 0) else cv2.INTER_NEAREST
+            interp = cv2.INTER_LINEAR if band == bands - 1 else cv2.INTER_NEAREST
             cv2.warpPerspective(self.levels[level], shift_rows @ hmat, (w, y1 - y0), dst=tex[y0:y1],
                                 flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
         img = cv2.multiply(tex, gain_img, scale=1.0 / 64.0)
