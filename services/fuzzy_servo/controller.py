@@ -122,7 +122,7 @@ class ServoConfig:
     align_hold_s: float = 0.3
     pump_range_m: float = 0.7         # pump on while approaching closer than this at capture depth
     align_surge_scale: float = 0.5
-    absorb_max_s: float = 4.0
+    absorb_max_s: float = 6.0
     absorb_surge: float = 0.3
     confirm_s: float = 1.0
     search_surge: float = 0.35
@@ -491,23 +491,28 @@ class CaptureController:
         authority = max(0.0, -authority_axis)
         return -authority * sat
 
-    def _start_absorb(self, now_s: float, seen: Box, vehicle: VehicleView) -> None:
-        """The run over the target: the camera height above the seabed and the target's
-        depression give the horizontal distance to cover; run time from the calibrated
-        speed at ``absorb_surge`` plus the start-up lag and an overrun margin."""
+    def _run_distance(self, seen: Box, vehicle: VehicleView) -> float:
+        """Horizontal distance from the camera (and the pipe mouth below it) to the
+        target: camera height above the seabed over tan(depression)."""
         cfg = self.config
         floor = self.seabed.estimate(cfg.seabed_min_samples)
         theta = self.depression(seen.center[1], vehicle)
         if floor is not None and vehicle.depth_m is not None:
             height = max(0.05, floor - (vehicle.depth_m - cfg.camera_above_center_m))
-            distance = height / math.tan(max(theta, 0.2))
-        else:
-            distance = self.range_estimate(seen) * math.cos(theta)
-        self.absorb_run_s = min(cfg.absorb_max_s, cfg.absorb_lag_s + (distance + cfg.absorb_overrun_m)
-                                / cfg.absorb_speed_mps)
-        self.absorb_yaw = 0.0
+            return height / math.tan(max(theta, 0.2))
+        return self.range_estimate(seen) * math.cos(theta)
+
+    def _run_time(self, seen: Box, vehicle: VehicleView) -> float:
+        cfg = self.config
+        return cfg.absorb_lag_s + (self._run_distance(seen, vehicle) + cfg.absorb_overrun_m) / cfg.absorb_speed_mps
+
+    def _start_absorb(self, now_s: float, seen: Box, vehicle: VehicleView) -> None:
+        """The run over the target: the distance to cover comes from the camera height
+        above the seabed and the target's depression; the run time from the calibrated
+        speed at ``absorb_surge`` plus the start-up lag and an overrun margin."""
+        self.absorb_run_s = self._run_time(seen, vehicle)
         self.attempts += 1
-        self._go(now_s, "absorb", f"aligned: absorbing, run {distance:.2f} m")
+        self._go(now_s, "absorb", f"aligned: absorbing, run {self._run_distance(seen, vehicle):.2f} m")
 
     _last_axes = NEUTRAL
 
@@ -529,12 +534,20 @@ class CaptureController:
     def _capture_run(self, now_s: float, vehicle: VehicleView, seen: Box | None) -> ServoOutput:
         cfg = self.config
         if self.phase == "absorb":
-            if self.capture_pending or now_s - self.phase_since >= self.absorb_run_s:
+            axes = np.array([cfg.absorb_surge, 0.0, 0.0, 0.0])
+            if seen is not None:
+                # Still in view: keep correcting sideways (currents drift the vehicle while the
+                # autopilot holds the heading) and re-plan the remaining run from the new row.
+                ex, ey = cfg.grid.normalised_error(*seen.center)
+                steer = np.clip(self.policy.act(ex, ey), -1.0, 1.0)
+                axes[1], axes[3] = steer[1], steer[3]
+                self.absorb_run_s = (now_s - self.phase_since) + self._run_time(seen, vehicle)
+            if self.capture_pending or now_s - self.phase_since >= min(self.absorb_run_s, cfg.absorb_max_s):
                 self._go(now_s, "confirm", "absorption run done")
             else:
-                # Depth is held (ALT_HOLD) at the capture depth; the heading is held too:
-                # the target leaves the forward camera's view under the bow.
-                return self._out(np.array([cfg.absorb_surge, 0.0, 0.0, 0.0]), True, seen)
+                # Depth is held (ALT_HOLD) at the capture depth; once the target leaves the
+                # forward camera's view under the bow, the heading is held as well.
+                return self._out(axes, True, seen)
         # confirm
         if self.capture_pending:
             self.capture_pending = False

@@ -146,9 +146,12 @@ def episode_fitness(result: EpisodeResult, max_time_s: float = 60.0) -> float:
     """What PSO maximises for one episode (our reading of eq. 17-19 for whole
     episodes: the paper evaluates eq. 18 per control step, which by itself
     rewards matching the sigmoid reference but not capturing): a capture is worth
-    2 plus the fraction of the time budget left, and the mean eq. 18 fitness of
-    the approach adds a shaping term (scaled to about 0..1)."""
+    2 plus the fraction of the time budget left; the mean eq. 18 fitness of the
+    approach adds a shaping term (scaled to about 0..1) and the RMS pixel error
+    while approaching subtracts one (up to 0.5)."""
     shaping = 0.05 * min(result.fitness_eq18, 20.0)
+    if result.rms_px is not None:
+        shaping -= 0.5 * min(result.rms_px / 640.0, 1.0)   # Fig. 17b/18b: the pixel distance to the pipe
     if result.success and result.time_to_capture_s is not None:
         return 2.0 + (max_time_s - result.time_to_capture_s) / max_time_s + shaping
     return shaping
