@@ -221,3 +221,21 @@ def test_pump_follows_the_pilot_through_do_set_servo(fresh):
     off = [m for _, m in s.tap.sent("COMMAND_LONG", t0) if m.command == 183 and m.param2 == 1100]
     assert off, "pump off after the pilot went silent"
     json.dumps(s.gateway_detail())
+
+
+def test_pilot_websocket_stream_drives_the_vehicle(fresh):
+    from websockets.sync.client import connect
+
+    s = fresh
+    s.arm()
+    url = str(s.api.base_url).replace("http://", "ws://").rstrip("/") + "/api/v1/pilot/ws"
+    t0 = time.monotonic()
+    with connect(url, additional_headers={"Authorization": s.api.headers["Authorization"]}) as ws:
+        for _ in range(25):  # a gamepad page at 25 Hz
+            ws.send(json.dumps({"surge": 0.4, "yaw": -0.25}))
+            time.sleep(0.04)
+        ws.send('{"surge": 3}')  # out of range: refused with a reason, never published
+        assert "error" in json.loads(ws.recv(timeout=2))
+    wire = [m for _, m in s.tap.sent("MANUAL_CONTROL", t0)]
+    assert sum(1 for m in wire if (m.x, m.r) == (400, -250)) >= 15
+    assert all(abs(m.x) <= 1000 and abs(m.r) <= 1000 for m in wire)
