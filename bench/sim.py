@@ -33,6 +33,8 @@ from services.simulator.runner import RunnerOptions, Sinks, SimulatorRunner  # n
 
 
 class CountingSinks(Sinks):
+    wants_frames = True
+
     def __init__(self) -> None:
         self.frames = 0
         self.bytes = 0

@@ -28,6 +28,7 @@ import numpy as np
 
 from shared.schemas import BoundingBox, CaptureEvent, SimTruth
 from services.simulator.ardusub_link import ArduSubLink, LinkConfig
+from services.simulator.camera import CameraConfig
 from services.simulator.transport import DEFAULT_ENDPOINT, Endpoint, Transports
 from services.simulator.world import World, WorldConfig
 
@@ -50,6 +51,10 @@ class RunnerOptions:
     jpeg_quality: int = 85
     truth_hz: float = 10.0           # truth rate when no camera is rendered
     epoch_ns: int | None = None      # simulated epoch; None: the wall clock at start
+    camera_width: int = 640
+    camera_height: int = 480
+    camera_hfov_deg: float = 80.0
+    camera_tilt_deg: float = 35.0
 
 
 class Sinks:
@@ -83,6 +88,8 @@ class SimulatorRunner:
                              down_camera=o.down_camera and o.camera, frame=o.frame, failsafes=True,
                              epoch_ns=epoch)
         config.push.rate_per_min = o.push_rate_per_min
+        config.camera_config = CameraConfig(width=o.camera_width, height=o.camera_height, hfov_deg=o.camera_hfov_deg,
+                                            tilt_deg=o.camera_tilt_deg)
         self.world = World(config)
         self.transports = Transports(endpoints)
         self.link = ArduSubLink(self.world, self.transports, LinkConfig())
@@ -117,7 +124,8 @@ class SimulatorRunner:
         world = self.world
         dt = world.config.physics_dt
         frame_period = 1.0 / o.camera_hz
-        truth_period = frame_period if o.camera else 1.0 / o.truth_hz
+        render = o.camera and self.sinks.wants_frames   # nobody to show frames to: do not render them
+        truth_period = frame_period if render else 1.0 / o.truth_hz
         next_frame = 0.0
         next_truth = 0.0
         self.wall_started = wall0 = time.monotonic()
@@ -148,13 +156,13 @@ class SimulatorRunner:
                 for event in world.pop_captures():
                     log.info("captured %s #%s at depth %.2f m", event.label, event.object_id, event.vehicle_depth_m)
                     self.sinks.capture(event)
-                if o.camera and world.time_s + 1e-9 >= next_frame:
+                if render and world.time_s + 1e-9 >= next_frame:
                     next_frame += frame_period
                     if next_frame < world.time_s:
                         next_frame = world.time_s + frame_period
                     self._emit_frames()
                     next_truth = next_frame
-                elif not o.camera and world.time_s + 1e-9 >= next_truth:
+                elif not render and world.time_s + 1e-9 >= next_truth:
                     next_truth += truth_period
                     self.sinks.truth(self._truth(None, []))
         finally:

@@ -45,6 +45,10 @@ class SimulatorSettings(ServiceSettings):
     pushes: bool = Field(False, description="random impulsive pushes (the rod pushes of paper 000)")
     push_rate_per_min: float = Field(2.0, ge=0.0, description="mean pushes per simulated minute")
     jpeg_quality: int = Field(85, ge=10, le=100)
+    camera_width: int = Field(640, ge=64, le=4096, description="image width, px")
+    camera_height: int = Field(480, ge=48, le=4096, description="image height, px")
+    camera_hfov_deg: float = Field(80.0, gt=10.0, lt=170.0, description="horizontal field of view in water")
+    camera_tilt_deg: float = Field(35.0, ge=-30.0, le=90.0, description="forward camera tilt below horizontal (fixed)")
 
 
 class BusSinks(Sinks):
@@ -74,7 +78,9 @@ class BusSinks(Sinks):
 def options_from_settings(s: SimulatorSettings) -> RunnerOptions:
     return RunnerOptions(seed=s.seed, speedup=s.speedup, mavlink=list(s.mavlink), camera=s.camera,
                          camera_hz=s.camera_hz, down_camera=s.down_camera, frame=s.frame, currents=s.currents,
-                         pushes=s.pushes, push_rate_per_min=s.push_rate_per_min, jpeg_quality=s.jpeg_quality)
+                         pushes=s.pushes, push_rate_per_min=s.push_rate_per_min, jpeg_quality=s.jpeg_quality,
+                         camera_width=s.camera_width, camera_height=s.camera_height,
+                         camera_hfov_deg=s.camera_hfov_deg, camera_tilt_deg=s.camera_tilt_deg)
 
 
 class SimulatorService(Service):
@@ -149,7 +155,9 @@ def run_without_bus(log_level: str = "INFO") -> int:
     log = setup_logging("simulator", log_level)
     try:
         settings = SimulatorSettings()
-        runner = SimulatorRunner(options_from_settings(settings))
+        options = options_from_settings(settings)
+        options.camera = False   # no bus, nobody to see frames: do not build the renderer
+        runner = SimulatorRunner(options)
     except Exception as exc:
         log.error("cannot start the simulator: %s", exc)
         return 2
