@@ -46,7 +46,8 @@ RATES = synthetic.Rates(camera_hz=30, gaze_hz=90, telemetry_hz=50, pilot_hz=25, 
 STREAMS = {"camera": t.CAMERA_FORWARD, "gaze": t.GAZE_SAMPLE, "telemetry": t.TELEMETRY, "pilot": t.CMD_PILOT}
 
 
-def publisher(router: str, vehicle: str, seconds: float) -> None:
+def publisher(router: str, vehicle: str, seconds: float, width: int, height: int) -> None:
+    rates = synthetic.Rates(**{**RATES.__dict__, "width": width, "height": height})
     with open_bus(BusSettings(connect=[router]), vehicle, "bench_stack") as bus:
         def publish(topic, msg):
             bus.publisher(topic).put(msg)
@@ -57,7 +58,7 @@ def publisher(router: str, vehicle: str, seconds: float) -> None:
         for topic in STREAMS.values():
             bus.publisher(topic)
         time.sleep(0.5)
-        counts = synthetic.run(publish, publish_image, seconds, episode_s=1e9, rates=RATES)
+        counts = synthetic.run(publish, publish_image, seconds, episode_s=1e9, rates=rates)
         time.sleep(0.5)
     print(json.dumps(counts), flush=True)
 
@@ -65,10 +66,12 @@ def publisher(router: str, vehicle: str, seconds: float) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="how long the stack publishes")
+    parser.add_argument("--size", default="640x480", help="camera frame size WxH (1920x1080 for a stress run)")
     parser.add_argument("--publisher", nargs=3, metavar=("ROUTER", "VEHICLE", "SECONDS"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    width, height = (int(v) for v in args.size.lower().split("x"))
     if args.publisher:
-        publisher(args.publisher[0], args.publisher[1], float(args.publisher[2]))
+        publisher(args.publisher[0], args.publisher[1], float(args.publisher[2]), width, height)
         return 0
 
     port = free_port()
@@ -101,7 +104,7 @@ def main() -> int:
         time.sleep(0.5)
         cpu0, wall0 = ps.cpu_times(), time.monotonic()
         pub = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--publisher", router, vehicle,
-                                str(args.seconds)], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True)
+                                str(args.seconds), "--size", args.size], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True)
         out, _ = pub.communicate(timeout=args.seconds + 60)
         cpu1, wall1 = ps.cpu_times(), time.monotonic()
         published = json.loads(out.strip().splitlines()[-1])
@@ -165,7 +168,7 @@ def main() -> int:
         log.close()
 
     result = {
-        "seconds": args.seconds, "published": published, "recorded": recorded, "dropped": dropped,
+        "seconds": args.seconds, "camera_size": args.size, "published": published, "recorded": recorded, "dropped": dropped,
         "dropped_total": sum(dropped.values()), "file_mb": round(size / 1e6, 2), "jpeg_kb_mean": round(camera_bytes * 3 / 4 / 1e3 / max(1, recorded["camera"]), 1), "mb_per_s": round(mb_per_s, 3),
         "recorder_cpu_pct": round(cpu_pct, 1), "load_average": [round(x, 2) for x in load],
         "replay_listener_error_ms": {"p50": round(float(np.percentile(err, 50)), 3),
@@ -173,7 +176,7 @@ def main() -> int:
                                      "max": round(float(err.max()), 3)},
         "replay_sender_lateness_ms": lateness, "replayed": int(len(pairs)), "in_file": int(in_file),
     }
-    print(f"recorder benchmark, {args.seconds:.0f} s: camera 30 Hz 640x480 JPEG, gaze 90 Hz, telemetry 50 Hz, "
+    print(f"recorder benchmark, {args.seconds:.0f} s: camera 30 Hz {args.size} JPEG, gaze 90 Hz, telemetry 50 Hz, "
           f"commands 25 Hz (load average {load[0]:.1f})")
     for name in STREAMS:
         print(f"  {name:<10} published {published[name]:6d}  recorded {recorded[name]:6d}  dropped {dropped[name]}")
