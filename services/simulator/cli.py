@@ -11,6 +11,7 @@ def _run_sim(args: argparse.Namespace) -> int:
     argv: list[str] = []
     for flag, value in (("--seed", args.seed), ("--speedup", args.speedup), ("--camera-hz", args.camera_hz),
                         ("--frame", args.frame), ("--push-rate", args.push_rate), ("--vehicle", args.vehicle),
+                        ("--start-near", args.start_near), ("--start-altitude", args.start_altitude),
                         ("--log-level", args.log_level)):
         if value is not None:
             argv += [flag, str(value)]

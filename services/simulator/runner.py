@@ -55,6 +55,8 @@ class RunnerOptions:
     camera_height: int = 480
     camera_hfov_deg: float = 80.0
     camera_tilt_deg: float = 35.0
+    start_near: str | None = None    # "facing" | "over" an organism, else random near the centre
+    start_altitude_m: float = 1.5
 
 
 class Sinks:
@@ -86,7 +88,7 @@ class SimulatorRunner:
         epoch = o.epoch_ns if o.epoch_ns is not None else time.time_ns()
         config = WorldConfig(seed=o.seed, currents=o.currents, pushes=o.pushes, camera=o.camera,
                              down_camera=o.down_camera and o.camera, frame=o.frame, failsafes=True,
-                             epoch_ns=epoch)
+                             epoch_ns=epoch, start_near=o.start_near, start_altitude_m=o.start_altitude_m)
         config.push.rate_per_min = o.push_rate_per_min
         config.camera_config = CameraConfig(width=o.camera_width, height=o.camera_height, hfov_deg=o.camera_hfov_deg,
                                             tilt_deg=o.camera_tilt_deg)

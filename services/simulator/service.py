@@ -45,6 +45,9 @@ class SimulatorSettings(ServiceSettings):
     pushes: bool = Field(False, description="random impulsive pushes (the rod pushes of paper 000)")
     push_rate_per_min: float = Field(2.0, ge=0.0, description="mean pushes per simulated minute")
     jpeg_quality: int = Field(85, ge=10, le=100)
+    start_near: str | None = Field(None, pattern="^(facing|over)$",
+                                   description="start facing (camera on it) or over (pipe above) an organism")
+    start_altitude_m: float = Field(1.5, gt=0.1, le=3.5, description="start height above the seabed")
     camera_width: int = Field(640, ge=64, le=4096, description="image width, px")
     camera_height: int = Field(480, ge=48, le=4096, description="image height, px")
     camera_hfov_deg: float = Field(80.0, gt=10.0, lt=170.0, description="horizontal field of view in water")
@@ -80,7 +83,8 @@ def options_from_settings(s: SimulatorSettings) -> RunnerOptions:
                          camera_hz=s.camera_hz, down_camera=s.down_camera, frame=s.frame, currents=s.currents,
                          pushes=s.pushes, push_rate_per_min=s.push_rate_per_min, jpeg_quality=s.jpeg_quality,
                          camera_width=s.camera_width, camera_height=s.camera_height,
-                         camera_hfov_deg=s.camera_hfov_deg, camera_tilt_deg=s.camera_tilt_deg)
+                         camera_hfov_deg=s.camera_hfov_deg, camera_tilt_deg=s.camera_tilt_deg,
+                         start_near=s.start_near, start_altitude_m=s.start_altitude_m)
 
 
 class SimulatorService(Service):
@@ -118,6 +122,9 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-currents", action="store_true", help="still water")
     g.add_argument("--pushes", action="store_true", help="random pushes like the rod pushes of paper 000")
     g.add_argument("--push-rate", type=float, metavar="PER_MIN", help="mean pushes per simulated minute (default 2)")
+    g.add_argument("--start-near", choices=["facing", "over"],
+                   help="start with the camera on an organism (facing) or the suction pipe above one (over)")
+    g.add_argument("--start-altitude", type=float, metavar="M", help="start height above the seabed (default 1.5)")
     g.add_argument("--no-bus", action="store_true",
                    help="run the MAVLink vehicle alone, without Zenoh (no frames, truth or capture events published)")
 
@@ -143,6 +150,10 @@ def env_from_args(args: argparse.Namespace) -> dict[str, str]:
         env[prefix + "CURRENTS"] = "false"
     if args.pushes:
         env[prefix + "PUSHES"] = "true"
+    if args.start_near:
+        env[prefix + "START_NEAR"] = args.start_near
+    if args.start_altitude is not None:
+        env[prefix + "START_ALTITUDE_M"] = str(args.start_altitude)
     if args.push_rate is not None:
         env[prefix + "PUSH_RATE_PER_MIN"] = str(args.push_rate)
     return env

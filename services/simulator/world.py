@@ -61,6 +61,7 @@ class WorldConfig:
     start_altitude_m: float = 1.5            # above the seabed
     start_position_ne: tuple[float, float] | None = None   # None: near the cage centre
     start_heading_deg: float | None = None   # None: random from the seed
+    start_near: Literal["facing", "over"] | None = None   # start looking at / above the organism nearest the centre
     scene: SceneConfig = field(default_factory=SceneConfig)
     camera_config: CameraConfig = field(default_factory=CameraConfig)
     current: CurrentConfig = field(default_factory=CurrentConfig)
@@ -114,6 +115,19 @@ class World:
         if start is None:
             start = tuple(self._rng_start.uniform(-1.0, 1.0, 2))
         heading = c.start_heading_deg if c.start_heading_deg is not None else float(self._rng_start.uniform(0, 360))
+        org = self.scene.organisms
+        if c.start_near in ("facing", "over") and len(org):
+            # the organism nearest the cage centre
+            target = org.position[int(np.argmin(np.hypot(org.position[:, 0], org.position[:, 1])))]
+            yaw = math.radians(heading)
+            forward = np.array([math.cos(yaw), math.sin(yaw)])
+            if c.start_near == "facing":
+                # where the camera's optical axis meets the floor, plus the camera's mount offset
+                tilt = math.radians(c.camera_config.tilt_deg)
+                ahead = c.start_altitude_m / max(math.tan(tilt), 0.1) + c.camera_config.mount_body[0]
+            else:
+                ahead = c.capture_mouth_body[0]
+            start = tuple(target - ahead * forward)
         st = self.vehicle.state
         st.position = np.array([start[0], start[1], self.scene.floor_depth_m - c.start_altitude_m])
         st.quaternion = euler_to_quat(0.0, 0.0, math.radians(heading))

@@ -81,3 +81,37 @@ def test_service_publishes_frames_and_truth_and_obeys_mavlink(spawn, make_bus):
     assert 0.3 < (t.rpy_rad[2] - yaw) % (2 * math.pi) < math.pi, "r > 0 turns clockwise"
     conn.close()
     assert proc.poll() is None
+
+
+def test_pump_over_an_organism_publishes_one_capture_event(spawn, make_bus):
+    port = free_port()
+    bus = make_bus("test")
+    captures = []
+    bus.subscribe(topics.CAPTURE, lambda event, *rest: captures.append(event))
+    truths = []
+    bus.subscribe(topics.SIM_TRUTH, lambda truth, *rest: truths.append(truth))
+    spawn(["services.simulator.service", "--mavlink", f"tcp:127.0.0.1:{port}", "--seed", "3", "--no-currents",
+           "--no-camera", "--start-near", "over", "--start-altitude", "0.6", "--speedup", "2"], name="simulator")
+    wait_port("127.0.0.1", port, timeout=30)
+    conn = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255, source_component=190)
+    assert conn.wait_heartbeat(timeout=5)
+    wait_until(lambda: truths, 10, message="truth")
+    remaining = truths[-1].remaining
+    conn.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    conn.mav.set_mode_send(1, 1, 2)
+    end = time.monotonic() + 2.0          # descend onto the seabed with the pump off: nothing captured
+    while time.monotonic() < end:
+        conn.mav.manual_control_send(1, 0, 0, 200, 0, 0)
+        time.sleep(0.05)
+    assert captures == []
+    conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_SERVO, 0, 9, 1900, 0, 0, 0, 0, 0)
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:
+        conn.mav.manual_control_send(1, 0, 0, 300, 0, 0)
+        time.sleep(0.05)
+    wait_until(lambda: captures, 5, message="a capture event")
+    time.sleep(0.5)
+    assert len({c.object_id for c in captures}) == len(captures) >= 1
+    assert captures[0].by == "simulator" and captures[0].label in ("sea_cucumber", "sea_urchin", "scallop")
+    wait_until(lambda: truths[-1].remaining == remaining - len(captures), 5, message="remaining to drop")
+    conn.close()
