@@ -190,6 +190,16 @@ def test_rest_routes_start_stop_and_report(make_bus, router_endpoint, vehicle, t
             assert r.status_code == 200 and r.json()["status"]["active"] and r.json()["status"]["messages"] >= 1
             r = http.post(f"{base}/recording/stop", headers=auth)
             assert r.status_code == 200 and not r.json()["status"]["active"]
+        # the same from the command line
+        cli = [sys.executable, "-m", "services.recorder.cli", "record"]
+        out = subprocess.run([*cli, "start", "--name", "cli_started", "--router", router_endpoint], env=service_env,
+                             cwd=REPO, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0 and json.loads(out.stdout)["status"]["active"], out.stdout + out.stderr
+        out = subprocess.run([*cli, "stop", "--router", router_endpoint], env=service_env, cwd=REPO,
+                             capture_output=True, text=True, timeout=30)
+        reply = json.loads(out.stdout)
+        assert out.returncode == 0 and not reply["status"]["active"] and reply["files"][0].endswith("cli_started.mcap")
+        assert reader.info(tmp_path / "cli_started.mcap")["complete"]
         summary = reader.info(tmp_path / "api.mcap")
         assert summary["complete"]
         assert {row["key"] for row in summary["topics"]} == {t.MODE.key(vehicle)}
@@ -208,7 +218,8 @@ def test_cli_record_with_topic_filter_and_duration(make_bus, router_endpoint, ve
     bus = make_bus("stack")
     out = tmp_path / "cli.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "services.recorder.cli", "record", "--out", str(out),
-                             "--duration", "3", "--topics", "gaze/*", "--router", router_endpoint, "--quiet"],
+                             "--duration", "3", "--topics", "gaze/*", "trepang/*/gaze/sample", "--router", router_endpoint,
+                             "--quiet"],
                             env=service_env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stop = threading.Event()
 
@@ -229,6 +240,9 @@ def test_cli_record_with_topic_filter_and_duration(make_bus, router_endpoint, ve
     assert result["messages"] > 50 and result["error"] == ""
     summary = reader.info(out)
     assert [row["key"] for row in summary["topics"]] == [t.GAZE_SAMPLE.key(vehicle)]
+    # two overlapping filters, each message once
+    seqs = [s.GazeSample.model_validate_json(m.data).seq for m in reader.iter_file(out)]
+    assert len(seqs) == len(set(seqs)) == summary["messages"]
     # the same file again without --force is refused, the recording kept
     again = subprocess.run([sys.executable, "-m", "services.recorder.cli", "record", "--out", str(out),
                             "--duration", "1", "--router", router_endpoint], env=service_env, cwd=REPO,
