@@ -17,8 +17,10 @@ import json
 from pathlib import Path
 from typing import Any, Protocol
 
-from fastapi import Depends, FastAPI, HTTPException, WebSocket, WebSocketDisconnect
-from fastapi.responses import HTMLResponse
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -92,11 +94,32 @@ class ControlPlane:
             self.backend.publish_mode(changed)
 
 
+def _encodable(value: Any) -> bool:
+    try:
+        json.dumps(jsonable_encoder(value), allow_nan=False)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
 def create_app(plane: ControlPlane) -> FastAPI:
     app = FastAPI(title="Trepang control plane", version="1",
                   description="Modes, arming, pilot input, telemetry and health of one Trepang vehicle. "
                               "Mutating calls need `Authorization: Bearer <token>`.")
     bearer = HTTPBearer(auto_error=False)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_body(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler echoes the input, and a NaN in it cannot be encoded
+        # as JSON (it would turn a 422 into a 500): echo it as text instead.
+        errors = []
+        for error in exc.errors():
+            error = dict(error)
+            for field in ("input", "ctx"):
+                if field in error and not _encodable(error[field]):
+                    error[field] = repr(error[field])
+            errors.append(error)
+        return JSONResponse(status_code=422, content={"detail": jsonable_encoder(errors)})
 
     def require_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
         if creds is None or creds.scheme.lower() != "bearer" or not token_matches(plane.token, creds.credentials):

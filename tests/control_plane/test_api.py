@@ -70,6 +70,9 @@ def test_bad_bodies_get_422_naming_the_field(plane):
         assert field in [str(p) for p in r.json()["detail"][0]["loc"]], r.json()
     r = client.put("/pilot", json={"surge": 2.0}, headers=AUTH)
     assert r.status_code == 422 and "surge" in r.json()["detail"][0]["loc"]
+    for raw in (b'{"surge": NaN}', b'{"yaw": Infinity}', b'{"surge": 0.1'):
+        r = client.put("/pilot", content=raw, headers={**AUTH, "Content-Type": "application/json"})
+        assert r.status_code == 422, (raw, r.status_code, r.text)
 
 
 def test_mode_transitions_refused_with_409_and_reasons_then_allowed(plane, make_bus):

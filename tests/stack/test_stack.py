@@ -190,10 +190,8 @@ def test_bad_input_is_counted_never_sent(fresh):
                     b'{"surge": 1e999}'):
         s.bus.put_raw(key, payload)
     assert s.pilot(surge=2.0).status_code == 422
-    # (a literal NaN in a PUT /api/v1/pilot body currently gets HTTP 500 from the control plane, not 422:
-    # FastAPI echoes the NaN input in its error body and cannot encode it; reported to the lead. The
-    # command never reaches the bus either way, which the wire check below covers.)
-    s.api.put("/api/v1/pilot", content=b'{"surge": NaN}', headers={"Content-Type": "application/json"})
+    nan = s.api.put("/api/v1/pilot", content=b'{"surge": NaN}', headers={"Content-Type": "application/json"})
+    assert nan.status_code == 422
     wait_until(lambda: s.gateway_detail().get("dropped", {}).get(key, 0) >= 5, 4, message="drops counted")
     after = s.gateway_detail()
     assert after["bad_bytes"] > before.get("bad_bytes", 0)
