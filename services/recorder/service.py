@@ -202,7 +202,9 @@ class RecorderService(Service):
             recording, self._recording = self._recording, None
             if recording is None:
                 return self._last
-            summary = recording.stop()
+        # Outside the lock: stopping joins the writer thread, which must never wait for us.
+        summary = recording.stop()
+        with self._lock:
             self._last = summary
         self.log.info("recording stopped: %s, %d messages, %.1f MB in %d file(s)%s", summary["path"],
                       summary["messages"], summary["bytes_written"] / 1e6, len(summary["files"]),
@@ -212,11 +214,11 @@ class RecorderService(Service):
 
     def _on_error(self, message: str) -> None:
         # Writer thread: the recording has stopped itself. Drop the subscriptions and say so.
+        # No lock here: end() or begin() may hold it while joining this very thread.
         self.log.error("%s", message)
-        with self._lock:
-            recording = self._recording
-            if recording is not None:
-                recording.detach()
+        recording = self._recording
+        if recording is not None:
+            recording.detach()
         self.publish_status()
 
     def _on_raw(self, key: str, reason: str) -> None:
@@ -227,10 +229,11 @@ class RecorderService(Service):
 
     # ------------------------------------------------------------------ status
     def current(self) -> dict[str, Any] | None:
-        with self._lock:
-            if self._recording is not None:
-                return self._recording.status()
-            return self._last
+        # Plain attribute reads, no lock: the writer thread calls this (via _on_error) too.
+        recording = self._recording
+        if recording is not None:
+            return recording.status()
+        return self._last
 
     def status_model(self) -> RecordingStatus:
         st = self.current()
