@@ -10,12 +10,10 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import cv2
 import httpx
 import numpy as np
-import pytest
 from mcap.stream_reader import StreamReader
 from mcap.records import Channel, Message
 
