@@ -19,6 +19,12 @@ How it stays fast: the seabed is a plane, so the textured floor is one
 distance; every smooth field (range, attenuation, lighting, caustics, haze) is computed
 on a 1/16-resolution grid (40 x 30 for 640 x 480) and upsampled; the per-pixel work is a multiply-add.
 
+Net walls: the cage's four walls (paper 002's 15 m x 15 m URPC net cage) are vertical
+planes rendered where a ray meets one before the seabed: a knotted 5 cm mesh texture
+warped by the wall's homography, lit and hazed like the floor at the wall's range; the
+seabed seen through the mesh is dimmed by the extra veil. Beyond the walls the seabed
+continues as plain sand.
+
 Texture: sand (low-frequency albedo variation, ripples, grain), rocks, empty shells,
 organisms drawn at their true size and heading (sea cucumbers: elongated, dark, with
 papillae; urchins: dark test with radial spines; scallops: ribbed fan with a hinge), a
@@ -82,6 +88,9 @@ def random_style(rng: np.random.Generator) -> WaterStyle:
 # Organism albedo palettes (BGR, 0..255) drawn from URPC imagery impressions
 _CUCUMBER = [(40, 55, 70), (55, 70, 95), (35, 45, 50), (60, 80, 85)]
 _URCHIN = [(45, 25, 40), (30, 20, 25), (60, 35, 55)]
+NET_RES_M = 0.01     # net wall texture, m per pixel
+NET_ALBEDO = 0.55    # greyish twine
+
 _SCALLOP = [(150, 190, 235), (120, 160, 230), (200, 215, 240), (110, 140, 210)]
 
 
@@ -345,6 +354,8 @@ class Renderer:
         haze = 1.0 - trans
         lamp_haze = (s.lamp * 0.06 * cone)[:, None] * (1.0 - np.exp(-np.minimum(rng_m, 4.0)[:, None] * beta))
         offset = (veil_field * haze + lamp_haze) * 255.0 * (vignette * s.exposure)[:, None]
+        net = self._net_fields(dirs, dz, centre, rng_m, hit, beta, cone, vignette, veil_field, s, floor) \
+            if self.quality == "full" else None
         self.last_gain = gain.reshape(gh, gw, 3)
         self.last_step = step
         # fields to uint8 (gain in 1/64 steps, up to 4x) and up to full resolution
@@ -378,6 +389,8 @@ class Renderer:
                                 flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
         img = cv2.multiply(tex, gain_img, scale=1.0 / 64.0)
         cv2.add(img, offset_img, img)
+        if net is not None:
+            img = self._composite_net(img, net, camera, r_wc, centre, (gh, gw), (w, h))
         if self.quality == "full":
             self._marine_snow(img, camera, r_wc, centre, s)
             if s.noise > 0:
@@ -401,6 +414,87 @@ class Renderer:
             out = cv2.GaussianBlur(out, (3, 3), s.blur - 0.5)
         self._frame += 1
         return out
+
+    # ------------------------------------------------------------------ net walls
+    def _net_texture(self) -> np.ndarray:
+        """The cage net: twine every 5 cm (knotted mesh) on a 1 cm/px wall texture, 0..255 coverage."""
+        if getattr(self, "_net", None) is None:
+            width = int(round(2 * self.scene.half_size / NET_RES_M))
+            height = int(round(self.scene.floor_depth_m / NET_RES_M)) + 1
+            net = np.zeros((height, width), np.uint8)
+            mesh = int(round(0.05 / NET_RES_M))
+            net[:, ::mesh] = 170
+            net[::mesh, :] = 170
+            net[::mesh, ::mesh] = 255
+            self._net = net
+        return self._net
+
+    def _net_fields(self, dirs, dz, centre, rng_m, hit, beta, cone, vignette, veil_field, s, floor):
+        """Which grid rays see a net wall before the seabed, and the wall's lighting there."""
+        half = self.scene.half_size
+        t_wall = np.full(len(dz), np.inf)
+        which = np.full(len(dz), -1)
+        for k, (axis, sign) in enumerate(((0, -1), (0, 1), (1, -1), (1, 1))):
+            d = dirs[:, axis]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (sign * half - centre[axis]) / d
+            other = centre[1 - axis] + t * dirs[:, 1 - axis]
+            z = centre[2] + t * dz
+            ok = (t > 0) & (np.abs(other) <= half) & (z > 0) & (z < floor) & (t < t_wall)
+            t_wall = np.where(ok, t, t_wall)
+            which = np.where(ok, k, which)
+        seen = np.isfinite(t_wall) & (t_wall < np.where(hit, rng_m, np.inf)) & (t_wall < 12.0)
+        if not seen.any():
+            return None
+        tw = np.where(seen, t_wall, 1e3)
+        trans = np.exp(-tw[:, None] * beta[None, :])
+        z = np.clip(centre[2] + tw * dz, 0.0, floor)
+        ambient = np.asarray(s.daylight)[None, :] * np.exp(-np.asarray(s.daylight_k)[None, :] * z[:, None])
+        lamp = (s.lamp * cone / np.maximum(tw, 0.3) ** 2)[:, None] * trans
+        gain = (ambient + lamp) * trans * (vignette * s.exposure)[:, None] * NET_ALBEDO
+        offset = veil_field * (1.0 - trans) * 255.0 * (vignette * s.exposure)[:, None]
+        return seen, which, gain, offset
+
+    def _composite_net(self, img, net, camera, r_wc, centre, grid_shape, size):
+        seen, which, gain, offset = net
+        gh, gw = grid_shape
+        w, h = size
+        half = self.scene.half_size
+        tex = self._net_texture()
+        grid_rows = np.flatnonzero(seen.reshape(gh, gw).any(axis=1))
+        step_y = h / gh
+        y0 = max(0, int((grid_rows[0] - 1) * step_y))
+        y1 = min(h, int((grid_rows[-1] + 2) * step_y))
+        band = (w, y1 - y0)
+        shift_rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+        twine = np.zeros((y1 - y0, w), np.uint8)
+        for k in np.unique(which[seen]):
+            axis, sign = ((0, -1), (0, 1), (1, -1), (1, 1))[int(k)]
+            if axis == 0:   # wall x = sign*half: u along east, v down
+                a = np.array([[0.0, 0.0, sign * half], [NET_RES_M, 0.0, -half], [0.0, NET_RES_M, 0.0]])
+            else:           # wall y = sign*half: u along north
+                a = np.array([[NET_RES_M, 0.0, -half], [0.0, 0.0, sign * half], [0.0, NET_RES_M, 0.0]])
+            a[:, 2] -= centre
+            hmat = shift_rows @ camera.K @ r_wc.T @ a
+            part = cv2.warpPerspective(tex, hmat, band, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                       borderValue=0)
+            np.maximum(twine, part, out=twine)
+
+        def up(field: np.ndarray, channels: int, dtype=np.uint8) -> np.ndarray:
+            full = cv2.resize(field.reshape(gh, gw, channels).astype(dtype), (w, h), interpolation=cv2.INTER_LINEAR)
+            return np.ascontiguousarray(full[y0:y1])
+
+        vis = up(seen, 1, np.float32)                                      # 0..1, soft at the wall's edge
+        net_px = up(np.clip(gain * 255.0 + offset, 0, 255), 3)            # lit, hazed twine colour
+        veil = up(np.clip(offset, 0, 255), 3)
+        region = np.ascontiguousarray(img[y0:y1])
+        # behind the open mesh the longer path's veiling light dims the far seabed, then the twine
+        dim = (0.35 * vis).astype(np.float32)
+        region = cv2.blendLinear(region, veil, 1.0 - dim, dim)
+        alpha = (twine.astype(np.float32) * (1.0 / 255.0)) * vis
+        region = cv2.blendLinear(region, net_px, 1.0 - alpha, alpha)
+        img[y0:y1] = region
+        return img
 
     def visible(self, boxes: list, min_gain: float = 0.1) -> list:
         """The boxes of the last frame whose centre is lit well enough to be seen.

@@ -117,9 +117,18 @@ class SimulatorRunner:
             "armed": self.world.armed,
             "mode": self.world.mode,
             "mavlink_clients": len(self.transports.connections()),
-            "mavlink": dict(self.link.counters),
+            "mavlink": self._counters(),
             "lag_events": self.lag_events,
         }
+
+    def _counters(self) -> dict:
+        # read from the stats thread while the loop may add a key: retry on the rare race
+        for _ in range(3):
+            try:
+                return dict(self.link.counters)
+            except RuntimeError:
+                continue
+        return {}
 
     def run(self, stop: threading.Event, max_sim_s: float | None = None) -> None:
         o = self.options
