@@ -22,6 +22,7 @@ foxglove.CompressedImage, logs as foxglove.Log, zstd chunks flushed twice a seco
   trepang record --out run.mcap --duration 60            record everything of the vehicle for 60 s
   trepang record --out cam.mcap --topics camera/** gaze/*  only these (key expressions; * one chunk, ** any)
   trepang record info run.mcap [--json]                    topics, counts, rates, duration
+  trepang record repair killed.mcap [--out fixed.mcap]     a file whose recorder was killed, made complete
   trepang record start [--name N] | stop | status          control the running recorder service
 """
 
@@ -112,6 +113,19 @@ def _info(args: argparse.Namespace) -> int:
             continue
         print(dumps_info(summary) if args.json else format_info(summary))
     return code
+
+
+def _repair(args: argparse.Namespace) -> int:
+    from services.recorder.reader import RecordingReadError, repair
+
+    out = args.out or str(Path(args.file).with_name(Path(args.file).stem + "_repaired.mcap"))
+    try:
+        result = repair(args.file, out)
+    except RecordingReadError as exc:
+        print(f"trepang record repair: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(result))
+    return 0
 
 
 def _control(args: argparse.Namespace) -> int:
@@ -214,12 +228,16 @@ def register(sub) -> None:
     rec.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     rec.add_argument("--quiet", action="store_true", help="no progress lines")
     rec.set_defaults(func=_record, record_command=None)
-    rsub = rec.add_subparsers(dest="record_command", metavar="{info,start,stop,status}")
+    rsub = rec.add_subparsers(dest="record_command", metavar="{info,repair,start,stop,status}")
     rsub.required = False
     info = rsub.add_parser("info", help="topics, counts, rates, duration of recordings")
     info.add_argument("files", nargs="+", metavar="FILE")
     info.add_argument("--json", action="store_true", help="machine-readable output")
     info.set_defaults(func=_info)
+    rep = rsub.add_parser("repair", help="rewrite a recording that was not closed (killed) as a complete indexed file")
+    rep.add_argument("file", metavar="FILE")
+    rep.add_argument("--out", metavar="OUT.mcap", help="default: FILE_repaired.mcap beside it")
+    rep.set_defaults(func=_repair)
     for action, text in (("start", "start recording in the recorder service"),
                          ("stop", "stop the recorder service's recording"),
                          ("status", "the recorder service's state")):

@@ -244,3 +244,50 @@ def format_info(summary: dict[str, Any]) -> str:
 
 def dumps_info(summary: dict[str, Any]) -> str:
     return json.dumps(summary, indent=2, sort_keys=True)
+
+
+def repair(path: Path | str, out: Path | str) -> dict[str, Any]:
+    """Rewrite a recording that was not closed (recorder killed, disk full) as a complete,
+    indexed MCAP: the same metadata, schemas, channels and messages (bytes and times
+    unchanged) up to the last complete record, with a summary and footer."""
+    from mcap.writer import CompressionType, Writer
+
+    from services.recorder.writer import trepang_version
+
+    path, out = Path(path), Path(out)
+    if out.exists():
+        raise RecordingReadError(f"{out} exists already; choose another name or delete it")
+    state = FileState(path)
+    count = 0
+    with open(out, "xb") as handle:
+        writer = Writer(handle, compression=CompressionType.ZSTD)
+        writer.start(profile="", library=f"trepang-recorder/{trepang_version()} (repaired)")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        written_meta: set[str] = set()
+        for message in iter_file(path, state, include_foreign=True):
+            for name, data in state.metadata.items():
+                if name not in written_meta:
+                    writer.add_metadata(name, data)
+                    written_meta.add(name)
+            cid = next(i for i, c in state.channels.items() if c.topic == message.topic)
+            if cid not in channel_ids:
+                channel = state.channels[cid]
+                sid = 0
+                if channel.schema_id:
+                    if channel.schema_id not in schema_ids:
+                        schema = state.schemas[channel.schema_id]
+                        schema_ids[channel.schema_id] = writer.register_schema(schema.name, schema.encoding,
+                                                                               schema.data)
+                    sid = schema_ids[channel.schema_id]
+                channel_ids[cid] = writer.register_channel(channel.topic, channel.message_encoding, sid,
+                                                           dict(channel.metadata))
+            writer.add_message(channel_ids[cid], message.log_time, message.data, message.publish_time,
+                               message.sequence)
+            count += 1
+        for name, data in state.metadata.items():
+            if name not in written_meta:
+                writer.add_metadata(name, data)
+        writer.finish()
+    return {"path": str(out), "messages": count, "source_truncated": state.truncated,
+            "source_complete": state.complete}

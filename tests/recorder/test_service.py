@@ -14,6 +14,7 @@ import time
 import cv2
 import httpx
 import numpy as np
+from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.records import Channel, Message
 
@@ -89,6 +90,17 @@ def test_kill_9_loses_at_most_the_last_second(make_bus, router_endpoint, vehicle
     sent_before = [seq for seq, ns in pacer.sent if ns < killed_at - 1_000_000_000]
     assert len(sent_before) > 150
     assert len(seqs) >= len(sent_before), f"lost more than the last second: {len(seqs)} of {len(sent_before)}"
+    # `trepang record repair` makes it a complete, indexed file with the same messages
+    out = subprocess.run([sys.executable, "-m", "services.recorder.cli", "record", "repair", str(path)],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    fixed = tmp_path / "killed_repaired.mcap"
+    with open(fixed, "rb") as handle:
+        summary = make_reader(handle).get_summary()
+    assert summary.statistics.message_count == len(list(reader.iter_file(path)))
+    assert [(m.key, m.log_time, m.data) for m in reader.iter_file(fixed)] == \
+        [(m.key, m.log_time, m.data) for m in reader.iter_file(path)]
+    assert reader.info(fixed)["metadata"]["trepang.recording"]["vehicle"] == vehicle
 
 
 def _limit_file_size(limit: int):
