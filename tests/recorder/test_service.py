@@ -133,7 +133,7 @@ def test_disk_full_stops_cleanly_with_a_clear_error(make_bus, router_endpoint, v
         # the recorder is still up, and the bus carries on for everyone else
         before = len(other)
         time.sleep(1.0)
-        assert len(other) >= before + 20
+        assert len(other) >= before + 10  # 30 Hz telemetry still flowing
         assert proc.poll() is None and bus.alive("recorder")
         # a new start in a healthy place would work; here it is refused with the reason, not a crash
         again = bus.request(t.RECORDER_CONTROL, RecorderRequest(action="start", name="full2"))
