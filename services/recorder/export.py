@@ -33,7 +33,8 @@ Phase labels, by priority: (1) the labels file's ``approaching_s`` / ``landing_s
 (2) the fuzzy servo's ``servo/state`` phases when the recording has them (idle,
 search -> searching; approach, align -> approaching; absorb, confirm -> landing);
 (3) a heuristic: *approaching* from the first moment a target is known
-(``gaze/target``, ``gaze/fixation`` or a detection with a box), *landing* from
+(``gaze/target`` or a detection with a box; a bare fixation is not: operators
+fixate while they search too), *landing* from
 the start of the final descent (the last run of pilot heave < -0.1, gaps under
 1 s allowed, that lasts until less than 3 s before the episode's end). A
 recording with no target information at all is labelled approaching before
@@ -59,8 +60,7 @@ from tqdm import tqdm
 
 from services.recorder import codec, dataset as ds
 from services.recorder.reader import RecordingReadError, iter_file, order_parts, recording_metadata
-from shared.schemas import (Command, CaptureEvent, Detections, Fixation, GazeSample, SelectedTarget, ServoState,
-                            Telemetry)
+from shared.schemas import Command, CaptureEvent, Detections, GazeSample, SelectedTarget, ServoState, Telemetry
 
 SERVO_PHASE = {"idle": 0, "search": 0, "approach": 1, "align": 1, "absorb": 2, "confirm": 2}
 DESCENT_HEAVE = -0.1
@@ -193,9 +193,6 @@ def gather(paths: list[Path], options: ExportOptions) -> Streams:
                 streams.servo_phase.append(SERVO_PHASE[ServoState.model_validate_json(message.data).phase])
             elif stream == "gaze/target":
                 SelectedTarget.model_validate_json(message.data)
-                streams.target_t.append(t)
-            elif stream == "gaze/fixation":
-                Fixation.model_validate_json(message.data)
                 streams.target_t.append(t)
             elif stream == "detector/detections":
                 if Detections.model_validate_json(message.data).boxes:
