@@ -104,6 +104,7 @@ def _info(args: argparse.Namespace) -> int:
     from services.recorder.reader import RecordingReadError, dumps_info, format_info, info
 
     code = 0
+    summaries = []
     for path in args.files:
         try:
             summary = info(path)
@@ -111,7 +112,11 @@ def _info(args: argparse.Namespace) -> int:
             print(f"trepang record info: {exc}", file=sys.stderr)
             code = 1
             continue
-        print(dumps_info(summary) if args.json else format_info(summary))
+        summaries.append(summary)
+        if not args.json:
+            print(format_info(summary) + ("\n" if len(args.files) > 1 else ""))
+    if args.json:  # one JSON document: an object for one file, a list for several
+        print(dumps_info(summaries[0]) if len(args.files) == 1 and summaries else json.dumps(summaries, indent=2))
     return code
 
 

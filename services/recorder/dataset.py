@@ -101,3 +101,27 @@ def load_gaze(root: Path | str, episode_index: int) -> dict[str, np.ndarray] | N
         return None
     with np.load(path) as data:
         return {key: data[key] for key in data.files}
+
+
+def iter_frames(root: Path | str, split: str = "train", decode_images: bool = False):
+    """Every frame of a split in order, as a dict of its features (one row of each array),
+    with ``observation.image`` as the JPEG bytes, or an RGB ``uint8`` array (H, W, 3) when
+    ``decode_images``. For quick training loops and inspection; a training pipeline that
+    needs speed should load whole episodes with :func:`load_episode`."""
+    info = read_info(root)
+    for episode_index in split_range(info, split):
+        episode = load_episode(root, episode_index)
+        paths = episode.pop("image_paths")
+        for i in range(len(paths)):
+            frame = {key: value[i] for key, value in episode.items()}
+            data = Path(paths[i]).read_bytes()
+            if decode_images:
+                import cv2
+
+                bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+                if bgr is None:
+                    raise DatasetError(f"{paths[i]} is not a readable image")
+                frame[IMAGE_KEY] = bgr[:, :, ::-1].copy()
+            else:
+                frame[IMAGE_KEY] = data
+            yield frame

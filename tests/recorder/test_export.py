@@ -109,3 +109,7 @@ def test_no_capture_is_one_unsuccessful_episode_and_errors_are_clear(tmp_path, j
         ExportOptions(phases=("flying",))
     with pytest.raises(ds.DatasetError, match="not a Trepang dataset"):
         ds.read_info(tmp_path)
+    frames = list(ds.iter_frames(tmp_path / "ds", "train", decode_images=True))
+    assert len(frames) == episode["length"] and frames[0]["observation.image"].shape == (120, 160, 3)
+    assert frames[-1]["next.done"] and frames[0]["action"].shape == (4,)
+    assert list(ds.iter_frames(tmp_path / "ds", "test")) == []
