@@ -453,18 +453,21 @@ class Renderer:
         lamp = (s.lamp * cone / np.maximum(tw, 0.3) ** 2)[:, None] * trans
         gain = (ambient + lamp) * trans * (vignette * s.exposure)[:, None] * NET_ALBEDO
         offset = veil_field * (1.0 - trans) * 255.0 * (vignette * s.exposure)[:, None]
-        return seen, which, gain, offset
+        return seen, which, gain, offset, float(tw[seen].min())
 
     def _composite_net(self, img, net, camera, r_wc, centre, grid_shape, size):
-        seen, which, gain, offset = net
+        seen, which, gain, offset, nearest_m = net
+        # bilinear when the net is close; nearest (3x cheaper) when it is far and hazy
+        interp = cv2.INTER_LINEAR if nearest_m < 3.0 else cv2.INTER_NEAREST
         gh, gw = grid_shape
         w, h = size
         half = self.scene.half_size
         tex = self._net_texture()
         grid_rows = np.flatnonzero(seen.reshape(gh, gw).any(axis=1))
-        step_y = h / gh
-        y0 = max(0, int((grid_rows[0] - 1) * step_y))
-        y1 = min(h, int((grid_rows[-1] + 2) * step_y))
+        # work on the grid rows that see a wall (plus one either side), resized to their pixel band
+        g0, g1 = max(0, grid_rows[0] - 1), min(gh, grid_rows[-1] + 2)
+        step_y = h // gh
+        y0, y1 = g0 * step_y, min(h, g1 * step_y)
         band = (w, y1 - y0)
         shift_rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
         twine = np.zeros((y1 - y0, w), np.uint8)
@@ -476,13 +479,13 @@ class Renderer:
                 a = np.array([[NET_RES_M, 0.0, -half], [0.0, 0.0, sign * half], [0.0, NET_RES_M, 0.0]])
             a[:, 2] -= centre
             hmat = shift_rows @ camera.K @ r_wc.T @ a
-            part = cv2.warpPerspective(tex, hmat, band, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+            part = cv2.warpPerspective(tex, hmat, band, flags=interp, borderMode=cv2.BORDER_CONSTANT,
                                        borderValue=0)
             np.maximum(twine, part, out=twine)
 
         def up(field: np.ndarray, channels: int, dtype=np.uint8) -> np.ndarray:
-            full = cv2.resize(field.reshape(gh, gw, channels).astype(dtype), (w, h), interpolation=cv2.INTER_LINEAR)
-            return np.ascontiguousarray(full[y0:y1])
+            rows = field.reshape(gh, gw, channels)[g0:g1].astype(dtype)
+            return cv2.resize(rows, (w, y1 - y0), interpolation=cv2.INTER_LINEAR)
 
         vis = up(seen, 1, np.float32)                                      # 0..1, soft at the wall's edge
         net_px = up(np.clip(gain * 255.0 + offset, 0, 255), 3)            # lit, hazed twine colour
