@@ -78,7 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     for spec in discover().values():
         if spec.cli:
             module_name, _, func = spec.cli.partition(":")
-            getattr(importlib.import_module(module_name), func or "register")(sub)
+            try:
+                getattr(importlib.import_module(module_name), func or "register")(sub)
+            except Exception as exc:  # one broken service must not take the whole command down
+                print(f"trepang: the {spec.name} commands are unavailable ({spec.cli}: {exc})", file=sys.stderr)
     return parser
 
 

@@ -95,7 +95,7 @@ def test_bad_input_is_dropped_counted_and_the_service_keeps_receiving(echo, make
     time.sleep(0.3)
     key = sender.key(t.CMD_PILOT)
     for _ in range(3):
-        sender.put_raw(key, bad)
+        sender.put_raw(key, bad, block=True)  # block: a busy link must not drop the bad ones we count
     sender.publish(t.CMD_PILOT, s.Command(surge=0.5))
     wait_until(lambda: back, 5, message="the good message after the bad ones")
     assert [m.surge for m in back] == [0.5], reason
