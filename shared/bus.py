@@ -373,26 +373,33 @@ class Bus:
         limit = topic.max_payload_bytes
         drops = self._drops
 
+        validate = model.model_validate_json
+        is_image = topic.kind == "image"
+
         def on_sample(sample: Any) -> None:
-            key = str(sample.key_expr)
+            # The hot path: no key string, no formatting unless the message is bad.
             try:
                 payload = sample.payload.to_bytes()
                 if len(payload) > limit:
-                    drops.drop(key, f"payload of {len(payload)} bytes exceeds the {limit}-byte limit of {topic.name}")
+                    drops.drop(str(sample.key_expr),
+                               f"payload of {len(payload)} bytes exceeds the {limit}-byte limit of {topic.name}")
                     return
-                if topic.kind == "image":
+                if is_image:
                     attachment = sample.attachment
                     if attachment is None:
-                        drops.drop(key, "image without its header attachment")
+                        drops.drop(str(sample.key_expr), "image without its header attachment")
                         return
-                    header = model.model_validate_json(attachment.to_bytes())
-                    deliver(header, payload)
+                    message = validate(attachment.to_bytes())
                 else:
-                    deliver(model.model_validate_json(payload))
+                    message = validate(payload)
             except (ValidationError, ValueError, UnicodeDecodeError) as exc:
-                drops.drop(key, _short_reason(exc))
-            except Exception:  # a bug in the service's callback must not kill the Zenoh thread
-                log.exception("callback for %s raised", key)
+                drops.drop(str(sample.key_expr), _short_reason(exc))
+                return
+            # deliver is a _Fanout: it shields the Zenoh thread from callback errors.
+            if is_image:
+                deliver(message, payload)
+            else:
+                deliver(message)
 
         return on_sample
 
