@@ -74,6 +74,15 @@ class Service:
         """Extra figures for this instance's ServiceStats (frames processed, queue sizes)."""
         return {}
 
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Add this service's own command-line options (e.g. the simulator's --seed)."""
+
+    @classmethod
+    def settings_overrides(cls, args: argparse.Namespace) -> dict[str, Any]:
+        """Settings values from this service's own options; they win over the environment."""
+        return {}
+
 
 def settings_help(settings_cls: type[ServiceSettings]) -> str:
     lines = ["settings (environment variable, default: description):"]
@@ -104,6 +113,7 @@ def build_parser(service_cls: type[Service]) -> argparse.ArgumentParser:
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     parser.add_argument("--print-settings", action="store_true", help="print the effective settings and exit")
+    service_cls.add_arguments(parser)
     return parser
 
 
@@ -143,7 +153,7 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
     SIGTERM/SIGINT, close everything. Returns the process exit code."""
     args = build_parser(service_cls).parse_args(argv)
     set_config_file(args.config)
-    overrides: dict[str, Any] = {}
+    overrides: dict[str, Any] = dict(service_cls.settings_overrides(args))
     if args.vehicle:
         overrides["vehicle"] = args.vehicle
     if args.log_level:
