@@ -48,6 +48,14 @@ class EchoService(Service):
             pub.put_image(header, data)
         return forward
 
+    @classmethod
+    def add_arguments(cls, parser):
+        parser.add_argument("--out-vehicle", help="vehicle id to echo onto (TREPANG_ECHO_OUT_VEHICLE)")
+
+    @classmethod
+    def settings_overrides(cls, args):
+        return {"out_vehicle": args.out_vehicle} if args.out_vehicle else {}
+
     def stats_detail(self):
         return {"received": self.received}
 

@@ -62,3 +62,18 @@ def test_no_router_is_a_clear_error(service_env):
     out = subprocess.run([sys.executable, "-m", "tests.shared.echo_peer"], env=env, capture_output=True,
                          text=True, timeout=30)
     assert out.returncode == 3 and "Is the router running?" in out.stderr
+
+
+def test_service_options_from_the_command_line_win_over_the_environment(spawn, make_bus, vehicle):
+    target = f"{vehicle}cli"
+    spawn(["tests.shared.echo_peer", "--out-vehicle", target], env={"TREPANG_ECHO_OUT_VEHICLE": "ignored"})
+    watcher, receiver = make_bus("watcher"), make_bus("receiver", vehicle=target)
+    got = []
+    receiver.subscribe(t.CMD_PILOT, got.append)
+    wait_until(lambda: watcher.alive("echo", timeout_s=0.3), 15)
+    time.sleep(0.3)
+    watcher.publish(t.CMD_PILOT, s.Command(yaw=0.5))
+    wait_until(lambda: got, 5, message="echo on the vehicle given by --out-vehicle")
+    out = subprocess.run([sys.executable, "-m", "tests.shared.echo_peer", "--help"], capture_output=True,
+                         text=True, timeout=30)
+    assert "--out-vehicle" in out.stdout and "TREPANG_ECHO_OUT_VEHICLE" in out.stdout
