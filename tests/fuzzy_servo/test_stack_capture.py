@@ -1,0 +1,75 @@
+"""Whole-stack autonomous capture: simulator (ArduSub MAVLink, rendered camera), vehicle
+gateway, control plane, the shipped detector and the fuzzy servo as real processes; the
+mission switches to autonomous capture through the API and counts capture events."""
+
+from __future__ import annotations
+
+import json
+import secrets
+import time
+
+import httpx
+import pytest
+
+from services.detector.inference import DEFAULT_MODEL
+from services.fuzzy_servo.mission import run_capture_mission
+from shared import topics
+from shared.bus import open_bus
+from shared.launcher import Launcher, free_port
+from shared.registry import discover
+from shared.settings import BusSettings
+from tests.helpers import wait_until
+
+SERVICES = ("simulator", "vehicle_gateway", "control_plane", "detector", "fuzzy_servo")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+def test_autonomous_capture_through_the_whole_stack(router_endpoint, tmp_path, vehicle):
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"the shipped detector model {DEFAULT_MODEL} is not there (the detector area ships it)")
+    specs = discover()
+    port, mav = free_port(), free_port()
+    token = secrets.token_urlsafe(16)
+    env = {
+        "TREPANG_CONTROL_PLANE_PORT": str(port),
+        "TREPANG_CONTROL_PLANE_TOKEN": token,
+        "TREPANG_STATE_DIR": str(tmp_path / "state"),
+        "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mav}"]),
+        "TREPANG_SIMULATOR_CAMERA_HZ": "10",
+        "TREPANG_SIMULATOR_SEED": "8",
+        "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mav}",
+        "TREPANG_DETECTOR_THREADS": "1",
+    }
+    launcher = Launcher([specs[n] for n in SERVICES], router_endpoint, start_router=False, env=env,
+                        vehicle=vehicle, quiet=True, output=open(tmp_path / "stack.log", "w"))
+    launcher.start()
+    bus = open_bus(BusSettings(connect=[router_endpoint]), vehicle, "capture-test")
+    base = f"http://127.0.0.1:{port}"
+    try:
+        api = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=10)
+        telemetry = bus.latest(topics.TELEMETRY)
+
+        def ready():
+            try:
+                status = api.get("/api/v1/status").json()
+            except httpx.HTTPError:
+                return False
+            alive = {s["service"] for s in status["services"]}
+            return status["vehicle_link"] == "up" and {"detector", "fuzzy_servo"} <= alive
+
+        wait_until(ready, 90, 0.5, message="vehicle link and the detector + servo alive")
+        assert api.post("/api/v1/arm").status_code == 200
+        wait_until(lambda: telemetry.get() is not None and telemetry.get().armed, 5, message="armed")
+        result = run_capture_mission(base, token, bus, timeout_s=240.0, min_captures=1)
+        assert result["success"], result
+        assert result["captured"] >= 1 and result["captures"][0]["by"] == "simulator"
+        # handed back to the pilot at the end
+        wait_until(lambda: api.get("/api/v1/mode").json()["mode"] == "pilot", 5, message="pilot mode after")
+    finally:
+        try:
+            httpx.post(f"{base}/api/v1/disarm", headers={"Authorization": f"Bearer {token}"}, timeout=3)
+        except httpx.HTTPError:
+            pass
+        bus.close()
+        launcher.stop()
