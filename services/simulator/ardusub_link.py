@@ -29,6 +29,23 @@ Matches ArduSub 4.x as a ground station sees it (system 1, component 1, MAVLink 
   first AUX channel) driven by DO_SET_SERVO: PWM above 1500 us is on; SERVO_OUTPUT_RAW
   reports it in servo9_raw. Motors are servo1..8 (1100..1900 us, 1500 neutral).
 
+ArduSub 4.7 boot and refusal behaviours (each a :class:`LinkConfig` field, see docs/simulator.md):
+
+* the first client on a TCP port receives a plain-text boot banner before any MAVLink
+  (``boot_banner``; sent by :mod:`.transport`), as SITL's console does;
+* HEARTBEAT.system_status is MAV_STATE_CRITICAL for the first ``boot_critical_s`` simulated
+  seconds (while the estimator initialises), then STANDBY / ACTIVE;
+* until the estimator "sets its origin" (``origin_delay_s`` after boot, or at once when a
+  ground station sends SET_GPS_GLOBAL_ORIGIN) the altitude in VFR_HUD and
+  GLOBAL_POSITION_INT reads exactly 0, whatever the depth; then STATUSTEXT "EKF3 IMU0
+  origin set", GPS_GLOBAL_ORIGIN and HOME_POSITION are sent, and the altitude is -depth.
+  SCALED_PRESSURE2 carries the depth from the start;
+* a failing pre-arm check on demand (``AutopilotConfig.prearm_failure``): arming is answered
+  by STATUSTEXT "PreArm: <check>" and COMMAND_ACK MAV_RESULT_FAILED, as ArduPilot does,
+  unless ARMING_CHECK is set to 0 (PARAM_SET) or the command force-arms (param2 = 21196);
+* modes refused on demand (``AutopilotConfig.refused_modes``), beside the modes this vehicle
+  cannot fly: COMMAND_ACK MAV_RESULT_FAILED and a STATUSTEXT.
+
 Bad input — garbage bytes, CRC errors, unknown message ids — is counted by kind in
 :attr:`ArduSubLink.counters` and never stops the vehicle.
 """
@@ -42,7 +59,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from services.simulator.autopilot import MODE_NAMES, ModeError
+from services.simulator.autopilot import MODE_NAMES, ArmingError, ModeError
 from services.simulator.sensors import SURFACE_PRESSURE_PA
 from services.simulator.transport import Connection, Transports
 from services.simulator.world import World
@@ -77,6 +94,13 @@ STREAM_GROUPS: dict[int, tuple[str, ...]] = {
 MESSAGE_IDS: dict[str, int] = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFAULT_RATES_HZ}
 MESSAGE_NAMES: dict[int, str] = {v: k for k, v in MESSAGE_IDS.items()}
 MESSAGE_NAMES[mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION] = "AUTOPILOT_VERSION"
+MESSAGE_NAMES[mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN] = "GPS_GLOBAL_ORIGIN"
+MESSAGE_NAMES[mavlink.MAVLINK_MSG_ID_HOME_POSITION] = "HOME_POSITION"
+ON_REQUEST_ONLY = ("AUTOPILOT_VERSION", "GPS_GLOBAL_ORIGIN", "HOME_POSITION")
+FORCE_ARM_MAGIC = 21196.0   # ArduPilot: MAV_CMD_COMPONENT_ARM_DISARM param2 that skips the pre-arm checks
+# What SITL's console prints at boot; on a TCP serial port it reaches the first client.
+ARDUSUB_BOOT_BANNER = ("Init ArduSub V4.7.0 (trepang-sim)\r\n\r\nFree RAM: 65535\r\n"
+                       "FW Type: SITL\r\nStarting sketch 'ArduSub'\r\n")
 
 ARDUSUB_VERSION = (4 << 24) | (7 << 16) | (0 << 8) | 255  # 4.7.0 official
 
@@ -88,6 +112,9 @@ class LinkConfig:
     pump_servo: int = 9
     battery_cells: int = 4
     battery_capacity_wh: float = 266.0   # Blue Robotics 18 Ah Li-ion at 14.8 V
+    boot_critical_s: float = 3.0         # HEARTBEAT MAV_STATE_CRITICAL this long after boot (simulated s)
+    origin_delay_s: float | None = 5.0   # estimator origin set this long after boot; None: only by the GCS
+    origin_lat_lon: tuple[float, float] = (38.90, 121.60)   # a Dalian sea-ranch site (URPC), degrees
 
 
 class ArduSubLink:
@@ -112,8 +139,12 @@ class ArduSubLink:
             "PILOT_SPEED_DN": world.autopilot.config.pilot_speed_mps * 100.0,
             "FRAME_CONFIG": 2.0 if world.vehicle.frame == "heavy" else 1.0,
             "SERVO9_FUNCTION": 1.0,  # RCPassThru-like: driven by DO_SET_SERVO
+            "ARMING_CHECK": 1.0 if world.autopilot.config.arming_check else 0.0,
         }
         self.energy_used_wh = 0.0
+        self.origin_set_s: float | None = None
+        if self.config.origin_delay_s is not None and self.config.origin_delay_s <= 0:
+            self.origin_set_s = 0.0   # no delay: the origin is there from boot (no announcement)
 
     # ------------------------------------------------------------------ inbound
     def handle(self, conn: Connection, msg) -> None:
@@ -193,6 +224,28 @@ class ArduSubLink:
                     self.intervals[name] = 1.0 / msg.req_message_rate
                     self.next_due[name] = self.world.time_s
 
+    def _on_set_gps_global_origin(self, conn: Connection, msg) -> None:
+        # a ground station (QGC, BlueOS) giving a GPS-less ArduSub its origin: the estimator has one now
+        if not self._for_us(msg.target_system):
+            return
+        lat, lon = msg.latitude / 1e7, msg.longitude / 1e7
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            self.counters["bad_origin"] += 1
+            return
+        if self.origin_set_s is None:
+            self.config.origin_lat_lon = (lat, lon)
+            self._set_origin()
+
+    def _set_origin(self) -> None:
+        self.origin_set_s = self.world.time_s
+        self._statustext(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 origin set")
+        self.transports.broadcast(self._build("GPS_GLOBAL_ORIGIN"))
+        self.transports.broadcast(self._build("HOME_POSITION"))
+
+    @property
+    def origin_known(self) -> bool:
+        return self.origin_set_s is not None
+
     def _on_param_request_list(self, conn: Connection, msg) -> None:
         names = sorted(self.params)
         for i, name in enumerate(names):
@@ -223,6 +276,8 @@ class ArduSubLink:
             ap.pilot_failsafe = value == 1.0
         elif name == "FS_GCS_ENABLE" and value in (0.0, 1.0):
             ap.gcs_failsafe = value == 1.0
+        elif name == "ARMING_CHECK" and value == int(value) and 0 <= value < 2 ** 24:
+            ap.arming_check = value != 0   # a bitmask in ArduPilot; any non-zero value runs our one check
         else:
             self.counters["param_set_refused"] += 1
             names = sorted(self.params)
@@ -245,7 +300,8 @@ class ArduSubLink:
         try:
             self.world.set_mode(int(custom_mode))
         except ModeError as exc:
-            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mode change failed: {exc}"[:50])
+            reason = "refused" if "refused" in str(exc) else "needs position"
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mode change to {MODE_NAMES[custom_mode]} failed: {reason}")
             return mavlink.MAV_RESULT_FAILED
         return mavlink.MAV_RESULT_ACCEPTED
 
@@ -255,8 +311,14 @@ class ArduSubLink:
             return
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] == 1.0:
-                self.world.arm()
-                result = mavlink.MAV_RESULT_ACCEPTED
+                try:
+                    self.world.arm(force=p[1] == FORCE_ARM_MAGIC)
+                    result = mavlink.MAV_RESULT_ACCEPTED
+                except ArmingError as exc:
+                    # ArduPilot: the failing check as STATUSTEXT first, then the refusal
+                    self.counters["arming_refused"] += 1
+                    self._statustext(mavlink.MAV_SEVERITY_CRITICAL, str(exc))
+                    result = mavlink.MAV_RESULT_FAILED
             elif p[0] == 0.0:
                 self.world.disarm()
                 result = mavlink.MAV_RESULT_ACCEPTED
@@ -275,6 +337,8 @@ class ArduSubLink:
             name = MESSAGE_NAMES.get(int(p[0]))
             if name is None:
                 result = mavlink.MAV_RESULT_UNSUPPORTED
+            elif name in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION") and not self.origin_known:
+                result = mavlink.MAV_RESULT_FAILED   # nothing to send yet: the estimator has no origin
             else:
                 result = mavlink.MAV_RESULT_ACCEPTED
         elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -301,7 +365,7 @@ class ArduSubLink:
 
     def _set_interval(self, message_id: int, interval_us: float) -> int:
         name = MESSAGE_NAMES.get(message_id)
-        if name is None or name == "AUTOPILOT_VERSION":
+        if name is None or name in ON_REQUEST_ONLY:
             return mavlink.MAV_RESULT_UNSUPPORTED
         if interval_us == -1:
             self.intervals[name] = 0.0
@@ -329,6 +393,8 @@ class ArduSubLink:
                 else mavlink.MAV_SEVERITY_INFO
             self._statustext(severity, event)
         now = self.world.time_s
+        if self.origin_set_s is None and self.config.origin_delay_s is not None and now >= self.config.origin_delay_s:
+            self._set_origin()
         conns = self.transports.connections()
         for name, interval in self.intervals.items():
             if interval <= 0 or now + 1e-9 < self.next_due[name]:
@@ -357,8 +423,8 @@ class ArduSubLink:
             if ap.armed:
                 base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
             status = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
-            if ap.failsafe:
-                status = mavlink.MAV_STATE_CRITICAL
+            if ap.failsafe or w.time_s < self.config.boot_critical_s:
+                status = mavlink.MAV_STATE_CRITICAL   # a failsafe, or the first seconds after boot
             return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_SUBMARINE, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                                      base, ap.custom_mode, status, 3)
         if name == "ATTITUDE":
@@ -367,13 +433,23 @@ class ArduSubLink:
         if name == "VFR_HUD":
             speed = float(math.hypot(*w.velocity_ned[:2]))
             throttle = int(round((ap.axes[2] + 1.0) * 50.0)) if ap.armed else 50
+            # without an origin ArduSub's EKF altitude reads exactly 0, whatever the depth
+            alt = -readings.depth_m if self.origin_known else 0.0
             return mavlink.MAVLink_vfr_hud_message(0.0, speed, int(round(readings.heading_deg)) % 360, throttle,
-                                                   -readings.depth_m, readings.climb_mps)
+                                                   alt, readings.climb_mps)
         if name == "GLOBAL_POSITION_INT":
-            depth_mm = int(round(readings.depth_m * 1000))
+            depth_mm = int(round(readings.depth_m * 1000)) if self.origin_known else 0
+            lat, lon = (int(round(v * 1e7)) for v in self.config.origin_lat_lon) if self.origin_known else (0, 0)
             vz = int(round(-readings.climb_mps * 100))
-            return mavlink.MAVLink_global_position_int_message(t_ms, 0, 0, -depth_mm, -depth_mm, 0, 0, vz,
+            return mavlink.MAVLink_global_position_int_message(t_ms, lat, lon, -depth_mm, -depth_mm, 0, 0, vz,
                                                                int(round(readings.heading_deg * 100)) % 36000)
+        if name in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
+            lat, lon = (int(round(v * 1e7)) for v in self.config.origin_lat_lon)
+            usec = int(w.time_s * 1e6)
+            if name == "GPS_GLOBAL_ORIGIN":
+                return mavlink.MAVLink_gps_global_origin_message(lat, lon, 0, usec)
+            return mavlink.MAVLink_home_position_message(lat, lon, 0, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+                                                         0.0, 0.0, 0.0, usec)
         if name == "SCALED_PRESSURE":
             # the enclosure's internal barometer: roughly one atmosphere, warming slowly
             return mavlink.MAVLink_scaled_pressure_message(t_ms, SURFACE_PRESSURE_PA / 100.0 + 2.0, 0.0, 2500, 0)

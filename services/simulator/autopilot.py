@@ -50,6 +50,10 @@ class ModeError(ValueError):
     """A mode that does not exist or cannot be entered."""
 
 
+class ArmingError(RuntimeError):
+    """Arming refused by a failing pre-arm check; the message is ArduPilot's "PreArm: ..." text."""
+
+
 def wrap_pi(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
@@ -73,6 +77,11 @@ class AutopilotConfig:
     climb_p: float = 2.5                # climb-rate error -> normalised heave
     climb_i: float = 1.2
     surface_depth_m: float = 0.05       # SURFACE mode stops here
+    # On-demand refusals (ArduSub behaviours a ground station must cope with):
+    prearm_failure: str = ""            # a failing pre-arm check, e.g. "Compass not calibrated"; "" = none
+    arming_check: bool = True           # ARMING_CHECK != 0: pre-arm checks run (0 skips them, as ArduPilot)
+    refused_modes: tuple[str, ...] = () # flyable modes this vehicle refuses (ArduSub refuses ALT_HOLD
+                                        # without a depth sensor, for instance)
 
 
 @dataclass
@@ -117,7 +126,12 @@ class Autopilot:
         self.events: list[str] = []      # STATUSTEXT-worthy events since last drained
 
     # ------------------------------------------------------------------ commands
-    def arm(self, now_s: float) -> None:
+    def arm(self, now_s: float, force: bool = False) -> None:
+        """Arm, unless a pre-arm check fails (:class:`ArmingError`); ``force`` skips the checks
+        (ArduPilot's force-arm, MAV_CMD_COMPONENT_ARM_DISARM param2 = 21196)."""
+        c = self.config
+        if not self.armed and c.prearm_failure and c.arming_check and not force:
+            raise ArmingError(f"PreArm: {c.prearm_failure}")
         if not self.armed:
             self.armed = True
             self.last_gcs_s = now_s
@@ -143,6 +157,8 @@ class Autopilot:
                 raise ModeError(f"unknown mode {mode!r}; ArduSub modes: {', '.join(MODE_NUMBERS)}")
         if name not in FLYABLE_MODES:
             raise ModeError(f"mode {name} needs a position estimate this vehicle does not have")
+        if name in self.config.refused_modes:
+            raise ModeError(f"mode {name} refused by this vehicle")
         if name != self.mode:
             self.mode = name
             self._reset_holds()

@@ -12,15 +12,19 @@ def _run_sim(args: argparse.Namespace) -> int:
     for flag, value in (("--seed", args.seed), ("--speedup", args.speedup), ("--camera-hz", args.camera_hz),
                         ("--frame", args.frame), ("--push-rate", args.push_rate), ("--vehicle", args.vehicle),
                         ("--start-near", args.start_near), ("--start-altitude", args.start_altitude),
-                        ("--log-level", args.log_level)):
+                        ("--log-level", args.log_level), ("--boot-critical", args.boot_critical),
+                        ("--origin-delay", args.origin_delay), ("--prearm-failure", args.prearm_failure)):
         if value is not None:
             argv += [flag, str(value)]
     for endpoint in args.mavlink or []:
         argv += ["--mavlink", endpoint]
     for endpoint in args.router or []:
         argv += ["--router", endpoint]
+    for mode in args.refuse_mode or []:
+        argv += ["--refuse-mode", mode]
     for flag, on in (("--no-camera", args.no_camera), ("--down-camera", args.down_camera),
-                     ("--no-currents", args.no_currents), ("--pushes", args.pushes), ("--no-bus", args.no_bus)):
+                     ("--no-currents", args.no_currents), ("--pushes", args.pushes), ("--no-bus", args.no_bus),
+                     ("--no-boot-banner", args.no_boot_banner)):
         if on:
             argv.append(flag)
     return service.main(argv)

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from shared.schemas import BoundingBox, CaptureEvent, SimTruth
-from services.simulator.ardusub_link import ArduSubLink, LinkConfig
+from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER, ArduSubLink, LinkConfig
 from services.simulator.camera import CameraConfig
 from services.simulator.transport import DEFAULT_ENDPOINT, Endpoint, Transports
 from services.simulator.world import World, WorldConfig
@@ -57,6 +57,12 @@ class RunnerOptions:
     camera_tilt_deg: float = 35.0
     start_near: str | None = None    # "facing" | "over" an organism, else random near the centre
     start_altitude_m: float = 1.5
+    # ArduSub 4.7 boot and refusal behaviours (see ardusub_link.py)
+    boot_banner: str = ARDUSUB_BOOT_BANNER   # to the first client of each TCP port; "" for none
+    boot_critical_s: float = 3.0             # HEARTBEAT MAV_STATE_CRITICAL for this long after boot
+    origin_delay_s: float = 5.0              # altitude reads 0 until then; < 0: until the GCS sets the origin
+    prearm_failure: str = ""                 # a failing pre-arm check: arming refused ("" = arms)
+    refuse_modes: list[str] = field(default_factory=list)   # flyable modes refused anyway
 
 
 class Sinks:
@@ -93,8 +99,12 @@ class SimulatorRunner:
         config.camera_config = CameraConfig(width=o.camera_width, height=o.camera_height, hfov_deg=o.camera_hfov_deg,
                                             tilt_deg=o.camera_tilt_deg)
         self.world = World(config)
-        self.transports = Transports(endpoints)
-        self.link = ArduSubLink(self.world, self.transports, LinkConfig())
+        ap = self.world.autopilot.config
+        ap.prearm_failure = o.prearm_failure
+        ap.refused_modes = tuple(m.upper() for m in o.refuse_modes)
+        self.transports = Transports(endpoints, banner=o.boot_banner.encode("ascii", "replace"))
+        self.link = ArduSubLink(self.world, self.transports, LinkConfig(
+            boot_critical_s=o.boot_critical_s, origin_delay_s=None if o.origin_delay_s < 0 else o.origin_delay_s))
         self.frames = 0
         self.lag_events = 0
         self.wall_started = 0.0

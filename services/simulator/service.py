@@ -20,12 +20,14 @@ import sys
 import threading
 from typing import Any, ClassVar
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from shared import topics
 from shared.runtime import Service, run_service
 from shared.schemas import BoundingBox, CaptureEvent, ImageHeader, SimTruth
 from shared.settings import ServiceSettings
+from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER
+from services.simulator.autopilot import FLYABLE_MODES
 from services.simulator.runner import RunnerOptions, Sinks, SimulatorRunner
 from services.simulator.transport import DEFAULT_ENDPOINT
 
@@ -52,6 +54,31 @@ class SimulatorSettings(ServiceSettings):
     camera_height: int = Field(480, ge=48, le=4096, description="image height, px")
     camera_hfov_deg: float = Field(80.0, gt=10.0, lt=170.0, description="horizontal field of view in water")
     camera_tilt_deg: float = Field(35.0, ge=-30.0, le=90.0, description="forward camera tilt below horizontal (fixed)")
+    # ArduSub 4.7 behaviours a ground station must cope with
+    boot_banner: str = Field(ARDUSUB_BOOT_BANNER, max_length=4096, description=(
+        "plain text the first client of each TCP port receives before any MAVLink, as from SITL; '' for none"))
+    boot_critical_s: float = Field(3.0, ge=0.0, description=(
+        "HEARTBEAT system_status is MAV_STATE_CRITICAL for this long after boot (simulated s)"))
+    origin_delay_s: float = Field(5.0, description=(
+        "VFR_HUD/GLOBAL_POSITION_INT altitude reads 0 until the estimator sets its origin this long after boot "
+        "(simulated s; ArduSub takes tens of seconds); 0: from boot; < 0: only when a GCS sends "
+        "SET_GPS_GLOBAL_ORIGIN"))
+    prearm_failure: str = Field("", max_length=40, description=(
+        "a failing pre-arm check, e.g. 'Compass not calibrated': arming is refused with STATUSTEXT "
+        "'PreArm: <this>' and COMMAND_ACK MAV_RESULT_FAILED until ARMING_CHECK is set to 0; '' arms"))
+    refuse_modes: list[str] = Field(default_factory=list, description=(
+        "flyable ArduSub modes this vehicle refuses (COMMAND_ACK MAV_RESULT_FAILED), e.g. [\"ALT_HOLD\"] "
+        "as ArduSub without a depth sensor"))
+
+    @field_validator("refuse_modes")
+    @classmethod
+    def _known_modes(cls, value: list[str]) -> list[str]:
+        modes = [m.upper() for m in value]
+        unknown = [m for m in modes if m not in FLYABLE_MODES]
+        if unknown:
+            raise ValueError(f"refuse_modes: {unknown} are not modes this vehicle flies ({', '.join(FLYABLE_MODES)}); "
+                             "the others are refused anyway")
+        return modes
 
 
 class BusSinks(Sinks):
@@ -84,7 +111,10 @@ def options_from_settings(s: SimulatorSettings) -> RunnerOptions:
                          pushes=s.pushes, push_rate_per_min=s.push_rate_per_min, jpeg_quality=s.jpeg_quality,
                          camera_width=s.camera_width, camera_height=s.camera_height,
                          camera_hfov_deg=s.camera_hfov_deg, camera_tilt_deg=s.camera_tilt_deg,
-                         start_near=s.start_near, start_altitude_m=s.start_altitude_m)
+                         start_near=s.start_near, start_altitude_m=s.start_altitude_m,
+                         boot_banner=s.boot_banner, boot_critical_s=s.boot_critical_s,
+                         origin_delay_s=s.origin_delay_s, prearm_failure=s.prearm_failure,
+                         refuse_modes=list(s.refuse_modes))
 
 
 class SimulatorService(Service):
@@ -125,6 +155,17 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--start-near", choices=["facing", "over"],
                    help="start with the camera on an organism (facing) or the suction pipe above one (over)")
     g.add_argument("--start-altitude", type=float, metavar="M", help="start height above the seabed (default 1.5)")
+    g.add_argument("--no-boot-banner", action="store_true",
+                   help="no plain-text boot banner to the first TCP client (SITL sends one)")
+    g.add_argument("--boot-critical", type=float, metavar="S",
+                   help="HEARTBEAT reports MAV_STATE_CRITICAL for S simulated seconds after boot (default 3)")
+    g.add_argument("--origin-delay", type=float, metavar="S",
+                   help="altitude reads 0 until the estimator origin is set S simulated s after boot (default 5; "
+                        "0 at boot; negative: only when a GCS sends SET_GPS_GLOBAL_ORIGIN)")
+    g.add_argument("--prearm-failure", metavar="TEXT",
+                   help="refuse arming with 'PreArm: TEXT' (COMMAND_ACK FAILED) until ARMING_CHECK is set to 0")
+    g.add_argument("--refuse-mode", action="append", metavar="MODE", choices=list(FLYABLE_MODES),
+                   help="refuse this flyable mode (COMMAND_ACK FAILED), repeatable; e.g. ALT_HOLD")
     g.add_argument("--no-bus", action="store_true",
                    help="run the MAVLink vehicle alone, without Zenoh (no frames, truth or capture events published)")
 
@@ -156,6 +197,16 @@ def env_from_args(args: argparse.Namespace) -> dict[str, str]:
         env[prefix + "START_ALTITUDE_M"] = str(args.start_altitude)
     if args.push_rate is not None:
         env[prefix + "PUSH_RATE_PER_MIN"] = str(args.push_rate)
+    if args.no_boot_banner:
+        env[prefix + "BOOT_BANNER"] = ""
+    if args.boot_critical is not None:
+        env[prefix + "BOOT_CRITICAL_S"] = str(args.boot_critical)
+    if args.origin_delay is not None:
+        env[prefix + "ORIGIN_DELAY_S"] = str(args.origin_delay)
+    if args.prearm_failure is not None:
+        env[prefix + "PREARM_FAILURE"] = args.prearm_failure
+    if args.refuse_mode:
+        env[prefix + "REFUSE_MODES"] = json.dumps(args.refuse_mode)
     return env
 
 

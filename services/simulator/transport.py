@@ -9,6 +9,9 @@ Endpoints (``--mavlink``, repeatable):
 * ``udpout:HOST:PORT`` — send telemetry to that address (SITL's ``--out``) and accept
   what comes back on the same socket.
 
+The first client on each TCP port receives ``banner`` (plain text, SITL's boot console
+output) before any MAVLink, as on ArduSub SITL; later clients get MAVLink only.
+
 No socket operation here ever blocks; :meth:`Transports.poll` waits in ``select`` for at
 most the given timeout, so the simulation loop stays in control of time.
 """
@@ -168,8 +171,11 @@ class UdpPeer(Connection):
 class Transports:
     """All endpoints of one vehicle. ``poll(timeout)`` returns ``[(connection, message), ...]``."""
 
-    def __init__(self, endpoints: list[Endpoint], system_id: int = 1, component_id: int = 1) -> None:
+    def __init__(self, endpoints: list[Endpoint], system_id: int = 1, component_id: int = 1,
+                 banner: bytes = b"") -> None:
         self.system_id, self.component_id = system_id, component_id
+        self.banner = banner
+        self._bannered: set[socket.socket] = set()   # TCP listeners whose first client had the banner
         self.endpoints = endpoints
         self.listeners: dict[socket.socket, Endpoint] = {}
         self.udp: dict[socket.socket, Endpoint] = {}
@@ -255,7 +261,13 @@ class Transports:
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             name = f"tcp:{address[0]}:{address[1]}"
-            self.tcp_clients[sock] = TcpConnection(sock, name, self.system_id, self.component_id)
+            conn = TcpConnection(sock, name, self.system_id, self.component_id)
+            if self.banner and listener not in self._bannered:
+                # SITL buffers its boot console text until the port's first client connects
+                self._bannered.add(listener)
+                conn.out.extend(self.banner)
+                conn.flush()
+            self.tcp_clients[sock] = conn
             log.info("MAVLink client connected from %s", name)
 
     def _read_udp(self, sock: socket.socket, out: list) -> None:

@@ -136,8 +136,10 @@ class World:
             self._build_renderer()
 
     # ------------------------------------------------------------------ control
-    def arm(self) -> None:
-        self.autopilot.arm(self.time_s)
+    def arm(self, force: bool = False) -> None:
+        """Arm; raises :class:`~services.simulator.autopilot.ArmingError` when a pre-arm check
+        fails (``AutopilotConfig.prearm_failure``) unless ``force``."""
+        self.autopilot.arm(self.time_s, force=force)
 
     def disarm(self) -> None:
         self.autopilot.disarm()

@@ -33,7 +33,10 @@ def sim(tmp_path_factory):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "services.simulator.service", "--no-bus", "--no-camera",
                              "--mavlink", f"tcp:127.0.0.1:{tcp_port}", "--mavlink", f"udp:127.0.0.1:{udp_port}",
-                             "--seed", "2"], cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=env)
+                             "--seed", "2",
+                             # the boot behaviours (CRITICAL, altitude 0 until the origin) have their own
+                             # tests in test_ardusub_behaviours.py; here the vehicle has booted
+                             "--boot-critical", "0", "--origin-delay", "0"], cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=env)
     wait_port("127.0.0.1", tcp_port, timeout=20)
     yield {"tcp": tcp_port, "udp": udp_port, "proc": proc}
     assert proc.poll() is None, "the simulator must survive every test"
