@@ -137,8 +137,13 @@ class TensorDataset(Dataset):
             centre = (boxes[:, :2] + boxes[:, 2:]) / 2
             keep = (centre[:, 0] >= x0) & (centre[:, 0] < x0 + cw) & (centre[:, 1] >= y0) & (centre[:, 1] < y0 + ch)
             boxes, labels = boxes[keep].clone(), labels[keep]
+            area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
             boxes[:, 0::2] = (boxes[:, 0::2] - x0).clamp(0, cw)
             boxes[:, 1::2] = (boxes[:, 1::2] - y0).clamp(0, ch)
+            # A box cut to less than half by the crop would teach the size head to shrink
+            # big organisms: drop it (its centre is in the crop, so this is rare).
+            whole = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]) >= 0.5 * area
+            boxes, labels = boxes[whole], labels[whole]
         return x, boxes, labels
 
 
