@@ -38,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="use the simulator's ground-truth boxes instead of rendering + the shipped detector")
     ev.add_argument("--detector-model", type=Path, default=None, help="detector checkpoint (default: shipped)")
     ev.add_argument("--max-time", type=float, default=60.0, help="simulated seconds per episode (default 60)")
+    ev.add_argument("--min-score", type=float, default=0.3, help="detections below this score are not used")
+    ev.add_argument("--control-hz", type=float, default=10.0, help="control (and detection) rate, simulated Hz")
     ev.add_argument("--no-currents", action="store_true", help="turn the water current off")
     ev.add_argument("--no-pushes", action="store_true", help="turn the random pushes off")
     ev.add_argument("--controllers", default="fixed,learned,proportional",
@@ -64,6 +66,9 @@ def _detect_fn(model: Path | None):
     from services.detector.inference import DEFAULT_MODEL, CheckpointError, Detector
     from shared.schemas import BoundingBox
 
+    import torch
+
+    torch.set_num_threads(1)  # one core: the simulator renders on the other
     path = model or DEFAULT_MODEL
     try:
         detector = Detector(path, device="cpu")
@@ -130,13 +135,17 @@ def _eval(args: argparse.Namespace) -> int:
         return 2
     detect, detector_name = (None, "truth") if args.truth_detections else _detect_fn(args.detector_model)
     settings = EpisodeSettings(max_time_s=args.max_time, currents=not args.no_currents, pushes=not args.no_pushes,
-                               truth=args.truth_detections)
+                               truth=args.truth_detections, control_hz=args.control_hz)
+    from services.fuzzy_servo.controller import ServoConfig
+
+    servo_config = ServoConfig(min_score=args.min_score)
     seeds = list(range(args.seed, args.seed + args.episodes))
     results, summaries = {}, {}
     for name, make in makers.items():
         rows = []
         for seed in tqdm(seeds, desc=f"eval {name}", unit="episode", file=sys.stderr):
-            rows.append(run_episode(seed, make(), settings, detect=detect, detector_name=detector_name))
+            rows.append(run_episode(seed, make(), settings, servo_config=servo_config, detect=detect,
+                                    detector_name=detector_name))
         results[name] = rows
         summaries[name] = summarise(rows)
     detections = "ground-truth boxes (--truth-detections)" if args.truth_detections else \

@@ -114,7 +114,8 @@ class ServoConfig:
     absorb_speed_mps: float = 0.155   # steady speed at absorb_surge (measured on the simulator)
     absorb_lag_s: float = 0.5
     absorb_overrun_m: float = 0.12
-    min_score: float = 0.35
+    min_score: float = 0.3          # the detector service publishes boxes from 0.3 by default
+    min_box_px: float = 6.0         # smaller boxes are too weak a cue (the simulator's truth boxes start at 6 px)
     lost_timeout_s: float = 1.2
     stale_s: float = 0.6              # detections older than this are no detections
     acquire_frames: int = 2
@@ -348,7 +349,8 @@ class CaptureController:
             if not 0.0 <= box.score <= 1.0:
                 self.rejected["score outside [0, 1]"] += 1
                 continue
-            if box.score < self.config.min_score:
+            if box.score < self.config.min_score or min(box.x_max - box.x_min, box.y_max - box.y_min) < \
+                    self.config.min_box_px * min(w / self.config.grid.width, h / self.config.grid.height):
                 continue  # a weak detection, not a bad one: not counted
             sx, sy = self.config.grid.width / w, self.config.grid.height / h
             out.append(Box(box.x_min * sx, box.y_min * sy, box.x_max * sx, box.y_max * sy, box.label, box.score,
