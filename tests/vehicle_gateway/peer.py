@@ -1,8 +1,10 @@
 """A tiny MAVLink peer on a real TCP socket, for the link's unit tests only.
 
-It is not a vehicle model: it sends what a test scripts (heartbeats, a boot banner,
-garbage bytes, a second MANUAL_CONTROL source, COMMAND_ACKs) and records what the
-gateway sends, with receive times. Whole-stack tests use Trepang's simulator.
+It is not a vehicle model: it sends what a test scripts (heartbeats, garbage bytes, a
+second MANUAL_CONTROL source, COMMAND_ACKs or none) and records what the gateway sends,
+with receive times — what no vehicle does on purpose. Everything a vehicle does (the boot
+banner, CRITICAL after boot, altitude 0 until the origin, refusing arming or a mode) comes
+from Trepang's simulator, which the gateway and whole-stack tests use.
 """
 
 from __future__ import annotations
@@ -25,8 +27,7 @@ class _Writer:
 
 
 class MavPeer:
-    def __init__(self, system: int = 1, heartbeat_hz: float = 2.0, banner: bytes = b"",
-                 ack_results: dict[int, int] | None = None) -> None:
+    def __init__(self, system: int = 1, heartbeat_hz: float = 2.0) -> None:
         self.server = socket.socket()
         self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.server.bind(("127.0.0.1", 0))
@@ -35,8 +36,6 @@ class MavPeer:
         self.url = f"tcp:127.0.0.1:{self.port}"
         self.system = system
         self.heartbeat_hz = heartbeat_hz
-        self.banner = banner
-        self.ack_results = ack_results if ack_results is not None else {}
         self.ack_enabled = True
         self.heartbeats = threading.Event()
         self.heartbeats.set()
@@ -98,8 +97,6 @@ class MavPeer:
             with self._lock:
                 self._client = client
             self.connections += 1
-            if self.banner:
-                self.send_raw(self.banner)
             self._serve(client)
 
     def _serve(self, client: socket.socket) -> None:
@@ -131,17 +128,12 @@ class MavPeer:
             pass
 
     def _answer(self, msg) -> None:
-        result = self.ack_results.get(msg.command, mavlink2.MAV_RESULT_ACCEPTED)
-        if result == mavlink2.MAV_RESULT_ACCEPTED:
-            if msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
-                self.armed = msg.param1 == 1.0
-            elif msg.command == mavlink2.MAV_CMD_DO_SET_MODE:
-                self.custom_mode = int(msg.param2)
-            self.send(self.heartbeat_msg())
-        else:
-            self.send(mavlink2.MAVLink_statustext_message(mavlink2.MAV_SEVERITY_CRITICAL,
-                                                          b"PreArm: test refuses".ljust(50, b"\0")))
-        self.send(mavlink2.MAVLink_command_ack_message(msg.command, result))
+        if msg.command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            self.armed = msg.param1 == 1.0
+        elif msg.command == mavlink2.MAV_CMD_DO_SET_MODE:
+            self.custom_mode = int(msg.param2)
+        self.send(self.heartbeat_msg())
+        self.send(mavlink2.MAVLink_command_ack_message(msg.command, mavlink2.MAV_RESULT_ACCEPTED))
 
     def messages(self, kind: str) -> list[tuple[float, object]]:
         return [(t, m) for t, m in list(self.received) if m.get_type() == kind]

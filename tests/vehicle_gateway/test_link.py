@@ -1,5 +1,9 @@
 """The MAVLink link over real TCP sockets: banner and garbage skipping, link state,
-reconnection, COMMAND_ACK handling, GCS pass-through, MAVLink 2 on the wire."""
+reconnection, COMMAND_ACK handling, GCS pass-through, MAVLink 2 on the wire.
+
+The boot banner and the vehicle's refusals come from Trepang's simulator (set to refuse
+arming as a failing pre-arm check does); the scripted peer only does what no vehicle does
+on purpose: garbage bytes, silence, dropped connections, unanswered commands."""
 
 from __future__ import annotations
 
@@ -10,15 +14,16 @@ import pytest
 
 from services.vehicle_gateway.ardusub import ManualControl
 from services.vehicle_gateway.link import MavlinkLink, mavlink2
+from shared.launcher import free_port
 from tests.helpers import wait_until
 from tests.vehicle_gateway.peer import MavPeer
 
-BANNER = b"Init ArduSub V4.7.0-dev (5b3c2a1e)\r\n\r\nFree RAM: 4096\r\nFW Type: Linux\r\n"
+PREARM = "Leak detected"
 
 
 @pytest.fixture
 def peer():
-    p = MavPeer(heartbeat_hz=4.0, banner=BANNER)
+    p = MavPeer(heartbeat_hz=4.0)
     yield p
     p.close()
 
@@ -31,16 +36,44 @@ def make_link(url, **kwargs):
     return link
 
 
-def test_banner_and_garbage_are_skipped_and_counted(peer):
+def test_the_simulators_boot_banner_is_skipped_and_its_refusals_come_back_clearly(spawn):
+    """ArduSub SITL's first TCP client reads a plain-text banner before any MAVLink; a failing
+    pre-arm check answers arming with "PreArm: ..." and MAV_RESULT_FAILED."""
+    from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER
+
+    port = free_port()
+    link = make_link(f"tcp:127.0.0.1:{port}", lost_after_s=3.0)  # first, so it is the first client
+    try:
+        spawn(["services.simulator.service", "--no-bus", "--no-camera", "--mavlink", f"tcp:127.0.0.1:{port}",
+               "--prearm-failure", PREARM, "--refuse-mode", "STABILIZE"], name="simulator")
+        wait_until(lambda: link.state() == "up", 20, message="link up through the banner")
+        assert link.stats["bad_bytes"] >= len(ARDUSUB_BOOT_BANNER) - 5
+        assert link.target_system == 1
+        outcome = link.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s=3.0)
+        assert not outcome.ok and outcome.result == "MAV_RESULT_FAILED"
+        assert f"PreArm: {PREARM}" in outcome.message
+        outcome = link.command_long(mavlink2.MAV_CMD_DO_SET_MODE, (1.0, 0.0), timeout_s=3.0)   # STABILIZE
+        assert not outcome.ok and outcome.result == "MAV_RESULT_FAILED"
+        outcome = link.command_long(mavlink2.MAV_CMD_DO_SET_MODE, (1.0, 2.0), timeout_s=3.0)   # ALT_HOLD
+        assert outcome.ok and outcome.result == "MAV_RESULT_ACCEPTED"
+        outcome = link.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 21196.0), timeout_s=3.0)
+        assert outcome.ok, "force-arm skips the pre-arm checks"
+        link.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), timeout_s=3.0)
+        assert link.state() == "up"
+    finally:
+        link.stop()
+
+
+def test_garbage_is_skipped_and_counted(peer):
     seen = []
     link = make_link(peer.url, on_message=lambda msg, now: seen.append(msg.get_type()))
     try:
-        wait_until(lambda: link.state() == "up", 5, message="link up through the banner")
+        wait_until(lambda: link.state() == "up", 5, message="link up")
         peer.send_raw(bytes(range(256)) * 4 + b"\xfd\x09garbage that starts like MAVLink 2")
         peer.send_raw(b"\xfe\x05\x00\x01\x01\x00")  # a truncated MAVLink 1 frame
         before = seen.count("HEARTBEAT")
         wait_until(lambda: seen.count("HEARTBEAT") >= before + 3, 5, message="heartbeats after garbage")
-        assert link.stats["bad_bytes"] >= len(BANNER) - 5
+        assert link.stats["bad_bytes"] >= 256
         assert link.stats["bad_packets"] >= 2
         assert link.state() == "up"
         assert link.target_system == 1
@@ -112,17 +145,13 @@ def test_connection_refused_is_retried_not_fatal():
         link.stop()
 
 
-def test_command_ack_accepted_refused_and_timeout(peer):
+def test_command_ack_accepted_and_timeout(peer):
+    # (refusals: the simulator's, in test_the_simulators_boot_banner_is_skipped_and_its_refusals_come_back_clearly)
     link = make_link(peer.url)
     try:
         wait_until(lambda: link.state() == "up", 5)
         outcome = link.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s=2.0)
         assert outcome.ok and outcome.result == "MAV_RESULT_ACCEPTED"
-
-        peer.ack_results[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = mavlink2.MAV_RESULT_FAILED
-        outcome = link.command_long(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), timeout_s=2.0)
-        assert not outcome.ok and outcome.result == "MAV_RESULT_FAILED"
-        assert "PreArm: test refuses" in outcome.message
 
         peer.ack_enabled = False
         started = time.monotonic()
