@@ -114,7 +114,9 @@ class ServoConfig:
     absorb_speed_mps: float = 0.155   # steady speed at absorb_surge (measured on the simulator)
     absorb_lag_s: float = 0.5
     absorb_overrun_m: float = 0.12
-    min_score: float = 0.3          # the detector service publishes boxes from 0.3 by default
+    min_score: float = 0.3          # to acquire a new target (the detector service publishes from 0.3 by default)
+    track_score: float = 0.15       # to keep tracking the acquired target inside its gate (hysteresis)
+    miss_hold_s: float = 0.35       # a missed detection keeps half the last command this long, then neutral
     min_box_px: float = 6.0         # smaller boxes are too weak a cue (the simulator's truth boxes start at 6 px)
     lost_timeout_s: float = 1.2
     stale_s: float = 0.6              # detections older than this are no detections
@@ -349,7 +351,8 @@ class CaptureController:
             if not 0.0 <= box.score <= 1.0:
                 self.rejected["score outside [0, 1]"] += 1
                 continue
-            if box.score < self.config.min_score or min(box.x_max - box.x_min, box.y_max - box.y_min) < \
+            if box.score < min(self.config.min_score, self.config.track_score) or \
+                    min(box.x_max - box.x_min, box.y_max - box.y_min) < \
                     self.config.min_box_px * min(w / self.config.grid.width, h / self.config.grid.height):
                 continue  # a weak detection, not a bad one: not counted
             sx, sy = self.config.grid.width / w, self.config.grid.height / h
@@ -394,7 +397,8 @@ class CaptureController:
         if self.target is not None:
             tu, tv = self.target.center
             gate = self.config.gate_fraction * diag + 0.5 * self.target.size
-            near = [(math.hypot(b.center[0] - tu, b.center[1] - tv), b) for b in boxes]
+            near = [(math.hypot(b.center[0] - tu, b.center[1] - tv), b) for b in boxes
+                    if b.score >= self.config.track_score]
             near = [(d, b) for d, b in near if d <= gate]
             return min(near, key=lambda t: t[0])[1] if near else None
 
@@ -403,7 +407,8 @@ class CaptureController:
             u, v = b.center
             return abs(u - du) / grid.width + 0.7 * abs(v - dv) / grid.height - 0.5 * b.size / grid.height
 
-        return min(boxes, key=cost)
+        strong = [b for b in boxes if b.score >= self.config.min_score]
+        return min(strong, key=cost) if strong else None
 
     # ------------------------------------------------------------------ the step
     def step(self, now_s: float, frame: Frame | None, vehicle: VehicleView | None = None) -> ServoOutput:
@@ -425,7 +430,7 @@ class CaptureController:
                 self.last_frame_key = key
                 fresh = True
                 boxes = self.sanitize(frame)
-                self._observe_seabed(boxes, vehicle)
+                self._observe_seabed([b for b in boxes if b.score >= cfg.min_score], vehicle)
                 seen = self._select(boxes)
         if seen is not None:
             self.target, self.target_seen_s = seen, now_s
@@ -451,11 +456,14 @@ class CaptureController:
             self._go(now_s, "search", f"target lost for {lost_for:.1f} s")
             return self._search(now_s, vehicle)
         if seen is None:
-            # Between two frames the command of the latest frame stands (it is fresh);
-            # a frame without the target, or stale detections, give neutral: never a
-            # command computed from an old image.
-            if fresh or stale:
+            # Between two frames the command of the latest frame stands (it is fresh).
+            # A frame that misses the target keeps half of it for at most miss_hold_s (a
+            # detector near its threshold misses every other frame); after that, or with
+            # stale detections, neutral: never a command computed from an old image.
+            if stale or lost_for > cfg.miss_hold_s:
                 self._last_axes = NEUTRAL
+            elif fresh:
+                self._last_axes = 0.5 * self._last_axes
             return self._out(self._last_axes, False)
 
         u, v = seen.center

@@ -56,8 +56,11 @@ def test_search_acquire_approach_and_steer_towards_the_target():
     assert yaw > 0.1 and sway > 0 and surge > 0.1              # target ahead and to the right
     assert out.error_px[0] > 0 and out.error_px[1] < 0
     assert out.area in ("safe", "approaching", "dangerous")
+    before = out.axes
     out = clock.frame([box(120, 200)])                          # outside the tracking gate: not the target
-    assert out.axes.tolist() == [0.0, 0.0, 0.0, 0.0]
+    np.testing.assert_allclose(out.axes, 0.5 * before)          # a missed frame: half the last command ...
+    out = clock.frame([box(120, 200)], dt=0.3)
+    assert out.axes.tolist() == [0.0, 0.0, 0.0, 0.0]            # ... for at most miss_hold_s, then neutral
     out = clock.frame([box(140, 200), box(512, 204)])           # the tracked target wins over a new one
     assert out.target.center[0] == pytest.approx(512)
 
@@ -70,8 +73,10 @@ def test_lost_target_gives_neutral_then_search_never_an_old_command():
     assert out.phase == "approach" and np.abs(out.axes).max() > 0.1
     # Between frames the latest fresh frame's command stands ...
     assert np.array_equal(clock.tick(0.02, Frame([box(500, 200)], 640, 480, clock.t - 0.02, clock.seq)).axes, out.axes)
-    # ... a frame without the target gives neutral at once
-    out = clock.frame([])
+    # ... a frame without the target halves it, and past miss_hold_s (0.35 s) it is neutral
+    out2 = clock.frame([])
+    np.testing.assert_allclose(out2.axes, 0.5 * out.axes)
+    out = clock.frame([], dt=0.3)
     assert out.phase == "approach" and not out.axes.any()
     # detections stop arriving: neutral, and after the lost timeout, search
     frame = Frame([], 640, 480, clock.t, clock.seq)
@@ -212,3 +217,16 @@ def test_a_repeated_message_is_not_a_new_frame():
         assert c.step(t, f1_again, VehicleView(5.0, 90.0, 0.0)).phase == "search"
     f2 = Frame([box(500, 200)], 640, 480, 0.3, 8, key=("det-a", 8))
     assert c.step(0.3, f2, VehicleView(5.0, 90.0, 0.0)).phase == "approach"
+
+
+def test_score_hysteresis_acquire_strong_track_weaker():
+    c = controller(min_score=0.3, track_score=0.15)
+    clock = Clock(c)
+    for _ in range(3):  # a weak box never starts an approach
+        assert clock.frame([box(500, 200, score=0.2)]).phase == "search"
+    clock.frame([box(500, 200, score=0.4)])
+    assert clock.frame([box(500, 200, score=0.4)]).phase == "approach"
+    out = clock.frame([box(505, 205, score=0.2)])               # the tracked target may dip below 0.3
+    assert out.fresh and out.target.score == pytest.approx(0.2)
+    out = clock.frame([box(505, 205, score=0.1)])               # but not below the tracking score
+    assert not out.fresh
