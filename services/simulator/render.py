@@ -18,6 +18,11 @@ How it stays fast: the seabed is a plane, so the textured floor is one
 ``cv2.warpPerspective`` of a texture pyramid level chosen by the ground sample
 distance; every smooth field (range, attenuation, lighting, caustics, haze) is computed
 on a 1/16-resolution grid (40 x 30 for 640 x 480) and upsampled; the per-pixel work is a multiply-add.
+The far (upper) half of the floor is warped at half resolution and upsampled: at that range
+forward scattering (a point spread that grows with range, the "blur" of the model) and the
+veil leave no detail finer than two pixels there (our interpretation; the near half, where
+organisms are closest, keeps full resolution). The net's veil over the seabed behind it is
+folded into the floor's grid fields, so the image gets one blend fewer.
 
 Net walls: the cage's four walls (paper 002's 15 m x 15 m URPC net cage) are vertical
 planes rendered where a ray meets one before the seabed: a knotted 5 cm mesh texture
@@ -113,6 +118,10 @@ class Renderer:
         self._draw_organisms(self.texture)
         self._draw_distractors(self.texture, kinds=(2,))
         self.border = tuple(int(x) for x in self.base[::97, ::97].reshape(-1, 3).mean(axis=0))
+        # keep only the sand under each organism (to paint back on capture), not a second full texture
+        self._base_patches = {i: self.base[r0:r1, c0:c1].copy()
+                              for i, (r0, r1, c0, c1, _) in self._organism_patches.items()}
+        del self.base
         self.levels = [self.texture]
         for _ in range(2):
             self.levels.append(cv2.pyrDown(self.levels[-1]))
@@ -123,6 +132,7 @@ class Renderer:
         self._snow = np.zeros((0, 3))
         self._snow_anchor = None
         self._frame = 0
+        release_freed_memory()
 
     # ------------------------------------------------------------------ texture
     def _sand(self, n: int) -> np.ndarray:
@@ -277,7 +287,7 @@ class Renderer:
             return
         r0, r1, c0, c1, mask = self._organism_patches.pop(index)
         region = self.texture[r0:r1, c0:c1]
-        region[mask > 0] = self.base[r0:r1, c0:c1][mask > 0]
+        region[mask > 0] = self._base_patches.pop(index)[mask > 0]
         for level in range(1, len(self.levels)):
             f = 1 << level
             lr0, lr1, lc0, lc1 = r0 // f, -(-r1 // f), c0 // f, -(-c1 // f)
@@ -358,6 +368,13 @@ class Renderer:
             if self.quality == "full" else None
         self.last_gain = gain.reshape(gh, gw, 3)
         self.last_step = step
+        if net is not None:
+            # behind the open mesh the longer path's veiling light dims the far seabed: a smooth
+            # blend towards the wall's veil, folded into the floor's own fields on the grid
+            # (one full-resolution pass fewer than blending the image)
+            dim = 0.35 * net[0].astype(np.float64)
+            gain = gain * (1.0 - dim)[:, None]
+            offset = offset * (1.0 - dim)[:, None] + np.clip(net[3], 0, 255) * dim[:, None]
         # fields to uint8 (gain in 1/64 steps, up to 4x) and up to full resolution
         gain_u8 = np.clip(gain * 64.0, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
         offset_u8 = np.clip(offset, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
@@ -376,17 +393,30 @@ class Renderer:
             if finite.size == 0:
                 tex[y0:y1] = self.border
                 continue
-            gsd = float(np.median(finite)) / camera.K[0, 0]
+            near = band == bands - 1
+            # the far band is rendered at half resolution and upsampled: at its range the water's
+            # forward scattering (a point spread growing with range) and the veil leave no detail
+            # finer than two pixels, and a quarter of the pixels read a quarter of the texels
+            scale = 1 if near or self.quality != "full" else 2
+            gsd = scale * float(np.median(finite)) / camera.K[0, 0]
             level = int(np.clip(math.floor(math.log2(max(gsd / self.res, 1.0)) + 0.7), 0, len(self.levels) - 1))
             res = self.res * (1 << level)
             hmat = camera.floor_homography(r_wc, centre, floor, (self.origin[0] + 0.5 * (res - self.res),
                                                                  self.origin[1] + 0.5 * (res - self.res)), res)
             shift_rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-            # bilinear where the floor is near and magnified; nearest in the far, minified band
-            # (3x cheaper, and its aliasing drowns in the haze there)
-            interp = cv2.INTER_LINEAR if band == bands - 1 else cv2.INTER_NEAREST
-            cv2.warpPerspective(self.levels[level], shift_rows @ hmat, (w, y1 - y0), dst=tex[y0:y1],
-                                flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
+            if scale == 1:
+                # bilinear near, where the floor is magnified; nearest in "fast" quality's far band
+                interp = cv2.INTER_LINEAR if near else cv2.INTER_NEAREST
+                cv2.warpPerspective(self.levels[level], shift_rows @ hmat, (w, y1 - y0), dst=tex[y0:y1],
+                                    flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
+            else:
+                # (the homography maps texture to image) half-resolution pixel (u', v') has its centre
+                # at full-resolution (2u' + 0.5, 2v' + 0.5), the convention of cv2.resize
+                to_half = np.array([[0.5, 0.0, -0.25], [0.0, 0.5, -0.25], [0.0, 0.0, 1.0]])
+                small = cv2.warpPerspective(self.levels[level], to_half @ shift_rows @ hmat,
+                                            (w // 2, (y1 - y0) // 2), flags=cv2.INTER_LINEAR,
+                                            borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
+                cv2.resize(small, (w, y1 - y0), dst=tex[y0:y1], interpolation=cv2.INTER_LINEAR)
         img = cv2.multiply(tex, gain_img, scale=1.0 / 64.0)
         cv2.add(img, offset_img, img)
         if net is not None:
@@ -487,16 +517,15 @@ class Renderer:
             rows = field.reshape(gh, gw, channels)[g0:g1].astype(dtype)
             return cv2.resize(rows, (w, y1 - y0), interpolation=cv2.INTER_LINEAR)
 
-        vis = up(seen, 1, np.float32)                                      # 0..1, soft at the wall's edge
+        vis = up(seen.astype(np.float64) * 255.0, 1)                      # 0..255, soft at the wall's edge
         net_px = up(np.clip(gain * 255.0 + offset, 0, 255), 3)            # lit, hazed twine colour
-        veil = up(np.clip(offset, 0, 255), 3)
-        region = np.ascontiguousarray(img[y0:y1])
-        # behind the open mesh the longer path's veiling light dims the far seabed, then the twine
-        dim = (0.35 * vis).astype(np.float32)
-        region = cv2.blendLinear(region, veil, 1.0 - dim, dim)
-        alpha = (twine.astype(np.float32) * (1.0 / 255.0)) * vis
-        region = cv2.blendLinear(region, net_px, 1.0 - alpha, alpha)
-        img[y0:y1] = region
+        # (the veil behind the mesh is already in the floor's fields, see render())
+        # the twine over it: region * (1 - alpha) + twine colour * alpha, alpha = coverage x visibility,
+        # in saturating uint8 passes (fixed-point, 1/255 steps)
+        alpha = cv2.cvtColor(cv2.multiply(twine, vis, scale=1.0 / 255.0), cv2.COLOR_GRAY2BGR)
+        region = img[y0:y1]
+        cv2.multiply(region, cv2.bitwise_not(alpha), region, scale=1.0 / 255.0)
+        cv2.add(region, cv2.multiply(net_px, alpha, scale=1.0 / 255.0), region)
         return img
 
     def visible(self, boxes: list, min_gain: float = 0.1) -> list:
@@ -541,6 +570,17 @@ class Renderer:
             brightness = min(255.0, s.lamp * 90.0 / (z * z + 0.3))
             radius = max(1, int(round(2.0 / z)))
             cv2.circle(img, (int(u), int(v)), radius, (brightness, brightness, brightness * 0.95), -1, cv2.LINE_AA)
+
+
+def release_freed_memory() -> None:
+    """Hand the texture build's freed temporaries back to the OS (glibc keeps them otherwise:
+    its mmap threshold rises after the first large frees). Idle RSS is a service target."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def with_overrides(style: WaterStyle, **kwargs) -> WaterStyle:

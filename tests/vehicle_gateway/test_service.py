@@ -96,8 +96,7 @@ def sim(spawn, make_bus, sim_args):
 
 def test_boot_banner_skipped_critical_reported_and_pressure_depth_until_the_origin(sim):
     client, telemetry, stats = sim.api, sim.telemetry, sim.stats
-    # simulated seconds since boot, from the wall clock: the link came up within ~1 s of boot
-    wait_until(lambda: any(t.depth_source == "altitude" for t in list(telemetry)),
+    wait_until(lambda: any(t.depth_source == "altitude" and t.depth_m for t in list(telemetry)),
                ORIGIN_DELAY_S / SPEEDUP + 8, message="depth from the altitude once the origin is set")
     up = [t for t in list(telemetry) if t.link.value == "up"]
     statuses = [t.system_status for t in up if t.system_status]  # the first "up" may precede the heartbeat's fields
