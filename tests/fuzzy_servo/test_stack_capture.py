@@ -40,6 +40,8 @@ def test_autonomous_capture_through_the_whole_stack(router_endpoint, tmp_path, v
         "TREPANG_SIMULATOR_SEED": "8",
         "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mav}",
         "TREPANG_DETECTOR_THREADS": "1",
+        # the servo acquires at 0.3 and keeps tracking down to 0.15 (hysteresis): let those boxes through
+        "TREPANG_DETECTOR_SCORE_THRESHOLD": "0.15",
     }
     launcher = Launcher([specs[n] for n in SERVICES], router_endpoint, start_router=False, env=env,
                         vehicle=vehicle, quiet=True, output=open(tmp_path / "stack.log", "w"))
