@@ -375,50 +375,47 @@ class Renderer:
             dim = 0.35 * net[0].astype(np.float64)
             gain = gain * (1.0 - dim)[:, None]
             offset = offset * (1.0 - dim)[:, None] + np.clip(net[3], 0, 255) * dim[:, None]
-        # fields to uint8 (gain in 1/64 steps, up to 4x) and up to full resolution
+        # fields to uint8 (gain in 1/64 steps, up to 4x), composed with the floor texture band by band
         gain_u8 = np.clip(gain * 64.0, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
         offset_u8 = np.clip(offset, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
-        gain_img = cv2.resize(gain_u8, (w, h), interpolation=cv2.INTER_LINEAR)
-        offset_img = cv2.resize(offset_u8, (w, h), interpolation=cv2.INTER_LINEAR)
-
-        # textured floor through the homography, in horizontal bands, each from the pyramid level
-        # matching its pixel footprint (far bands read a small level: sharp enough and cache-friendly)
-        tex = np.empty((h, w, 3), np.uint8)
         range_rows = np.where(hit, rng_m, np.nan).reshape(gh, gw)
-        bands = 2
-        for band in range(bands):
-            y0, y1 = band * h // bands, (band + 1) * h // bands
-            rows = range_rows[y0 // step:max(y0 // step + 1, y1 // step)]
-            finite = rows[np.isfinite(rows)]
-            if finite.size == 0:
-                tex[y0:y1] = self.border
-                continue
-            near = band == bands - 1
-            # the far band is rendered at half resolution and upsampled: at its range the water's
-            # forward scattering (a point spread growing with range) and the veil leave no detail
-            # finer than two pixels, and a quarter of the pixels read a quarter of the texels
-            scale = 1 if near or self.quality != "full" else 2
-            gsd = scale * float(np.median(finite)) / camera.K[0, 0]
-            level = int(np.clip(math.floor(math.log2(max(gsd / self.res, 1.0)) + 0.7), 0, len(self.levels) - 1))
-            res = self.res * (1 << level)
-            hmat = camera.floor_homography(r_wc, centre, floor, (self.origin[0] + 0.5 * (res - self.res),
-                                                                 self.origin[1] + 0.5 * (res - self.res)), res)
-            shift_rows = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-            if scale == 1:
-                # bilinear near, where the floor is magnified; nearest in "fast" quality's far band
-                interp = cv2.INTER_LINEAR if near else cv2.INTER_NEAREST
-                cv2.warpPerspective(self.levels[level], shift_rows @ hmat, (w, y1 - y0), dst=tex[y0:y1],
-                                    flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
-            else:
-                # (the homography maps texture to image) half-resolution pixel (u', v') has its centre
-                # at full-resolution (2u' + 0.5, 2v' + 0.5), the convention of cv2.resize
-                to_half = np.array([[0.5, 0.0, -0.25], [0.0, 0.5, -0.25], [0.0, 0.0, 1.0]])
-                small = cv2.warpPerspective(self.levels[level], to_half @ shift_rows @ hmat,
-                                            (w // 2, (y1 - y0) // 2), flags=cv2.INTER_LINEAR,
-                                            borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
-                cv2.resize(small, (w, y1 - y0), dst=tex[y0:y1], interpolation=cv2.INTER_LINEAR)
-        img = cv2.multiply(tex, gain_img, scale=1.0 / 64.0)
-        cv2.add(img, offset_img, img)
+        img = np.empty((h, w, 3), np.uint8)
+        split = h // 2
+        g_split = split // step
+        banded = (self.quality == "full" and gw * step == w and gh * step == h and split % step == 0
+                  and w % 2 == 0 and split % 2 == 0 and 1 <= g_split < gh)
+        if banded:
+            # near (lower) half at full resolution; far (upper) half composed at half resolution and
+            # upsampled: at its range the water's forward scattering (a point spread growing with
+            # range) and the veil leave no detail finer than two pixels, and a quarter of the pixels
+            # read a quarter of the texels. Each band upsamples only its own grid rows (plus one
+            # each side), which reproduces the whole-image cv2.resize mapping exactly.
+            near_rows = slice(g_split - 1, gh)
+            n_pad = step                                  # output rows of the extra grid row above
+            near_h = (gh - g_split + 1) * step
+            gain_near = cv2.resize(gain_u8[near_rows], (w, near_h), interpolation=cv2.INTER_LINEAR)[n_pad:]
+            offset_near = cv2.resize(offset_u8[near_rows], (w, near_h), interpolation=cv2.INTER_LINEAR)[n_pad:]
+            tex = self._floor_band(camera, r_wc, centre, floor, range_rows, split, h, 1, cv2.INTER_LINEAR)
+            near = img[split:]
+            cv2.multiply(tex, gain_near, near, scale=1.0 / 64.0)
+            cv2.add(near, offset_near, near)
+            far_rows = slice(0, g_split + 1)
+            far_h = (g_split + 1) * step // 2             # half-resolution rows of those grid rows
+            gain_far = cv2.resize(gain_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)[:split // 2]
+            offset_far = cv2.resize(offset_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)[:split // 2]
+            small = self._floor_band(camera, r_wc, centre, floor, range_rows, 0, split, 2, cv2.INTER_LINEAR)
+            small = cv2.multiply(small, np.ascontiguousarray(gain_far), scale=1.0 / 64.0)
+            cv2.add(small, np.ascontiguousarray(offset_far), small)
+            cv2.resize(small, (w, split), dst=img[:split], interpolation=cv2.INTER_LINEAR)
+        else:
+            # any image size, and "fast" quality: whole-image fields; the far band by nearest lookup
+            gain_img = cv2.resize(gain_u8, (w, h), interpolation=cv2.INTER_LINEAR)
+            offset_img = cv2.resize(offset_u8, (w, h), interpolation=cv2.INTER_LINEAR)
+            tex = np.empty((h, w, 3), np.uint8)
+            tex[:split] = self._floor_band(camera, r_wc, centre, floor, range_rows, 0, split, 1, cv2.INTER_NEAREST)
+            tex[split:] = self._floor_band(camera, r_wc, centre, floor, range_rows, split, h, 1, cv2.INTER_LINEAR)
+            cv2.multiply(tex, gain_img, img, scale=1.0 / 64.0)
+            cv2.add(img, offset_img, img)
         if net is not None:
             img = self._composite_net(img, net, camera, r_wc, centre, (gh, gw), (w, h))
         if self.quality == "full":
@@ -444,6 +441,32 @@ class Renderer:
             out = cv2.GaussianBlur(out, (3, 3), s.blur - 0.5)
         self._frame += 1
         return out
+
+    def _floor_band(self, camera: Camera, r_wc: np.ndarray, centre: np.ndarray, floor: float,
+                    range_rows: np.ndarray, y0: int, y1: int, scale: int, interp: int) -> np.ndarray:
+        """The textured floor seen by image rows y0..y1, warped by the floor homography at 1/scale
+        resolution from the pyramid level matching its pixel footprint (far bands read a small level:
+        sharp enough and cache-friendly)."""
+        w = camera.config.width
+        step = self.last_step
+        out_size = (w // scale, (y1 - y0) // scale)
+        rows = range_rows[y0 // step:max(y0 // step + 1, y1 // step)]
+        finite = rows[np.isfinite(rows)]
+        if finite.size == 0:
+            band = np.empty((out_size[1], out_size[0], 3), np.uint8)
+            band[:] = self.border
+            return band
+        gsd = scale * float(np.median(finite)) / camera.K[0, 0]
+        level = int(np.clip(math.floor(math.log2(max(gsd / self.res, 1.0)) + 0.7), 0, len(self.levels) - 1))
+        res = self.res * (1 << level)
+        hmat = camera.floor_homography(r_wc, centre, floor, (self.origin[0] + 0.5 * (res - self.res),
+                                                             self.origin[1] + 0.5 * (res - self.res)), res)
+        # the homography maps texture to image: shift to the band's first row, then (scale 2) to the
+        # half-resolution pixel whose centre is at full resolution (2u' + 0.5, 2v' + 0.5), cv2.resize's convention
+        to_band = np.array([[1.0 / scale, 0.0, 0.5 / scale - 0.5],
+                            [0.0, 1.0 / scale, (0.5 - y0) / scale - 0.5], [0.0, 0.0, 1.0]])
+        return cv2.warpPerspective(self.levels[level], to_band @ hmat, out_size, flags=interp,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=self.border)
 
     # ------------------------------------------------------------------ net walls
     def _net_texture(self) -> np.ndarray:
