@@ -18,10 +18,11 @@ How it stays fast: the seabed is a plane, so the textured floor is one
 ``cv2.warpPerspective`` of a texture pyramid level chosen by the ground sample
 distance; every smooth field (range, attenuation, lighting, caustics, haze) is computed
 on a 1/16-resolution grid (40 x 30 for 640 x 480) and upsampled; the per-pixel work is a multiply-add.
-The far (upper) half of the floor is warped at half resolution and upsampled: at that range
-forward scattering (a point spread that grows with range, the "blur" of the model) and the
-veil leave no detail finer than two pixels there (our interpretation; the near half, where
-organisms are closest, keeps full resolution). The net's veil over the seabed behind it is
+The far (upper) half of the floor is warped at half resolution and upsampled when its median
+range is at least 3 m: at that range forward scattering (a point spread that grows with range,
+the "blur" of the model) and the veil leave no detail finer than two pixels there (our
+interpretation; the near half, and an upper half that is near — down camera, steep tilt, low
+altitude — keep full resolution). The net's veil over the seabed behind it is
 folded into the floor's grid fields, so the image gets one blend fewer.
 
 Net walls: the cage's four walls (paper 002's 15 m x 15 m URPC net cage) are vertical
@@ -95,6 +96,10 @@ _CUCUMBER = [(40, 55, 70), (55, 70, 95), (35, 45, 50), (60, 80, 85)]
 _URCHIN = [(45, 25, 40), (30, 20, 25), (60, 35, 55)]
 NET_RES_M = 0.01     # net wall texture, m per pixel
 NET_ALBEDO = 0.55    # greyish twine
+# The upper half of the image is rendered at half resolution only when its seabed is at least
+# this far (median range): there forward scattering's range blur and the veil leave no detail
+# finer than two pixels (our reading of "blur grows with range"); nearer, full resolution.
+FAR_HALF_RES_MIN_RANGE_M = 3.0
 
 _SCALLOP = [(150, 190, 235), (120, 160, 230), (200, 215, 240), (110, 140, 210)]
 
@@ -400,13 +405,25 @@ class Renderer:
             cv2.multiply(tex, gain_near, near, scale=1.0 / 64.0)
             cv2.add(near, offset_near, near)
             far_rows = slice(0, g_split + 1)
-            far_h = (g_split + 1) * step // 2             # half-resolution rows of those grid rows
-            gain_far = cv2.resize(gain_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)[:split // 2]
-            offset_far = cv2.resize(offset_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)[:split // 2]
-            small = self._floor_band(camera, r_wc, centre, floor, range_rows, 0, split, 2, cv2.INTER_LINEAR)
-            small = cv2.multiply(small, np.ascontiguousarray(gain_far), scale=1.0 / 64.0)
-            cv2.add(small, np.ascontiguousarray(offset_far), small)
-            cv2.resize(small, (w, split), dst=img[:split], interpolation=cv2.INTER_LINEAR)
+            far_seen = range_rows[:g_split][np.isfinite(range_rows[:g_split])]
+            if far_seen.size == 0 or float(np.median(far_seen)) >= FAR_HALF_RES_MIN_RANGE_M:
+                far_h = (g_split + 1) * step // 2         # half-resolution rows of those grid rows
+                gain_far = cv2.resize(gain_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)
+                offset_far = cv2.resize(offset_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)
+                small = self._floor_band(camera, r_wc, centre, floor, range_rows, 0, split, 2, cv2.INTER_LINEAR)
+                small = cv2.multiply(small, np.ascontiguousarray(gain_far[:split // 2]), scale=1.0 / 64.0)
+                cv2.add(small, np.ascontiguousarray(offset_far[:split // 2]), small)
+                cv2.resize(small, (w, split), dst=img[:split], interpolation=cv2.INTER_LINEAR)
+            else:
+                # the upper half is near too (a down camera, a steep tilt, the vehicle low over the
+                # seabed): no range blur to lean on, full resolution
+                far_h = (g_split + 1) * step
+                gain_far = cv2.resize(gain_u8[far_rows], (w, far_h), interpolation=cv2.INTER_LINEAR)[:split]
+                offset_far = cv2.resize(offset_u8[far_rows], (w, far_h), interpolation=cv2.INTER_LINEAR)[:split]
+                tex = self._floor_band(camera, r_wc, centre, floor, range_rows, 0, split, 1, cv2.INTER_LINEAR)
+                far = img[:split]
+                cv2.multiply(tex, np.ascontiguousarray(gain_far), far, scale=1.0 / 64.0)
+                cv2.add(far, np.ascontiguousarray(offset_far), far)
         else:
             # any image size, and "fast" quality: whole-image fields; the far band by nearest lookup
             gain_img = cv2.resize(gain_u8, (w, h), interpolation=cv2.INTER_LINEAR)
