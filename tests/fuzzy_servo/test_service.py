@@ -118,3 +118,33 @@ def test_a_bad_rule_set_file_stops_the_service_with_a_clear_error(spawn, tmp_pat
                     name="missing_rules")
     assert missing.wait(timeout=30) != 0
     assert "does not exist" in missing.log_path.read_text()
+
+
+def test_online_learning_saves_the_refined_rules(spawn, make_bus, service_env):
+    from pathlib import Path
+
+    from services.fuzzy_servo.rules import RuleSet
+
+    proc = spawn(["services.fuzzy_servo.service"], name="learning_servo",
+                 env={"TREPANG_FUZZY_SERVO_LEARNING": "true", "TREPANG_FUZZY_SERVO_SAVE_LEARNED_S": "1.0",
+                      "TREPANG_FUZZY_SERVO_EXPLORE": "0.3"})
+    bus = make_bus("tester")
+    wait_until(lambda: bus.alive("fuzzy_servo"), 20, message="fuzzy_servo health token")
+    mode_pub, tele_pub, det_pub = bus.publisher(t.MODE), bus.publisher(t.TELEMETRY), bus.publisher(t.DETECTIONS)
+    tele = s.Telemetry(link=s.LinkState.up, armed=True, depth_m=5.0, heading_deg=90.0, roll_rad=0.0, pitch_rad=0.0)
+    learned = Path(service_env["TREPANG_STATE_DIR"]) / "fuzzy_servo" / "learned.json"
+    end = time.monotonic() + 4.0
+    seq = 0
+    while time.monotonic() < end:
+        mode_pub.put(s.ModeState(mode=s.OperatingMode.autonomous, controller=s.Controller.fuzzy))
+        tele_pub.put(tele.model_copy())
+        u = 500 - 10 * (seq % 20)  # the target moves: the image error changes, rewards are non-zero
+        det_pub.put(s.Detections(image_seq=seq, image_stamp_ns=s.now_ns(), width=640, height=480,
+                                 boxes=boxes_at(u, 200 + 3 * (seq % 20))))
+        seq += 1
+        time.sleep(0.1)
+    wait_until(learned.exists, 5, message="learned rules saved")
+    rules = RuleSet.load(learned)
+    assert rules.name == "learned-online" and rules.provenance["updates"] > 10
+    assert rules.build().n_rules == 25
+    assert proc.poll() is None
