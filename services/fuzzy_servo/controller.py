@@ -132,8 +132,8 @@ class ServoConfig:
     search_yaw: float = 0.4
     search_leg_s: float = 3.0
     search_turn_deg: float = 75.0
-    search_descend_after_s: float = 8.0
-    search_descend: float = 0.35      # heave while searching with no seabed estimate yet
+    search_descend_after_s: float = 4.0
+    search_descend: float = 0.5       # heave while searching with no seabed estimate yet
     rise_m: float = 0.8               # climb after a capture attempt (towards the cruise depth)
     depth_p: float = 1.5
     class_size_m: dict = field(default_factory=lambda: dict(CLASS_SIZE_M))
