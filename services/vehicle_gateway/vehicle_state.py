@@ -104,6 +104,10 @@ class VehicleState:
         elif kind == "VFR_HUD":
             self._altitude(_finite(msg.alt))
         elif kind in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
+            if not self.altitude_valid:
+                # The altitude we hold was read before the origin: it is the estimator's
+                # meaningless 0. Keep the pressure depth until a fresh altitude arrives.
+                self.altitude_depth_m = None
             self.altitude_valid = True
         elif kind == "SYS_STATUS":
             if msg.voltage_battery not in (0, 0xFFFF):

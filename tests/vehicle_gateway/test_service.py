@@ -117,14 +117,9 @@ def test_boot_banner_skipped_critical_reported_and_pressure_depth_until_the_orig
     assert all(t.link.value == "up" for t in telemetry[telemetry.index(up[0]):])
     real = [d for d in by_altitude if d != 0.0]
     assert real and abs(real[0] - by_pressure[-1]) < 0.1, (by_pressure[-1], real[:3])
-    stale = len(by_altitude) - len(real)
-    if stale:
-        # Found with this test: the origin's announcement (GPS_GLOBAL_ORIGIN) can arrive before the
-        # first non-zero altitude, as on ArduSub, and the gateway then publishes the pre-origin 0 m as
-        # depth until the next altitude message. A gateway fix (keep the pressure depth until a
-        # non-zero altitude arrives after the origin) turns this into a pass.
-        pytest.xfail(f"gateway reported depth 0.0 m from the stale pre-origin altitude {stale} time(s) "
-                     f"at the switch (pressure said {by_pressure[-1]:.2f} m)")
+    # The origin's announcement can arrive before the first non-zero altitude (as on ArduSub): the
+    # pre-origin 0 m must never be published as the depth.
+    assert len(by_altitude) == len(real), f"depth 0.0 m from the stale pre-origin altitude (pressure said {by_pressure[-1]:.2f} m)"
 
 
 @pytest.mark.parametrize("sim_args", [["--prearm-failure", PREARM]])
