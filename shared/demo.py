@@ -1,15 +1,13 @@
 """``make demo`` / ``trepang demo``: the demonstration mission on the simulator.
 
 The mission is a list of phases (:data:`PHASES`), each a function of the shared
-:class:`Mission` that returns a one-line result or raises :class:`PhaseFailed`.
-Later capabilities append phases (the autonomous capture of issue 7 goes after
-``turn``); :func:`run_phases` runs them in order, prints progress, and the
-summary at the end.
+:class:`Mission` that returns a one-line result or raises :class:`PhaseFailed`;
+:func:`run_phases` runs them in order, prints progress, and the summary at the end.
+Everything goes through the real stack (the simulator speaking ArduSub MAVLink,
+the vehicle gateway, the control plane's HTTP API, the detector with the shipped
+model, the fuzzy servo with the shipped rule set, the recorder):
 
-Issue 4's mission, everything through the real stack (simulator speaking
-ArduSub MAVLink, the vehicle gateway, the control plane's HTTP API):
-
-1. start the router, the simulator, the vehicle gateway and the control plane;
+1. start the router and the services;
 2. arm (``POST /api/v1/arm``);
 3. hybrid mode at 2.0 m (``PUT /api/v1/mode``): the gateway brings the vehicle
    to depth and holds it (ArduSub ALT_HOLD) and holds the heading;
@@ -18,11 +16,15 @@ ArduSub MAVLink, the vehicle gateway, the control plane's HTTP API):
    the time the distance takes at the cruise speed, as a pilot would;
 5. turn 90 degrees right on the pilot's yaw stick, using the compass heading in
    the telemetry; the gateway holds the new heading once the stick is released;
-6. disarm.
+6. start recording every topic (``POST /api/v1/recording/start``);
+7. autonomous capture (``PUT /api/v1/mode`` autonomous, fuzzy) until three
+   organisms are captured (:func:`services.fuzzy_servo.mission.run_capture_mission`);
+8. disarm; the recording is stopped and kept with a trajectory plot in
+   ``runs/demo-<time>/`` (``--out`` to choose the folder).
 
 The simulator's truth topic is read only to REPORT the distance travelled and
-the true depth; nothing in the mission is steered by it. Exit 0 only when every
-phase passed and the summary's errors are inside their tolerances.
+to draw the plot; nothing in the mission is steered by it. Exit 0 only when
+every phase passed and the summary's errors are inside their tolerances.
 """
 
 from __future__ import annotations
@@ -30,12 +32,14 @@ from __future__ import annotations
 import json
 import math
 import secrets
+import shutil
 import sys
 import tempfile
 import time
 import urllib.error
 import urllib.request
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 from shared.launcher import Launcher, free_port
@@ -43,11 +47,17 @@ from shared.registry import discover
 
 # The services the mission starts and settings for them. A later phase that needs more
 # (the capture of issue 7: detector, fuzzy_servo, the camera on) extends these and PHASES.
-NEEDED = ["simulator", "vehicle_gateway", "control_plane"]
+NEEDED = ["simulator", "vehicle_gateway", "control_plane", "detector", "fuzzy_servo", "recorder"]
 STACK_ENV = {
     "TREPANG_VEHICLE_GATEWAY_WATER": "sea",
-    "TREPANG_SIMULATOR_CAMERA": "false",   # issue 4's phases need no images: spare the 2 cores
+    # The capture (issue 7) runs on the shipped detector's boxes; its scores sit low on
+    # our synthetic water, so boxes are published from 0.15 and the servo's hysteresis
+    # (acquire 0.3, track 0.15) decides (docs/fuzzy_servo.md).
+    "TREPANG_DETECTOR_SCORE_THRESHOLD": "0.15",
+    "TREPANG_DETECTOR_THREADS": "1",          # two cores: one for the detector, one for the rest
 }
+MIN_CAPTURES = 3
+CAPTURE_TIMEOUT_S = 150.0
 
 TARGET_DEPTH_M = 2.0
 DISTANCE_M = 5.0
@@ -77,6 +87,8 @@ class Mission:
     failsafes: list[str] = field(default_factory=list)
     telemetry: Any = None
     truth: Any = None
+    track: list = field(default_factory=list)        # truth positions, for the plot only
+    captured_at: list = field(default_factory=list)  # truth positions of captures, for the plot only
 
     # ------------------------------------------------------------------ API
     def call(self, method: str, path: str, body: dict | None = None, timeout: float = 10.0) -> tuple[int, Any]:
@@ -245,6 +257,25 @@ def phase_turn(m: Mission) -> str:
            f"{t.heading_setpoint_deg:.1f}" if t.heading_setpoint_deg is not None else f"heading {t.heading_deg:.1f}"
 
 
+def phase_record(m: Mission) -> str:
+    reply = m.ok("POST", "recording/start", {"name": "demo.mcap"})
+    m.results["recording"] = reply["status"]["path"]
+    return f"recording every topic to {reply['status']['path']}"
+
+
+def phase_capture(m: Mission) -> str:
+    from services.fuzzy_servo.mission import run_capture_mission
+
+    result = run_capture_mission(m.base_url, m.token, m.bus, CAPTURE_TIMEOUT_S, MIN_CAPTURES,
+                                 say=lambda text: m.say(f"  capture: {text}"))
+    m.results["capture"] = result
+    m.failsafes.extend(reason for reason in result["failsafes"] if reason not in m.failsafes)
+    if not result["success"]:
+        raise PhaseFailed(result["error"] or f"{result['captured']} of {MIN_CAPTURES} captured")
+    labels = ", ".join(c["label"] for c in result["captures"])
+    return f"captured {result['captured']} ({labels}) in {result['time_s']:.0f} s"
+
+
 def phase_disarm(m: Mission) -> str:
     m.ok("POST", "disarm")
     time.sleep(0.3)
@@ -260,8 +291,45 @@ PHASES: list[Phase] = [
     ("hybrid 2.0 m", phase_hybrid),
     ("forward 5 m", phase_forward),
     ("turn 90 deg", phase_turn),
+    ("record", phase_record),
+    ("autonomous capture", phase_capture),
     ("disarm", phase_disarm),
 ]
+
+
+def save_trajectory_plot(m: Mission, path) -> None:
+    """The true track of the vehicle (simulator truth, reporting only) with the captures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    track = list(m.track)
+    if len(track) < 2:
+        return
+    fig, (top, side) = plt.subplots(1, 2, figsize=(11, 5), gridspec_kw={"width_ratios": [1.2, 1]})
+    xs, ys, zs, ts = zip(*track)
+    t0 = ts[0]
+    top.plot(ys, xs, "-", color="#1f77b4", lw=1.2, label="vehicle (truth)")
+    top.plot(ys[0], xs[0], "go", label="start")
+    for capture in m.captured_at:
+        top.plot(capture[1], capture[0], "r*", ms=12)
+    if m.captured_at:
+        top.plot([], [], "r*", ms=12, label="capture")
+    top.set_xlabel("east (m)")
+    top.set_ylabel("north (m)")
+    top.set_aspect("equal", adjustable="datalim")
+    top.set_title("track seen from above")
+    top.legend(loc="best", fontsize=8)
+    side.plot([(t - t0) / 1e9 for t in ts], zs, color="#ff7f0e")
+    side.invert_yaxis()
+    side.set_xlabel("time (s)")
+    side.set_ylabel("depth (m)")
+    side.set_title("depth")
+    fig.suptitle("Trepang demo: hybrid leg, turn, autonomous capture")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def evaluate(m: Mission) -> list[str]:
@@ -301,6 +369,11 @@ def summary(m: Mission, passed: bool) -> str:
     row("heading error after turn", r.get("heading_error_deg", "n/a"), "+.1f")
     row("max heading error (driving)", r.get("heading_error_max_drive_deg", "n/a"), ".1f")
     row("distance (simulator truth)", r.get("distance_m", "n/a"), ".2f")
+    capture = r.get("capture") or {}
+    row("organisms captured", f"{capture.get('captured', 0)} of {MIN_CAPTURES}"
+        + (f" in {capture['time_s']:.0f} s" if "time_s" in capture else ""), "")
+    row("recording (MCAP)", r.get("recording_file", "n/a"), "")
+    row("trajectory plot", r.get("plot", "n/a"), "")
     row("failsafes seen", ", ".join(m.failsafes) or "none", "")
     row("time", time.monotonic() - m.started, ".1f")
     problems = evaluate(m) if passed else []
@@ -347,6 +420,8 @@ def main(args) -> int:
         mission = Mission(launcher, f"http://127.0.0.1:{port}", token, bus, timeout)
         mission.telemetry = bus.latest(topics.TELEMETRY)
         mission.truth = bus.latest(topics.SIM_TRUTH)  # reporting only
+        bus.subscribe(topics.SIM_TRUTH, lambda truth: mission.track.append((*truth.position_m, truth.stamp_ns)))
+        bus.subscribe(topics.CAPTURE, lambda _event: mission.position() and mission.captured_at.append(mission.position()))
         passed = run_phases(mission, PHASES)
     except KeyboardInterrupt:
         print("[demo] interrupted", file=sys.stderr)
@@ -356,9 +431,31 @@ def main(args) -> int:
                 mission.call("POST", "disarm", timeout=3.0)
             except Exception:
                 pass
+        if mission is not None and "recording" in mission.results:
+            try:
+                status, reply = mission.call("POST", "recording/stop", timeout=5.0)
+                files = reply.get("files") or [mission.results["recording"]]
+                mission.results["recording_file"] = ", ".join(files)
+            except Exception as exc:
+                mission.results["recording_file"] = f"could not stop the recording: {exc}"
         if bus is not None:
             bus.close()
         launcher.stop()
+        if mission is not None:
+            out_dir = Path(getattr(args, "out", None) or "runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+            out_dir.mkdir(parents=True, exist_ok=True)
+            recorded = mission.results.get("recording")
+            if recorded and Path(recorded).exists():
+                kept = out_dir / "demo.mcap"
+                shutil.copy2(recorded, kept)
+                mission.results["recording_file"] = str(kept)
+            plot = out_dir / "trajectory.png"
+            try:
+                save_trajectory_plot(mission, plot)
+                if plot.exists():
+                    mission.results["plot"] = str(plot)
+            except Exception as exc:
+                mission.results["plot"] = f"not drawn: {exc}"
     if mission is None:
         return 1
     print(summary(mission, passed))

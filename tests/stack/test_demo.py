@@ -1,28 +1,34 @@
-"""`make demo` flies its mission on the simulator and says so."""
+"""`make demo` flies its whole mission on the simulator and says so: the hybrid leg
+and turn of issue 4, then autonomous capture of three organisms with the shipped
+detector and rule set (issue 7), with the MCAP recording and the trajectory plot."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
-import time
+from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from tests.stack.conftest import REPO
 
 pytestmark = pytest.mark.slow
 
 
-def test_demo_mission_succeeds_in_under_two_minutes():
-    started = time.monotonic()
+def test_demo_mission_succeeds(tmp_path):
     proc = subprocess.run([sys.executable, "-c", "import sys, argparse; from shared import demo; "
-                           "sys.exit(demo.main(argparse.Namespace(timeout=110.0)))"],
-                          cwd=REPO, capture_output=True, text=True, timeout=150)
-    took = time.monotonic() - started
+                           f"sys.exit(demo.main(argparse.Namespace(timeout=300.0, out={str(tmp_path)!r})))"],
+                          cwd=REPO, capture_output=True, text=True, timeout=400)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-4000:]
     assert "result: SUCCESS" in out
     for phase in ("arm: armed", "hybrid 2.0 m: holding", "forward 5 m: travelled", "turn 90 deg: heading",
-                  "disarm: disarmed"):
+                  "record: recording", "autonomous capture: captured 3", "disarm: disarmed"):
         assert phase in out, phase
-    assert took < 120, f"the demo took {took:.0f} s"
+    recording = next(Path(tmp_path).glob("demo-*/demo.mcap"))
+    plot = next(Path(tmp_path).glob("demo-*/trajectory.png"))
+    assert plot.stat().st_size > 10_000
+    with open(recording, "rb") as handle:
+        topics = {channel.topic for channel in make_reader(handle).get_summary().channels.values()}
+    assert {"trepang/demo/capture/event", "trepang/demo/cmd/servo", "trepang/demo/camera/forward"} <= topics
