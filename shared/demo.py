@@ -36,12 +36,11 @@ import shutil
 import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from shared.api_client import call_api
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 
@@ -92,18 +91,10 @@ class Mission:
 
     # ------------------------------------------------------------------ API
     def call(self, method: str, path: str, body: dict | None = None, timeout: float = 10.0) -> tuple[int, Any]:
-        request = urllib.request.Request(
-            f"{self.base_url}/api/v1/{path}", method=method,
-            data=json.dumps(body).encode() if body is not None else None,
-            headers={"Authorization": f"Bearer {self.token}", "Content-Type": "application/json"})
-        try:
-            with urllib.request.urlopen(request, timeout=timeout) as response:
-                return response.status, json.load(response)
-        except urllib.error.HTTPError as exc:
-            try:
-                return exc.code, json.load(exc)
-            except ValueError:
-                return exc.code, {"detail": exc.reason}
+        status, reply = call_api(self.base_url, self.token, method, path, body, timeout)
+        if status == 0:
+            raise PhaseFailed(reply["detail"])
+        return status, reply
 
     def ok(self, method: str, path: str, body: dict | None = None) -> Any:
         status, reply = self.call(method, path, body)

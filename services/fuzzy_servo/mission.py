@@ -14,32 +14,17 @@ requested again, at most ``max_resumes`` times.
 
 from __future__ import annotations
 
-import json
 import threading
 import time
-import urllib.error
-import urllib.request
 from typing import Any, Callable
 
 from shared import topics
+from shared.api_client import call_api
 
 
 def _call(base: str, token: str, method: str, path: str, body: dict | None = None,
           timeout: float = 10.0) -> tuple[int, Any]:
-    request = urllib.request.Request(
-        f"{base.rstrip('/')}/api/v1/{path}", method=method,
-        data=json.dumps(body).encode() if body is not None else None,
-        headers={"Authorization": f"Bearer {token}", "Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(request, timeout=timeout) as response:
-            return response.status, json.load(response)
-    except urllib.error.HTTPError as exc:
-        try:
-            return exc.code, json.load(exc)
-        except ValueError:
-            return exc.code, {"detail": exc.reason}
-    except OSError as exc:
-        return 0, {"detail": f"control plane unreachable: {exc}"}
+    return call_api(base, token, method, path, body, timeout)
 
 
 def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, min_captures: int = 3,
