@@ -170,11 +170,15 @@ def main() -> int:
     parser.add_argument("--hz", type=float, default=30.0, help="camera rate for the service runs")
     parser.add_argument("--processes", default="1,2,4")
     parser.add_argument("--skip-accuracy", action="store_true")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads for the in-process timing (1: on a shared, loaded 2-core machine two "
+                             "OpenMP threads wait on each other; use 2 on an idle one)")
     parser.add_argument("--json", type=Path, default=REPO / "bench" / "detector_results.json")
     args = parser.parse_args()
 
     import torch
 
+    torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         default_data = Path("/tmp/simvoc")
         data = ensure_data(args.data or (default_data if default_data.exists() else None), Path(tmp))
