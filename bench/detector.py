@@ -173,7 +173,7 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads for the in-process timing (1: on a shared, loaded 2-core machine two "
                              "OpenMP threads wait on each other; use 2 on an idle one)")
-    parser.add_argument("--json", type=Path, default=REPO / "bench" / "detector_results.json")
+    parser.add_argument("--json", type=Path, default=Path(tempfile.gettempdir()) / "trepang_bench_detector.json")
     args = parser.parse_args()
 
     import torch

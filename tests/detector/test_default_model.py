@@ -1,0 +1,35 @@
+"""The shipped default model: loads with the expected classes and finds organisms in the
+simulator's images (a guard against shipping a broken or untrained checkpoint)."""
+
+import numpy as np
+
+from services.detector.data import VOCDataset
+from services.detector.evaluate import detect_dataset
+from services.detector.inference import DEFAULT_MODEL, Detector, load_checkpoint
+from services.detector.metrics import evaluate
+
+# The shipped model's test-split mAP@0.5 is in docs/detector.md; on 16 fresh renders a
+# working model stays far above this floor, an untrained one scores ~0.
+MIN_MAP50 = 0.25
+
+
+def test_default_model_is_small_and_carries_its_recipe():
+    assert DEFAULT_MODEL.stat().st_size < 30 * 2**20
+    ckpt = load_checkpoint(DEFAULT_MODEL, expected_classes=["sea_cucumber", "sea_urchin", "scallop"])
+    assert ckpt["model"]["arch"] == "centernet"
+    assert "detector train" in ckpt["recipe"] and "optimizer" not in ckpt
+
+
+def test_default_model_detects_organisms_in_simulator_frames(tmp_path):
+    from shared.cli import main as trepang
+
+    root = tmp_path / "sim"
+    assert trepang(["sim", "dataset", "--out", str(root), "--images", "16", "--seed", "4242",
+                    "--split", "0,0,1"]) == 0
+    ds = VOCDataset(root, "all")
+    det = Detector(DEFAULT_MODEL, "cpu")
+    det.score_threshold = 0.01
+    gts, dets, lat = detect_dataset(det.predict_batch, ds, progress=False)
+    res = evaluate(gts, dets, det.classes)["iou"]["0.5"]
+    assert res["mAP"] > MIN_MAP50, res
+    assert all(np.all(d.boxes[:, 2] <= 640) and np.all(d.boxes[:, 3] <= 480) for d in dets)
