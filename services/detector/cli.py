@@ -71,7 +71,7 @@ def _dataset(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    from services.detector.train import add_arguments
+    from services.detector.train_args import add_arguments
 
     parser = sub.add_parser(
         "detector", help="train, evaluate and make data for the organism detector",

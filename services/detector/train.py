@@ -36,6 +36,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
 from services.detector.data import AugmentConfig, VOCDataset, photometric
+from services.detector.train_args import add_arguments  # noqa: F401  (the options live without torch)
 from services.detector.inference import PAD, load_checkpoint, save_checkpoint
 from services.detector.models import MEAN, STD, ModelConfig, build_model
 
@@ -367,23 +368,6 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     return {"best_mAP50": best, "epochs_done": epoch + 1 if cfg.epochs else 0, "steps": step,
             "minutes": (time.monotonic() - t0) / 60, "stopped_by_time": stopped_early,
             "best": str(out / "best.pt"), "last": str(out / "last.pt"), "history": history}
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, help="TOML/JSON with [model] and [train] tables "
-                        "(examples in services/detector/configs/)")
-    parser.add_argument("--data", help="VOC folder to train on (overrides [train].data)")
-    parser.add_argument("--out", help="run folder for checkpoints and log.jsonl (overrides [train].out)")
-    parser.add_argument("--epochs", type=int)
-    parser.add_argument("--batch-size", type=int)
-    parser.add_argument("--lr", type=float)
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--max-minutes", type=float, help="stop after this much wall time (0: no limit)")
-    parser.add_argument("--device", help="auto, cpu, cuda, cuda:1 ...")
-    parser.add_argument("--threads", type=int, help="torch CPU threads")
-    parser.add_argument("--arch", help="override [model].arch (centernet, rfcn, rfcn_improved, frcnn_mnv3)")
-    parser.add_argument("--resume", type=Path, help="continue from this checkpoint (its last.pt)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:

@@ -93,6 +93,12 @@ def test_services_without_a_model_never_import_torch():
         assert result.returncode == 0, f"{spec.module} imports torch: {result.stderr[-500:]}"
 
 
+def test_the_trepang_command_line_is_built_without_torch():
+    code = "import sys; from shared.cli import build_parser; build_parser(); sys.exit(1 if 'torch' in sys.modules else 0)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, "building `trepang --help` imported torch"
+
+
 def test_unknown_service_is_a_clear_error():
     out = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--only", "warp_drive"],
                          capture_output=True, text=True, timeout=30)
