@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     launcher.add_parser(sub)
 
     demo = sub.add_parser("demo", help="run the demonstration mission on the simulator")
-    demo.add_argument("--timeout", type=float, default=300.0, help="give up after this many seconds")
+    demo.add_argument("--timeout", type=float, default=420.0, help="give up after this many seconds")
     demo.add_argument("--out", default="runs", help="folder for the run's MCAP recording and trajectory plot")
     demo.set_defaults(func=_demo)
 

@@ -56,7 +56,7 @@ STACK_ENV = {
     "TREPANG_DETECTOR_THREADS": "1",          # two cores: one for the detector, one for the rest
 }
 MIN_CAPTURES = 3
-CAPTURE_TIMEOUT_S = 150.0
+CAPTURE_TIMEOUT_S = 240.0  # measured 62-132 s for three captures on 2 cores
 
 TARGET_DEPTH_M = 2.0
 DISTANCE_M = 5.0

@@ -16,10 +16,11 @@ from tests.stack.conftest import REPO
 pytestmark = pytest.mark.slow
 
 
+@pytest.mark.timeout(560)
 def test_demo_mission_succeeds(tmp_path):
     proc = subprocess.run([sys.executable, "-c", "import sys, argparse; from shared import demo; "
-                           f"sys.exit(demo.main(argparse.Namespace(timeout=300.0, out={str(tmp_path)!r})))"],
-                          cwd=REPO, capture_output=True, text=True, timeout=400)
+                           f"sys.exit(demo.main(argparse.Namespace(timeout=420.0, out={str(tmp_path)!r})))"],
+                          cwd=REPO, capture_output=True, text=True, timeout=520)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-4000:]
     assert "result: SUCCESS" in out
