@@ -61,4 +61,7 @@ def register(sub) -> None:
     ds.add_argument("--min-objects", type=int, default=1, help="re-draw a view with fewer labelled objects")
     ds.add_argument("--jpeg-quality", type=int, default=90)
     ds.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
+    ds.add_argument("--min-contrast", type=float, default=None, metavar="LEVELS",
+                    help="mark objects rendered with less contrast than this (8-bit grey levels) difficult "
+                         "(default 10: below it most organisms cannot be seen, docs/detector.md)")
     ds.set_defaults(func=_run_dataset)

@@ -10,7 +10,11 @@
 Box convention: VOC's 1-based inclusive pixel coordinates, ``xmin = round(x_min) + 1``,
 ``xmax = round(x_max)`` (so a loader that subtracts 1 from xmin/ymin gets back the
 simulator's 0-based, end-exclusive box). ``truncated`` is 1 when the box was cut by the
-image border; ``difficult`` is 1 for boxes under 10 px on their shorter side.
+image border; ``difficult`` is 1 for boxes under 10 px on their shorter side and for organisms
+rendered with less than ``--min-contrast`` (10) grey levels of contrast against the seabed
+without them (:meth:`Renderer.box_contrast`): the ones a labeller could not see (crops by
+contrast level in docs/detector_report/contrast_levels.jpg). VOC's rule then applies: not
+trained on, ignored by the metric. Each object's contrast is in dataset.json.
 
 Domain randomisation, per image unless noted: water colour and turbidity, daylight,
 lamp power and cone, caustics, marine snow, noise and blur (:func:`render.random_style`);
@@ -43,21 +47,31 @@ from services.simulator.scene import LABELS, SceneConfig, generate_scene
 from services.simulator.vehicle import euler_to_quat, quat_to_rot
 
 
-def voc_xml(image_id: str, width: int, height: int, boxes: list[BoundingBox]) -> str:
+# A labeller's judgement, made measurable (see Renderer.box_contrast): an organism whose
+# rendered contrast against the seabed without it is under this many 8-bit grey levels is
+# marked ``difficult`` (VOC: not trained on, ignored by the metric), as is one under 10 px.
+MIN_CONTRAST_LEVELS = 10.0
+MIN_EASY_SIDE_PX = 10
+
+
+def voc_xml(image_id: str, width: int, height: int, boxes: list[BoundingBox],
+            difficult: list[bool] | None = None) -> str:
+    """The VOC annotation; ``difficult[i]`` marks box i (default: shorter side under 10 px)."""
     objects = []
-    for b in boxes:
+    if difficult is None:
+        difficult = [min(b.width, b.height) < MIN_EASY_SIDE_PX for b in boxes]
+    for b, hard in zip(boxes, difficult):
         xmin = min(width, max(1, int(round(b.x_min)) + 1))
         ymin = min(height, max(1, int(round(b.y_min)) + 1))
         xmax = min(width, max(xmin, int(round(b.x_max))))
         ymax = min(height, max(ymin, int(round(b.y_max))))
         truncated = int(b.x_min <= 0.5 or b.y_min <= 0.5 or b.x_max >= width - 0.5 or b.y_max >= height - 0.5)
-        difficult = int(min(b.width, b.height) < 10)
         objects.append(
             "  <object>\n"
             f"    <name>{escape(b.label)}</name>\n"
             "    <pose>Unspecified</pose>\n"
             f"    <truncated>{truncated}</truncated>\n"
-            f"    <difficult>{difficult}</difficult>\n"
+            f"    <difficult>{int(bool(hard))}</difficult>\n"
             f"    <object_id>{b.object_id if b.object_id is not None else -1}</object_id>\n"
             "    <bndbox>\n"
             f"      <xmin>{xmin}</xmin>\n      <ymin>{ymin}</ymin>\n"
@@ -87,7 +101,8 @@ def _parse_split(text: str) -> tuple[float, float, float]:
 
 def export(out: Path, images: int, seed: int, split: tuple[float, float, float] = (0.8, 0.1, 0.1),
            images_per_scene: int = 25, min_objects: int = 1, jpeg_quality: int = 90, width: int = 640,
-           height: int = 480, overwrite: bool = False, progress: bool = True) -> dict:
+           height: int = 480, overwrite: bool = False, progress: bool = True,
+           min_contrast: float = MIN_CONTRAST_LEVELS) -> dict:
     """Render ``images`` images into a VOC folder; returns the summary written to dataset.json."""
     from tqdm import tqdm
 
@@ -156,17 +171,21 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
             if len(boxes) >= min_objects:
                 break
         cam, r_wc, centre, boxes, altitude, tilt, down = best
-        image = renderer.render(cam, r_wc, centre, float(view_rng.uniform(0, 100)), float(centre[2]), style)
+        time_s = float(view_rng.uniform(0, 100))
+        image = renderer.render(cam, r_wc, centre, time_s, float(centre[2]), style)
         boxes = renderer.visible(boxes, min_gain=0.15)
+        contrast = renderer.box_contrast(boxes, cam, r_wc, centre, time_s, float(centre[2]), style)
+        difficult = [min(b.width, b.height) < MIN_EASY_SIDE_PX or c < min_contrast for b, c in zip(boxes, contrast)]
         image_id = f"sim{seed}_{index:06d}"
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
         if not ok:
             raise RuntimeError("JPEG encoding failed")
         (out / "JPEGImages" / f"{image_id}.jpg").write_bytes(jpeg.tobytes())
-        (out / "Annotations" / f"{image_id}.xml").write_text(voc_xml(image_id, width, height, boxes))
+        (out / "Annotations" / f"{image_id}.xml").write_text(voc_xml(image_id, width, height, boxes, difficult))
         for b in boxes:
             counts[b.label] += 1
-        records.append({"id": image_id, "objects": len(boxes), "altitude_m": round(altitude, 3),
+        records.append({"id": image_id, "objects": len(boxes), "difficult": int(sum(difficult)),
+                        "contrast": [round(c, 1) for c in contrast], "altitude_m": round(altitude, 3),
                         "tilt_deg": round(tilt, 1), "camera": "down" if down else "forward",
                         "floor_depth_m": round(scene.floor_depth_m, 2),
                         "style": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(style).items()}})
@@ -182,7 +201,7 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
     parts["trainval"] = parts["train"] + parts["val"]
     for name, members in parts.items():
         (out / "ImageSets" / "Main" / f"{name}.txt").write_text("".join(f"{m}\n" for m in sorted(members)))
-    summary = {"format": "PASCAL VOC", "source": "Trepang simulator", "seed": seed, "images": len(ids),
+    summary = {"format": "PASCAL VOC", "source": "Trepang simulator", "seed": seed, "images": len(ids), "min_contrast_levels": min_contrast,
                "classes": list(LABELS), "objects": counts, "split": {k: len(v) for k, v in parts.items()},
                "width": width, "height": height, "records": records}
     (out / "dataset.json").write_text(json.dumps(summary, indent=1))
@@ -195,7 +214,9 @@ def main(args: argparse.Namespace) -> int:
     try:
         split = _parse_split(args.split)
         summary = export(Path(args.out), args.images, args.seed, split, args.images_per_scene, args.min_objects,
-                         args.jpeg_quality, overwrite=args.overwrite)
+                         args.jpeg_quality, overwrite=args.overwrite,
+                         min_contrast=MIN_CONTRAST_LEVELS if getattr(args, "min_contrast", None) is None
+                         else args.min_contrast)
     except (ValueError, OSError) as exc:
         print(f"trepang sim dataset: {exc}", file=sys.stderr)
         return 2

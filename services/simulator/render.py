@@ -293,6 +293,60 @@ class Renderer:
         r0, r1, c0, c1, mask = self._organism_patches.pop(index)
         region = self.texture[r0:r1, c0:c1]
         region[mask > 0] = self._base_patches.pop(index)[mask > 0]
+        self._refresh_levels(r0, r1, c0, c1)
+
+    def box_contrast(self, boxes: list, camera: Camera, r_wc: np.ndarray, centre: np.ndarray, time_s: float,
+                     vehicle_depth: float, style: WaterStyle | None = None, percentile: float = 90.0) -> list[float]:
+        """How visible each box's organism is, in 8-bit grey levels: what a labeller judges by.
+
+        Two noise-free renders of the same view (no sensor noise, no marine snow, the same water,
+        light and blur), with and without the boxes' organisms painted on the seabed; a box's
+        contrast is the ``percentile`` of ``max_c |with - without|`` over the box's pixels. The
+        lighting gain alone (:meth:`visible`) misses organisms that are lit but drown in the
+        veiling light, or whose albedo is close to the sand's. ``object_id`` picks the organism.
+        Does not touch the render random stream: the frame rendered before stays reproducible.
+        """
+        if not boxes:
+            return []
+        s = replace(style or self.style, noise=0.0, snow=0)
+        index_of = {int(oid): i for i, oid in enumerate(self.scene.organisms.object_id)}
+        wanted = sorted({index_of[b.object_id] for b in boxes
+                         if b.object_id is not None and index_of.get(b.object_id) in self._organism_patches})
+        frame = self._frame
+        with_org = self.render(camera, r_wc, centre, time_s, vehicle_depth, s)
+        # every pyramid level's region is saved and put back exactly (a rebuilt level would differ
+        # from the pyrDown one in the last bit and change later frames of this scene)
+        saved = []
+        for i in wanted:
+            r0, r1, c0, c1, _ = self._organism_patches[i]
+            for level, lvl in enumerate(self.levels):
+                f = 1 << level
+                lr0, lr1, lc0, lc1 = r0 // f, -(-r1 // f), c0 // f, -(-c1 // f)
+                saved.append((lvl, lr0, lc0, lvl[lr0:lr1, lc0:lc1].copy()))
+        for i in wanted:
+            r0, r1, c0, c1, mask = self._organism_patches[i]
+            region = self.texture[r0:r1, c0:c1]
+            region[mask > 0] = self._base_patches[i][mask > 0]
+        try:
+            for i in wanted:
+                self._refresh_levels(*self._organism_patches[i][:4])
+            without = self.render(camera, r_wc, centre, time_s, vehicle_depth, s)
+        finally:
+            for lvl, lr0, lc0, patch in reversed(saved):
+                lvl[lr0:lr0 + patch.shape[0], lc0:lc0 + patch.shape[1]] = patch
+            self._frame = frame
+        diff = cv2.absdiff(with_org, without).max(axis=2)
+        h, w = diff.shape
+        out = []
+        for b in boxes:
+            x0, y0 = max(0, int(math.floor(b.x_min))), max(0, int(math.floor(b.y_min)))
+            x1, y1 = min(w, int(math.ceil(b.x_max))), min(h, int(math.ceil(b.y_max)))
+            patch = diff[y0:y1, x0:x1]
+            out.append(float(np.percentile(patch, percentile)) if patch.size else 0.0)
+        return out
+
+    def _refresh_levels(self, r0: int, r1: int, c0: int, c1: int) -> None:
+        """Rebuild the pyramid levels over a changed texture region."""
         for level in range(1, len(self.levels)):
             f = 1 << level
             lr0, lr1, lc0, lc1 = r0 // f, -(-r1 // f), c0 // f, -(-c1 // f)

@@ -59,6 +59,43 @@ def test_an_organism_projected_from_the_truth_lands_inside_its_box_and_is_drawn_
     assert inside > outside + 3, (inside, outside)
 
 
+def _contrast_of_the_target(world: World, object_id: int, style=None) -> float:
+    renderer, cam = world._renderer, world.camera
+    r_wc, centre = cam.pose(world.vehicle.state.position, world.vehicle.rotation())
+    box = next(b for b in cam.truth_boxes(world.scene, r_wc, centre) if b.object_id == object_id)
+    return renderer.box_contrast([box], cam, r_wc, centre, world.time_s, float(centre[2]), style)[0]
+
+
+def test_box_contrast_tells_a_visible_organism_from_one_lost_in_dark_turbid_water():
+    from services.simulator.render import WaterStyle
+    from services.simulator.dataset import MIN_CONTRAST_LEVELS
+
+    world, object_id = looking_at_organism()
+    before, _ = world.render()
+    clear = _contrast_of_the_target(world, object_id)
+    murky = _contrast_of_the_target(world, object_id, WaterStyle(
+        beta=(1.2, 1.1, 1.6), veil=(0.5, 0.55, 0.2), daylight=(0.05, 0.05, 0.05), lamp=0.05))
+    assert clear > 2 * MIN_CONTRAST_LEVELS, clear
+    assert murky < MIN_CONTRAST_LEVELS, murky
+    # measuring paints the organism out and back: the scene renders exactly as before, and the
+    # texture pyramid and the render random stream are untouched (a twin world agrees frame by frame)
+    twin, _ = looking_at_organism()
+    twin.render()
+    assert np.array_equal(world.render()[0], twin.render()[0])
+    assert np.array_equal(before, twin_first := looking_at_organism()[0].render()[0]) and twin_first.any()
+    for a, b in zip(world._renderer.levels, twin._renderer.levels):
+        assert np.array_equal(a, b)
+
+
+def test_voc_xml_marks_the_given_boxes_difficult():
+    world, _ = looking_at_organism()
+    _, boxes = world.render()
+    assert len(boxes) >= 2
+    text = voc_xml("x", 640, 480, boxes[:2], [True, False])
+    flags = [o.findtext("difficult") for o in ET.fromstring(text).findall("object")]
+    assert flags == ["1", "0"]
+
+
 def test_rendering_is_deterministic_and_the_down_camera_works():
     a = World(WorldConfig(seed=8, down_camera=True))
     b = World(WorldConfig(seed=8, down_camera=True))
@@ -121,6 +158,18 @@ def test_dataset_export_is_a_voc_folder_with_matching_boxes(tmp_path):
             bb = {k: int(v) for k, v in obj["bndbox"].items()}
             assert 1 <= bb["xmin"] <= bb["xmax"] <= 640 and 1 <= bb["ymin"] <= bb["ymax"] <= 480
     assert counts == summary["objects"] and sum(counts.values()) >= 12
+    # every object's measured contrast is in dataset.json, and the low-contrast ones are difficult
+    threshold = summary["min_contrast_levels"]
+    for record in summary["records"]:
+        objects = ET.parse(out / "Annotations" / f"{record['id']}.xml").getroot().findall("object")
+        assert len(record["contrast"]) == len(objects)
+        for obj, contrast in zip(objects, record["contrast"]):
+            bb = [int(obj.find("bndbox").findtext(k)) for k in ("xmin", "ymin", "xmax", "ymax")]
+            small = min(bb[2] - bb[0] + 1, bb[3] - bb[1] + 1) <= 11   # 10 px, give or take rounding
+            if contrast < threshold - 0.05:
+                assert obj.findtext("difficult") == "1"
+            elif contrast > threshold + 0.05 and not small:
+                assert obj.findtext("difficult") == "0"
     # same seed -> the same bytes
     again = tmp_path / "again"
     assert _export(again, 4).returncode == 0
