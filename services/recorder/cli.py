@@ -292,20 +292,3 @@ def register(sub) -> None:
     exp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     exp.add_argument("--quiet", action="store_true", help="no progress bars")
     exp.set_defaults(func=_export)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """The recorder's commands alone (``python -m services.recorder.cli record ...``), the same as
-    under ``trepang``."""
-    parser = argparse.ArgumentParser(prog="trepang", description="Trepang recorder commands")
-    sub = parser.add_subparsers(dest="command", metavar="command", required=True)
-    register(sub)
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -91,7 +91,7 @@ def test_kill_9_loses_at_most_the_last_second(make_bus, router_endpoint, vehicle
     assert len(sent_before) > 150
     assert len(seqs) >= len(sent_before), f"lost more than the last second: {len(seqs)} of {len(sent_before)}"
     # `trepang record repair` makes it a complete, indexed file with the same messages
-    out = subprocess.run([sys.executable, "-m", "services.recorder.cli", "record", "repair", str(path)],
+    out = subprocess.run([sys.executable, "-m", "shared.cli", "record", "repair", str(path)],
                          cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     fixed = tmp_path / "killed_repaired.mcap"
@@ -201,7 +201,7 @@ def test_rest_routes_start_stop_and_report(make_bus, router_endpoint, vehicle, t
             r = http.post(f"{base}/recording/stop", headers=auth)
             assert r.status_code == 200 and not r.json()["status"]["active"]
         # the same from the command line
-        cli = [sys.executable, "-m", "services.recorder.cli", "record"]
+        cli = [sys.executable, "-m", "shared.cli", "record"]
         out = subprocess.run([*cli, "start", "--name", "cli_started", "--router", router_endpoint], env=service_env,
                              cwd=REPO, capture_output=True, text=True, timeout=30)
         assert out.returncode == 0 and json.loads(out.stdout)["status"]["active"], out.stdout + out.stderr
@@ -227,7 +227,7 @@ def test_rest_routes_start_stop_and_report(make_bus, router_endpoint, vehicle, t
 def test_cli_record_with_topic_filter_and_duration(make_bus, router_endpoint, vehicle, tmp_path, service_env):
     bus = make_bus("stack")
     out = tmp_path / "cli.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "services.recorder.cli", "record", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "record", "--out", str(out),
                              "--duration", "3", "--topics", "gaze/*", "trepang/*/gaze/sample", "--router", router_endpoint,
                              "--quiet"],
                             env=service_env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -254,7 +254,7 @@ def test_cli_record_with_topic_filter_and_duration(make_bus, router_endpoint, ve
     seqs = [s.GazeSample.model_validate_json(m.data).seq for m in reader.iter_file(out)]
     assert len(seqs) == len(set(seqs)) == summary["messages"]
     # the same file again without --force is refused, the recording kept
-    again = subprocess.run([sys.executable, "-m", "services.recorder.cli", "record", "--out", str(out),
+    again = subprocess.run([sys.executable, "-m", "shared.cli", "record", "--out", str(out),
                             "--duration", "1", "--router", router_endpoint], env=service_env, cwd=REPO,
                            capture_output=True, text=True, timeout=30)
     assert again.returncode == 1 and "exists already" in again.stderr

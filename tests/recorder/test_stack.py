@@ -88,7 +88,7 @@ def test_record_replay_export_the_real_stack(router_endpoint, tmp_path):
         with open_bus(BusSettings(connect=[router_endpoint]), target, "listener") as listener:
             listener.subscribe_raw(t.all_keys(target), got.append)
             time.sleep(0.3)
-            out = subprocess.run([sys.executable, "-m", "services.recorder.cli", "replay", str(path), "--vehicle",
+            out = subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(path), "--vehicle",
                                   target, "--router", router_endpoint], capture_output=True, text=True, cwd=REPO,
                                  timeout=60)
             assert out.returncode == 0, out.stderr
@@ -98,7 +98,7 @@ def test_record_replay_export_the_real_stack(router_endpoint, tmp_path):
                [(m.key.split("/", 2)[2], *m.wire()) for m in recorded]
 
         # export: no capture in 5 s, so one unsuccessful episode of ~5 s
-        out = subprocess.run([sys.executable, "-m", "services.recorder.cli", "export", str(path), "--out",
+        out = subprocess.run([sys.executable, "-m", "shared.cli", "export", str(path), "--out",
                               str(tmp_path / "ds"), "--quiet"], capture_output=True, text=True, cwd=REPO, timeout=60)
         assert out.returncode == 0, out.stderr
         (episode,) = ds.read_episodes(tmp_path / "ds")
