@@ -118,3 +118,34 @@ def test_rfcn_loss_falls_on_a_tiny_set(tmp_path, arch):
         out = model(images[:1])
     assert set(out[0]) == {"boxes", "scores", "labels"}
     assert out[0]["boxes"].shape[1] == 4
+
+
+def test_faster_rcnn_reference_trains_and_answers_in_the_common_format(tmp_path):
+    """The benchmark's reference: our normalised, pre-scaled tensors go in unchanged (no second
+    resize or normalisation), the losses are finite and fall, labels come back 0-based."""
+    from services.detector.data import VOCDataset
+    from services.detector.train import TensorDataset, collate
+    from tests.detector.voc_maker import make_voc
+
+    torch.manual_seed(0)
+    root = make_voc(tmp_path / "voc", 2, seed=5, size=(160, 128), min_obj=30, max_obj=45, max_objects=2)
+    model = build_model(ModelConfig(arch="frcnn_mnv3", input_scale=1.0, score_threshold=0.0))
+    rpn, heads = model.net.rpn, model.net.roi_heads
+    assert rpn._post_nms_top_n["training"] == 300 and heads.fg_bg_sampler.batch_size_per_image == 128
+    images, targets = collate([TensorDataset(VOCDataset(root, "train"), 1.0)[i] for i in range(2)])
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    losses = []
+    model.train()
+    for _ in range(6):
+        loss = sum(model(images, targets).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert all(torch.isfinite(torch.tensor(losses))) and losses[-1] < losses[0], losses
+    model.eval()
+    with torch.inference_mode():
+        out = model(images[:1])[0]
+    assert set(out) == {"boxes", "scores", "labels"}
+    assert out["boxes"].shape[1] == 4 and (out["labels"] >= 0).all() and (out["labels"] < 3).all()
+    assert (out["boxes"][:, 2] <= 160.5).all() and (out["boxes"][:, 3] <= 128.5).all()   # not rescaled

@@ -72,7 +72,13 @@ class FasterRCNNMobileNet(nn.Module):
         self.net = fasterrcnn_mobilenet_v3_large_fpn(
             weights=None, weights_backbone=None, num_classes=len(cfg.classes) + 1,
             min_size=64, max_size=8192, image_mean=[0.0, 0.0, 0.0], image_std=[1.0, 1.0, 1.0],
-            box_score_thresh=cfg.score_threshold, box_detections_per_img=cfg.max_detections)
+            box_score_thresh=cfg.score_threshold, box_detections_per_img=cfg.max_detections,
+            # RoI budget of a mobile detector (torchvision's own 320 px MobileNet variant keeps
+            # 150 test proposals) and the RoI sampling of our R-FCN (128 per image): with the
+            # defaults (2000 proposals, 512 sampled RoIs through a 12544x1024 FC layer) one
+            # training step of 8 crops takes ~7 s on a CPU core and the reference never trains
+            rpn_pre_nms_top_n_train=1000, rpn_post_nms_top_n_train=300,
+            rpn_pre_nms_top_n_test=500, rpn_post_nms_top_n_test=150, box_batch_size_per_image=128)
         self.net.transform.resize = lambda image, target=None: (image, target)  # type: ignore[method-assign]
 
     def forward(self, images: torch.Tensor, targets: list[dict] | None = None):
