@@ -462,15 +462,53 @@ class Bus:
         return sub
 
     # ------------------------------------------------------------------ request / reply
-    def serve(self, topic: t.Topic, handler: Callable[[Any, bytes | None], BaseModel], *suffix: str) -> Any:
+    def serve(self, topic: t.Topic, handler: Callable[[Any, bytes | None], BaseModel], *suffix: str,
+              workers: int = 0, max_waiting: int = 16) -> Any:
         """Answer requests on a query topic: ``handler(request, blob) -> reply``.
         ``blob`` is the binary attachment (a JPEG crop), or None. A bad request is
         answered with an error reply and counted; a handler exception is answered
-        with its message."""
+        with its message.
+
+        ``workers=0`` runs the handler on Zenoh's callback thread: right for handlers that
+        return at once (arming, mode changes). A handler that waits — for a model, a
+        device — must not: while it holds that thread nothing else arrives on the link
+        (frames, health, other replies). ``workers=N`` answers from N threads of this
+        bus, the query kept open until the reply; at most ``max_waiting`` requests wait
+        for a worker, more are answered "busy" at once and counted."""
         if topic.kind != "query" or topic.reply_model is None:
             raise TypeError(f"{topic.name} is not a query topic")
         key = self.key(topic, *suffix)
         drops = self._drops
+
+        def answer(query: Any, request: Any, blob: bytes | None) -> None:
+            try:
+                reply = handler(request, blob)
+                if isinstance(reply, Message) and reply.stamp_ns == 0:
+                    reply.stamp_ns = now_ns()
+                query.reply(key, reply.__pydantic_serializer__.to_json(reply))
+            except Exception as exc:
+                if not self._closed:
+                    log.exception("handler for %s raised", key)
+                    try:
+                        query.reply_err(json.dumps({"error": f"{type(exc).__name__}: {exc}"}))
+                    except Exception:
+                        pass
+
+        jobs: "collections.deque[tuple[Any, Any, bytes | None]]" = collections.deque()
+        ready = threading.Condition()
+
+        def work() -> None:
+            while True:
+                with ready:
+                    while not jobs and not self._closed:
+                        ready.wait(0.5)
+                    if self._closed:
+                        return
+                    query, request, blob = jobs.popleft()
+                try:
+                    answer(query, request, blob)
+                finally:
+                    query.drop()      # the final reply: the requester stops waiting
 
         def on_query(query: Any) -> None:
             try:
@@ -484,15 +522,19 @@ class Bus:
                 drops.drop(key, reason)
                 query.reply_err(json.dumps({"error": reason}))
                 return
-            try:
-                reply = handler(request, blob)
-                if isinstance(reply, Message) and reply.stamp_ns == 0:
-                    reply.stamp_ns = now_ns()
-                query.reply(key, reply.__pydantic_serializer__.to_json(reply))
-            except Exception as exc:
-                log.exception("handler for %s raised", key)
-                query.reply_err(json.dumps({"error": f"{type(exc).__name__}: {exc}"}))
+            if not workers:
+                answer(query, request, blob)
+                return
+            with ready:
+                if len(jobs) >= max_waiting:
+                    drops.drop(key, f"busy: {max_waiting} requests already waiting")
+                    query.reply_err(json.dumps({"error": f"busy: {max_waiting} requests already waiting"}))
+                    return
+                jobs.append((query, request, blob))
+                ready.notify()
 
+        for n in range(workers):
+            threading.Thread(target=work, name=f"serve-{topic.name}-{n}", daemon=True).start()
         queryable = self.session.declare_queryable(key, on_query)
         self._declared.append(queryable)
         return queryable

@@ -104,7 +104,9 @@ class DetectorService(Service):
         self.bus.watch_health(self._on_member, service="detector")
         self.bus.subscribe(topics.STATS, self._on_stats, "detector", "*")
         self.bus.subscribe(topics.CAMERA_FORWARD, self._on_frame)
-        self.bus.serve(topics.DETECT_CROP, self._on_crop)
+        # the crop handler waits for the inference worker (up to crop_timeout_s): answered from
+        # two bus worker threads, never on Zenoh's callback thread (frames keep arriving meanwhile)
+        self.bus.serve(topics.DETECT_CROP, self._on_crop, workers=2, max_waiting=16)
 
     # ------------------------------------------------------------------ model
     def _load_model(self, initial: bool = False) -> None:

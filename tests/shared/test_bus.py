@@ -165,6 +165,48 @@ def test_request_reply_and_errors(make_bus):
     assert server.dropped()[server.key(t.VEHICLE_REQUEST)] == 1
 
 
+def test_a_slow_handler_on_workers_does_not_stall_the_session(make_bus):
+    """A handler that waits (the detector's crop handler waits for its model) answers from the
+    bus's worker threads: meanwhile the same session keeps receiving, and surplus requests are
+    answered "busy" at once and counted."""
+    import threading
+
+    server, client = make_bus("detector"), make_bus("gaze")
+    release = threading.Event()
+
+    def slow(req, blob):
+        release.wait(5.0)
+        return s.VehicleReply(ok=True, result="ACCEPTED", message=req.action)
+
+    server.serve(t.VEHICLE_REQUEST, slow, workers=1, max_waiting=1)
+    heard = []
+    server.subscribe(t.CMD_PILOT, lambda m: heard.append(time.monotonic()))
+    time.sleep(0.3)
+    replies: list = []
+
+    def ask(action):
+        try:
+            replies.append(client.request(t.VEHICLE_REQUEST, s.VehicleRequest(action=action), timeout_s=6.0).message)
+        except BusError as exc:
+            replies.append(f"error: {exc}")
+
+    askers = [threading.Thread(target=ask, args=(a,)) for a in ("arm", "disarm")]
+    for th in askers:
+        th.start()
+        time.sleep(0.3)          # the first is with the worker, the second waits
+    ask("arm")                   # a third: no room, "busy" at once
+    assert replies and "busy" in replies[-1], replies
+    sent = time.monotonic()
+    client.publish(t.CMD_PILOT, s.Command(surge=0.1))
+    wait_until(lambda: heard, 2, message="a message while the handler waits")
+    assert heard[0] - sent < 1.0
+    release.set()
+    for th in askers:
+        th.join(7)
+    assert "busy" in replies[0] and sorted(replies[1:]) == ["arm", "disarm"], replies
+    assert server.dropped()[server.key(t.VEHICLE_REQUEST)] == 1
+
+
 def test_health_tokens_appear_and_vanish(make_bus):
     watcher = make_bus("watcher")
     seen = []
