@@ -92,26 +92,31 @@ def test_deformable_conv_with_zero_offsets_equals_the_plain_conv():
     assert not torch.allclose(deform(x), conv(x), atol=1e-3)
 
 
-@pytest.mark.parametrize("arch", ["rfcn", "rfcn_improved"])
-def test_rfcn_loss_falls_on_a_tiny_set(tmp_path, arch):
+def _train_on_two_drawn_frames(tmp_path, model, steps):
+    """A few AdamW steps on two drawn 160x128 frames: (losses, images)."""
     from services.detector.data import VOCDataset
     from services.detector.train import TensorDataset, collate
     from tests.detector.voc_maker import make_voc
 
-    torch.manual_seed(0)
     root = make_voc(tmp_path / "voc", 2, seed=5, size=(160, 128), min_obj=30, max_obj=45, max_objects=2)
-    cfg = ModelConfig(arch=arch, input_scale=1.0, head_channels=64)
-    model = build_model(cfg)
     images, targets = collate([TensorDataset(VOCDataset(root, "train"), 1.0)[i] for i in range(2)])
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     losses = []
     model.train()
-    for _ in range(8):
+    for _ in range(steps):
         loss = sum(model(images, targets).values())
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
+    return losses, images
+
+
+@pytest.mark.parametrize("arch", ["rfcn", "rfcn_improved"])
+def test_rfcn_loss_falls_on_a_tiny_set(tmp_path, arch):
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(arch=arch, input_scale=1.0, head_channels=64))
+    losses, images = _train_on_two_drawn_frames(tmp_path, model, 8)
     assert sum(losses[-3:]) / 3 < 0.7 * sum(losses[:3]) / 3, losses
     model.eval()
     with torch.inference_mode():
@@ -123,25 +128,11 @@ def test_rfcn_loss_falls_on_a_tiny_set(tmp_path, arch):
 def test_faster_rcnn_reference_trains_and_answers_in_the_common_format(tmp_path):
     """The benchmark's reference: our normalised, pre-scaled tensors go in unchanged (no second
     resize or normalisation), the losses are finite and fall, labels come back 0-based."""
-    from services.detector.data import VOCDataset
-    from services.detector.train import TensorDataset, collate
-    from tests.detector.voc_maker import make_voc
-
     torch.manual_seed(0)
-    root = make_voc(tmp_path / "voc", 2, seed=5, size=(160, 128), min_obj=30, max_obj=45, max_objects=2)
     model = build_model(ModelConfig(arch="frcnn_mnv3", input_scale=1.0, score_threshold=0.0))
     rpn, heads = model.net.rpn, model.net.roi_heads
     assert rpn._post_nms_top_n["training"] == 300 and heads.fg_bg_sampler.batch_size_per_image == 128
-    images, targets = collate([TensorDataset(VOCDataset(root, "train"), 1.0)[i] for i in range(2)])
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    losses = []
-    model.train()
-    for _ in range(6):
-        loss = sum(model(images, targets).values())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
+    losses, images = _train_on_two_drawn_frames(tmp_path, model, 6)
     assert all(torch.isfinite(torch.tensor(losses))) and losses[-1] < losses[0], losses
     model.eval()
     with torch.inference_mode():
