@@ -155,22 +155,26 @@ def test_wrong_classes_checkpoint_is_a_clear_error_and_the_service_keeps_running
     wait_until(lambda: watch.detections, 15, message="detections after the reload")
 
 
-def test_two_processes_share_the_stream_no_frame_twice_none_lost(spawn, make_bus, tiny_model, tiny_voc):
-    for name in ("detector_a", "detector_b"):
-        spawn(["services.detector.service"], env=_env(tiny_model), name=name)
+@pytest.mark.parametrize("processes", [2, 4])
+def test_processes_share_the_stream_no_frame_twice_none_lost(spawn, make_bus, tiny_model, tiny_voc, processes):
+    """2 and 4 identical detectors on one camera stream (1 is the end-to-end test above)."""
+    for n in range(processes):
+        spawn(["services.detector.service"], env=_env(tiny_model), name=f"detector_{n}")
     bus = make_bus("camera")
     watch = Watch(bus)
     pub = bus.publisher(topics.CAMERA_FORWARD)
-    wait_until(lambda: len(watch.stats) == 2 and all(s.detail.get("members") == 2 for s in watch.stats.values()),
-               60, message="two detectors that see each other")
-    frames = _frames(tiny_voc, 20)
+    wait_until(lambda: len(watch.stats) == processes
+               and all(s.detail.get("members") == processes for s in watch.stats.values()),
+               90, message=f"{processes} detectors that see each other")
+    count = 5 * processes
+    frames = _frames(tiny_voc, count)
     _publish(pub, frames, hz=6)
-    wait_until(lambda: len(watch.detections) >= 20, 20, message="20 detections")
+    wait_until(lambda: len(watch.detections) >= count, 30, message=f"{count} detections")
     time.sleep(0.5)
     seqs = [d.image_seq for d in watch.detections]
-    assert sorted(seqs) == list(range(20)), "a frame was processed twice or not at all"
+    assert sorted(seqs) == list(range(count)), "a frame was processed twice or not at all"
     by_instance = {}
     for d in watch.detections:
         by_instance.setdefault(d.detector, set()).add(d.image_seq)
-    assert len(by_instance) == 2
-    assert all(len(v) == 10 for v in by_instance.values())     # seq modulo 2 of the sorted members
+    assert len(by_instance) == processes
+    assert all(len(v) == 5 for v in by_instance.values())     # seq modulo n of the sorted members
