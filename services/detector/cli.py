@@ -65,6 +65,8 @@ def _dataset(args: argparse.Namespace) -> int:
     argv = ["sim", "dataset", "--out", str(args.out), "--images", str(args.images), "--seed", str(args.seed)]
     if args.split:
         argv += ["--split", args.split]
+    if args.min_contrast is not None:
+        argv += ["--min-contrast", str(args.min_contrast)]
     if args.overwrite:
         argv.append("--overwrite")
     return trepang(argv)
@@ -115,5 +117,7 @@ def register(sub) -> None:
     ds.add_argument("--images", type=int, default=2000)
     ds.add_argument("--seed", type=int, default=0)
     ds.add_argument("--split", help="train,val,test fractions (simulator default 0.8,0.1,0.1)")
+    ds.add_argument("--min-contrast", type=float, metavar="LEVELS",
+                    help="objects rendered with less contrast (8-bit grey levels) are difficult (simulator default 10)")
     ds.add_argument("--overwrite", action="store_true")
     ds.set_defaults(func=_dataset)
