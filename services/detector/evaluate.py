@@ -121,8 +121,11 @@ def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | N
         for ax, idx in zip(np.atleast_1d(axes).ravel(), picks):
             sample = dataset[int(idx)]
             ax.imshow(sample.image)
-            for b in sample.boxes:
-                ax.add_patch(plt.Rectangle((b[0], b[1]), b[2] - b[0], b[3] - b[1], fill=False, ec="lime", lw=1))
+            hard = sample.difficult if sample.difficult is not None else np.zeros(len(sample.boxes), bool)
+            for b, is_hard in zip(sample.boxes, hard):
+                ax.add_patch(plt.Rectangle((b[0], b[1]), b[2] - b[0], b[3] - b[1], fill=False,
+                                           ec="0.6" if is_hard else "lime", lw=0.8 if is_hard else 1,
+                                           ls=":" if is_hard else "-"))
             d = dets[int(idx)]
             for b, s, label in zip(d.boxes, d.scores, d.labels):
                 if s < COUNT_SCORE_THRESHOLD:
@@ -131,7 +134,8 @@ def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | N
                 ax.add_patch(plt.Rectangle((b[0], b[1]), b[2] - b[0], b[3] - b[1], fill=False, ec=c, lw=1.2))
                 ax.text(b[0], b[1] - 2, f"{dataset.classes[int(label)]} {s:.2f}", color=c, fontsize=6)
             ax.set_title(sample.image_id, fontsize=8)
-        fig.suptitle(f"{name}: ground truth green, detections >= {COUNT_SCORE_THRESHOLD} by class", fontsize=9)
+        fig.suptitle(f"{name}: ground truth green (difficult, ignored by the metric: grey dotted), "
+                     f"detections >= {COUNT_SCORE_THRESHOLD} by class", fontsize=9)
         fig.tight_layout()
         fig.savefig(out_dir / "examples.png", dpi=80)
         plt.close(fig)
