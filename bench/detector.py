@@ -162,7 +162,8 @@ def service_throughput(n_proc: int, model: Path, jpegs: list[bytes], seconds: fl
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, help="VOC folder with the synthetic test split "
-                        "(default: /tmp/simvoc if present, else rendered now)")
+                        "(default: /tmp/simvoc2 if present, made by `trepang detector dataset --out /tmp/simvoc2 "
+                        "--images 2400 --seed 7` as in docs/detector.md; else 400 images rendered now)")
     parser.add_argument("--split", default="test")
     parser.add_argument("--frames", type=int, default=40, help="frames timed per model")
     parser.add_argument("--eval-limit", type=int, default=0, help="test images for mAP (0: the whole split)")
@@ -180,7 +181,7 @@ def main() -> int:
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        default_data = Path("/tmp/simvoc")
+        default_data = Path("/tmp/simvoc2")
         data = ensure_data(args.data or (default_data if default_data.exists() else None), Path(tmp))
         jpegs = frames_from(data, args.frames)
         results: dict = {"date": time.strftime("%Y-%m-%d %H:%M"), "cpu_count": os.cpu_count(),

@@ -44,8 +44,7 @@ from shared.api_client import call_api
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 
-# The services the mission starts and settings for them. A later phase that needs more
-# (the capture of issue 7: detector, fuzzy_servo, the camera on) extends these and PHASES.
+# The services the mission starts (the capture needs the camera, detector and servo) and their settings.
 NEEDED = ["simulator", "vehicle_gateway", "control_plane", "detector", "fuzzy_servo", "recorder"]
 STACK_ENV = {
     "TREPANG_VEHICLE_GATEWAY_WATER": "sea",

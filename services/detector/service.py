@@ -59,8 +59,9 @@ class DetectorSettings(ServiceSettings):
     device: str = Field("auto", description="auto (CUDA when present, else CPU), cpu, cuda, cuda:1 ...")
     classes: list[str] = Field(list(DEFAULT_CLASSES), description="classes the checkpoint must detect, in order")
     score_threshold: float = Field(0.3, ge=0.0, le=1.0, description="boxes below this score are not published")
-    threads: int = Field(1, ge=0, description="torch CPU threads (0: torch's default). 1 by default: on a loaded "
-                         "2-core machine two OpenMP threads wait on each other (bench: 15.6 fps with 1, 1.1 with 2)")
+    threads: int = Field(1, ge=0, description="torch CPU threads (0: torch's default). 1 by default: the detector "
+                         "shares 2 cores with the stack, and there two OpenMP threads wait on each other (bench: "
+                         "1.1 fps with 2 under load, 15.3 with 1; 17.5 with 2 only on an idle machine)")
     share_frames: bool = Field(True, description="share the camera stream with the other detector processes")
     max_batch: int = Field(8, ge=1, le=64, description="frames + crops per forward pass on CUDA")
     crop_timeout_s: float = Field(3.0, gt=0.0, description="how long a crop request may wait for the worker")

@@ -22,11 +22,6 @@ from shared import topics
 from shared.api_client import call_api
 
 
-def _call(base: str, token: str, method: str, path: str, body: dict | None = None,
-          timeout: float = 10.0) -> tuple[int, Any]:
-    return call_api(base, token, method, path, body, timeout)
-
-
 def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, min_captures: int = 3,
                         say: Callable[[str], None] | None = None, max_resumes: int = 5,
                         progress_every_s: float = 5.0) -> dict:
@@ -66,12 +61,12 @@ def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, mi
         while time.monotonic() < deadline:
             tele, age = telemetry.get_with_age()
             if tele is not None and age < 2.0 and not tele.armed:
-                status, reply = _call(api_base_url, token, "POST", "arm")
+                status, reply = call_api(api_base_url, token, "POST", "arm")
                 if status != 200:
                     detail = f"arm -> {status}: {reply.get('detail', reply)}"
                     time.sleep(1.0)
                     continue
-            status, reply = _call(api_base_url, token, "PUT", "mode", {"mode": "autonomous", "controller": "fuzzy"})
+            status, reply = call_api(api_base_url, token, "PUT", "mode", {"mode": "autonomous", "controller": "fuzzy"})
             if status == 200:
                 return True, "autonomous (fuzzy)"
             detail = f"PUT mode -> {status}: {reply.get('detail', reply)}"
@@ -136,7 +131,7 @@ def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, mi
                 say(f"{now - started:5.1f} s: {count}/{min_captures} captured, servo {phase}{err}{where}")
             time.sleep(0.1)
     finally:
-        status, reply = _call(api_base_url, token, "PUT", "mode", {"mode": "pilot"})
+        status, reply = call_api(api_base_url, token, "PUT", "mode", {"mode": "pilot"})
         if status != 200:
             say(f"could not hand back to the pilot: {status} {reply}")
     with lock:

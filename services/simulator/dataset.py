@@ -54,13 +54,19 @@ MIN_CONTRAST_LEVELS = 10.0
 MIN_EASY_SIDE_PX = 10
 
 
+def difficult_flags(boxes: list[BoundingBox], contrast: list[float] | None = None,
+                    min_contrast: float = MIN_CONTRAST_LEVELS) -> list[bool]:
+    """VOC ``difficult`` per box: under 10 px on its shorter side, or (given the measured
+    contrast) less than ``min_contrast`` grey levels against the seabed."""
+    levels = contrast if contrast is not None else [math.inf] * len(boxes)
+    return [min(b.width, b.height) < MIN_EASY_SIDE_PX or c < min_contrast for b, c in zip(boxes, levels)]
+
+
 def voc_xml(image_id: str, width: int, height: int, boxes: list[BoundingBox],
             difficult: list[bool] | None = None) -> str:
-    """The VOC annotation; ``difficult[i]`` marks box i (default: shorter side under 10 px)."""
+    """The VOC annotation; ``difficult[i]`` marks box i (default: :func:`difficult_flags` by size)."""
     objects = []
-    if difficult is None:
-        difficult = [min(b.width, b.height) < MIN_EASY_SIDE_PX for b in boxes]
-    for b, hard in zip(boxes, difficult):
+    for b, hard in zip(boxes, difficult if difficult is not None else difficult_flags(boxes)):
         xmin = min(width, max(1, int(round(b.x_min)) + 1))
         ymin = min(height, max(1, int(round(b.y_min)) + 1))
         xmax = min(width, max(xmin, int(round(b.x_max))))
@@ -175,7 +181,7 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
         image = renderer.render(cam, r_wc, centre, time_s, float(centre[2]), style)
         boxes = renderer.visible(boxes, min_gain=0.15)
         contrast = renderer.box_contrast(boxes, cam, r_wc, centre, time_s, float(centre[2]), style)
-        difficult = [min(b.width, b.height) < MIN_EASY_SIDE_PX or c < min_contrast for b, c in zip(boxes, contrast)]
+        difficult = difficult_flags(boxes, contrast, min_contrast)
         image_id = f"sim{seed}_{index:06d}"
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
         if not ok:
@@ -201,7 +207,8 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
     parts["trainval"] = parts["train"] + parts["val"]
     for name, members in parts.items():
         (out / "ImageSets" / "Main" / f"{name}.txt").write_text("".join(f"{m}\n" for m in sorted(members)))
-    summary = {"format": "PASCAL VOC", "source": "Trepang simulator", "seed": seed, "images": len(ids), "min_contrast_levels": min_contrast,
+    summary = {"format": "PASCAL VOC", "source": "Trepang simulator", "seed": seed, "images": len(ids),
+               "min_contrast_levels": min_contrast,
                "classes": list(LABELS), "objects": counts, "split": {k: len(v) for k, v in parts.items()},
                "width": width, "height": height, "records": records}
     (out / "dataset.json").write_text(json.dumps(summary, indent=1))
@@ -215,8 +222,7 @@ def main(args: argparse.Namespace) -> int:
         split = _parse_split(args.split)
         summary = export(Path(args.out), args.images, args.seed, split, args.images_per_scene, args.min_objects,
                          args.jpeg_quality, overwrite=args.overwrite,
-                         min_contrast=MIN_CONTRAST_LEVELS if getattr(args, "min_contrast", None) is None
-                         else args.min_contrast)
+                         min_contrast=MIN_CONTRAST_LEVELS if args.min_contrast is None else args.min_contrast)
     except (ValueError, OSError) as exc:
         print(f"trepang sim dataset: {exc}", file=sys.stderr)
         return 2
