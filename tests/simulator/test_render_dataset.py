@@ -80,9 +80,9 @@ def test_box_contrast_tells_a_visible_organism_from_one_lost_in_dark_turbid_wate
     # measuring paints the organism out and back: the scene renders exactly as before, and the
     # texture pyramid and the render random stream are untouched (a twin world agrees frame by frame)
     twin, _ = looking_at_organism()
-    twin.render()
+    twin_before, _ = twin.render()
+    assert np.array_equal(before, twin_before) and before.any()
     assert np.array_equal(world.render()[0], twin.render()[0])
-    assert np.array_equal(before, twin_first := looking_at_organism()[0].render()[0]) and twin_first.any()
     for a, b in zip(world._renderer.levels, twin._renderer.levels):
         assert np.array_equal(a, b)
 
