@@ -80,6 +80,24 @@ def model_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu") -> tup
     return model.to(device).eval(), cfg
 
 
+def fold_batchnorm(module: torch.nn.Module) -> torch.nn.Module:
+    """Fold every BatchNorm2d that directly follows a Conv2d in an ``nn.Sequential`` into the
+    convolution (inference only: the statistics are frozen). Outputs are unchanged to float
+    rounding; the CenterNet runs ~12 % faster on a CPU core. Modules that keep their norm
+    layers as attributes (torchvision's ResNet blocks) are left as they are."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for child in module.children():
+        if isinstance(child, torch.nn.Sequential):
+            for i in range(len(child) - 1):
+                conv, norm = child[i], child[i + 1]
+                if isinstance(conv, torch.nn.Conv2d) and type(norm) is torch.nn.BatchNorm2d:
+                    child[i] = fuse_conv_bn_eval(conv, norm)
+                    child[i + 1] = torch.nn.Identity()
+        fold_batchnorm(child)
+    return module
+
+
 @dataclass
 class Prediction:
     boxes: np.ndarray       # [N, 4] frame pixels, x_min y_min x_max y_max
@@ -94,8 +112,10 @@ def pick_device(requested: str = "auto") -> torch.device:
     return torch.device(requested)
 
 
-def preprocess(images: Sequence[np.ndarray], scale: float, device: torch.device) -> tuple[torch.Tensor, list]:
-    """Scale, normalise and pad a list of RGB uint8 frames into one batch tensor."""
+def preprocess(images: Sequence[np.ndarray], scale: float, device: torch.device,
+               channels_last: bool = False) -> tuple[torch.Tensor, list]:
+    """Scale, normalise and pad a list of RGB uint8 frames into one batch tensor
+    (``channels_last``: in the NHWC memory layout the frames already have, no copy)."""
     resized = []
     for image in images:
         h, w = image.shape[:2]
@@ -110,8 +130,9 @@ def preprocess(images: Sequence[np.ndarray], scale: float, device: torch.device)
     for i, (r, image) in enumerate(zip(resized, images)):
         batch[i, : r.shape[0], : r.shape[1]] = (r.astype(np.float32) - mean) / std
         factors.append((image.shape[1] / r.shape[1], image.shape[0] / r.shape[0], image.shape[1], image.shape[0]))
-    tensor = torch.from_numpy(batch).permute(0, 3, 1, 2).contiguous().to(device)
-    return tensor, factors
+    tensor = torch.from_numpy(batch).permute(0, 3, 1, 2)
+    tensor = tensor.contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    return tensor.to(device), factors
 
 
 class Detector:
@@ -123,6 +144,12 @@ class Detector:
         self.device = pick_device(device)
         ckpt = load_checkpoint(self.path, expected_classes, map_location="cpu")
         self.model, self.cfg = model_from_checkpoint(ckpt, self.device)
+        fold_batchnorm(self.model)
+        # The CenterNet's convolutions run ~18 % faster on a CPU in the NHWC layout (measured on
+        # the 2-core machine, bench/RESULTS.md); the R-FCNs' PS-RoI ops stay in the default layout.
+        self.channels_last = self.cfg.arch == "centernet" and self.device.type == "cpu"
+        if self.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
         self.classes = list(self.cfg.classes)
         self.score_threshold = self.cfg.score_threshold if score_threshold is None else score_threshold
         self.name = f"{self.cfg.arch}:{self.path.name}"
@@ -131,7 +158,7 @@ class Detector:
     @torch.inference_mode()
     def predict_batch(self, images: Sequence[np.ndarray]) -> list[Prediction]:
         start = time.perf_counter()
-        tensor, factors = preprocess(images, self.cfg.input_scale, self.device)
+        tensor, factors = preprocess(images, self.cfg.input_scale, self.device, self.channels_last)
         outputs = self.model(tensor)
         results = []
         for out, (fx, fy, w, h) in zip(outputs, factors):

@@ -54,6 +54,12 @@ class TrainConfig:
     optimizer: str = "adamw"           # adamw | sgd
     warmup_steps: int = 100
     grad_clip: float = 10.0
+    # Learning-rate factor of the deformable parts' offset layers (names containing "offset" in the
+    # R-FCN; Dai et al. 2017 call it beta). They start at zero; under Adam every weight moves by
+    # ~lr per step whatever its gradient, so at the backbone's rate the sampling grid jumps around
+    # before the features mean anything (the improved R-FCN reached 0.15 val mAP where the same
+    # model without deformable convolution had 0.75). The CenterNet's "offset" head is not touched.
+    offset_lr_scale: float = 1.0
     seed: int = 0
     eval_every: int = 5                # epochs
     eval_limit: int = 200              # validation images per periodic evaluation
@@ -228,6 +234,16 @@ def lr_at(step: int, total: int, cfg: TrainConfig, time_fraction: float = 0.0) -
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
+def parameter_groups(model: torch.nn.Module, arch: str, offset_lr_scale: float) -> list[dict]:
+    """Optimiser groups: the R-FCN's deformable offset layers at ``offset_lr_scale`` x the rate."""
+    trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if not arch.startswith("rfcn") or offset_lr_scale == 1.0:
+        return [{"params": [p for _, p in trainable], "lr_scale": 1.0}]
+    offsets = [p for n, p in trainable if "offset" in n]
+    rest = [p for n, p in trainable if "offset" not in n]
+    return [{"params": rest, "lr_scale": 1.0}, {"params": offsets, "lr_scale": offset_lr_scale}]
+
+
 def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
           recipe: str = "") -> dict:
     """Train; returns the final summary (best mAP, paths). Works alone or under torchrun."""
@@ -257,10 +273,11 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     val_voc = _subset(VOCDataset(Path(cfg.data), cfg.val_split, tuple(model_cfg.classes)), cfg.eval_limit)
     model = build_model(model_cfg).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
+    groups = parameter_groups(model, model_cfg.arch, cfg.offset_lr_scale)
     if cfg.optimizer == "sgd":
-        optimizer = torch.optim.SGD(params, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+        optimizer = torch.optim.SGD(groups, lr=cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
     elif cfg.optimizer == "adamw":
-        optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        optimizer = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     else:
         raise ValueError(f"unknown optimizer {cfg.optimizer!r} (adamw or sgd)")
     use_amp = cfg.amp and device.type == "cuda"
@@ -309,9 +326,10 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
                    disable=not progress or rank != 0, leave=False)
         for images, targets in bar:
+            lr = lr_at(step, total_steps, cfg, (time.monotonic() - t0) / (cfg.max_minutes * 60)
+                       if cfg.max_minutes > 0 else 0.0)
             for g in optimizer.param_groups:
-                g["lr"] = lr_at(step, total_steps, cfg, (time.monotonic() - t0) / (cfg.max_minutes * 60)
-                                if cfg.max_minutes > 0 else 0.0)
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             images = images.to(device, non_blocking=True)
             with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
                 losses = net(images, targets)

@@ -33,3 +33,32 @@ def test_default_model_detects_organisms_in_simulator_frames(tmp_path):
     res = evaluate(gts, dets, det.classes)["iou"]["0.5"]
     assert res["mAP"] > MIN_MAP50, res
     assert all(np.all(d.boxes[:, 2] <= 640) and np.all(d.boxes[:, 3] <= 480) for d in dets)
+
+
+def test_the_served_model_detects_exactly_what_the_trained_one_does(tmp_path):
+    """The Detector folds batch norm into the convolutions and runs NHWC on a CPU for speed;
+    the boxes and scores must stay those of the checkpoint's own network."""
+    import torch
+
+    from services.detector.inference import model_from_checkpoint, preprocess
+    from shared.cli import main as trepang
+
+    root = tmp_path / "sim"
+    assert trepang(["sim", "dataset", "--out", str(root), "--images", "2", "--seed", "77", "--split", "0,0,1"]) == 0
+    ds = VOCDataset(root, "all")
+    frame = ds[0].image
+    det = Detector(DEFAULT_MODEL, "cpu")
+    assert det.channels_last and not any(isinstance(m, torch.nn.BatchNorm2d) for m in det.model.modules())
+    plain, cfg = model_from_checkpoint(load_checkpoint(DEFAULT_MODEL))
+    with torch.inference_mode():
+        tensor, _ = preprocess([frame], cfg.input_scale, torch.device("cpu"))
+        ref = plain(tensor)[0]
+    got = det.predict(frame)
+    # the same detections in the same (score) order; compare the confident ones (a score within
+    # float rounding of the threshold may fall either side of it)
+    n = int((ref["scores"] >= 0.1).sum())
+    assert n > 0 and len(got.scores) >= n
+    np.testing.assert_allclose(got.scores[:n], ref["scores"].numpy()[:n], atol=1e-4)
+    np.testing.assert_array_equal(got.labels[:n], ref["labels"].numpy()[:n])
+    expected = np.clip(ref["boxes"].numpy()[:n] / cfg.input_scale, 0, [640, 480, 640, 480])
+    np.testing.assert_allclose(got.boxes[:n], expected, atol=0.05)

@@ -50,3 +50,32 @@ def test_resume_continues_from_the_saved_epoch(tiny_voc, tmp_path):
     assert load_checkpoint(tmp_path / "last.pt")["epoch"] == 2
     # and the result is a usable detector
     assert Detector(tmp_path / "last.pt", "cpu").classes == model.classes
+
+
+def test_deformable_offsets_learn_at_their_own_rate(tiny_voc, tmp_path):
+    """offset_lr_scale puts the R-FCN's offset layers (and only those) in a slower group."""
+    from services.detector.models import build_model
+    from services.detector.train import parameter_groups
+
+    model = build_model(ModelConfig(arch="rfcn_improved", input_scale=1.0, head_channels=64))
+    groups = parameter_groups(model, "rfcn_improved", 0.1)
+    slow = {id(p) for p in groups[1]["params"]}
+    names = {n for n, p in model.named_parameters() if id(p) in slow}
+    assert groups[1]["lr_scale"] == 0.1 and names
+    assert all("offset" in n for n in names)
+    # the three deformable backbone convolutions and the two pooling branches, weight and bias each
+    assert len(names) == 2 * 3 + 2 * 2, sorted(names)
+    assert len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(model.parameters()))
+    # the CenterNet's box "offset" head is an ordinary layer
+    centernet = build_model(ModelConfig(arch="centernet"))
+    assert len(parameter_groups(centernet, "centernet", 0.1)) == 1
+    # in training the offsets step at a tenth of the rate: one AdamW step moves a weight by ~its
+    # learning rate, so a zero-initialised offset weight ends near 1e-4 (1e-3 at the full rate)
+    torch.manual_seed(0)
+    cfg = TrainConfig(data=str(tiny_voc), out=str(tmp_path), epochs=1, batch_size=5, eval_every=1, lr=1e-3,
+                      warmup_steps=1, offset_lr_scale=0.1, train_limit=5)
+    mc = ModelConfig(arch="rfcn_improved", input_scale=0.5, head_channels=64, deformable_psroi=False)
+    train(mc, cfg, progress=False)
+    state = load_checkpoint(tmp_path / "last.pt")["state_dict"]
+    moved = state["stage5.1.conv2.offset.weight"].abs().max().item()
+    assert 0 < moved <= 1.5e-4, moved        # one step (5 images, batch 5), warm-up step 0 at lr
