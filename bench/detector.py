@@ -169,7 +169,8 @@ def main() -> int:
     parser.add_argument("--eval-limit", type=int, default=0, help="test images for mAP (0: the whole split)")
     parser.add_argument("--seconds", type=float, default=12.0, help="service throughput window per process count")
     parser.add_argument("--hz", type=float, default=30.0, help="camera rate for the service runs")
-    parser.add_argument("--processes", default="1,2,4")
+    parser.add_argument("--processes", default="1,2,4",
+                        help="service runs: comma-separated process counts (0 or empty: no service run)")
     parser.add_argument("--skip-accuracy", action="store_true")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads for the in-process timing (1: on a shared, loaded 2-core machine two "
@@ -214,7 +215,7 @@ def main() -> int:
             results["gpu"] = "missing: no GPU on this machine; run `make bench-detector` on a CUDA host"
         default = MODELS["realtime (CenterNet, default.pt)"]
         if default.exists():
-            for n in [int(x) for x in args.processes.split(",") if x]:
+            for n in [int(x) for x in args.processes.split(",") if x and int(x) > 0]:
                 r = service_throughput(n, default, jpegs, args.seconds, args.hz)
                 results["service"].append(r)
                 print(f"[bench] service x{n}: {r['detections_per_s']:.1f} detections/s from {r['published_hz']:.0f} "

@@ -61,7 +61,8 @@ class DetectorSettings(ServiceSettings):
     score_threshold: float = Field(0.3, ge=0.0, le=1.0, description="boxes below this score are not published")
     threads: int = Field(1, ge=0, description="torch CPU threads (0: torch's default). 1 by default: the detector "
                          "shares 2 cores with the stack, and there two OpenMP threads wait on each other (bench: "
-                         "1.1 fps with 2 under load, 15.3 with 1; 17.5 with 2 only on an idle machine)")
+                         "1.1 fps with 2 under load; on an idle machine 24 fps with 1, 41 with 2: raise it when "
+                         "the detector has the cores to itself)")
     share_frames: bool = Field(True, description="share the camera stream with the other detector processes")
     max_batch: int = Field(8, ge=1, le=64, description="frames + crops per forward pass on CUDA")
     crop_timeout_s: float = Field(3.0, gt=0.0, description="how long a crop request may wait for the worker")

@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--detector-model", type=Path, default=None, help="detector checkpoint (default: shipped)")
     ev.add_argument("--max-time", type=float, default=60.0, help="simulated seconds per episode (default 60)")
     ev.add_argument("--min-score", type=float, default=0.3, help="detections below this score are not used")
+    ev.add_argument("--track-score", type=float, default=None,
+                    help="score that keeps an acquired target tracked (hysteresis; default the controller's)")
     ev.add_argument("--control-hz", type=float, default=10.0, help="control (and detection) rate, simulated Hz")
     ev.add_argument("--no-currents", action="store_true", help="turn the water current off")
     ev.add_argument("--no-pushes", action="store_true", help="turn the random pushes off")
@@ -139,6 +141,8 @@ def _eval(args: argparse.Namespace) -> int:
     from services.fuzzy_servo.controller import ServoConfig
 
     servo_config = ServoConfig(min_score=args.min_score)
+    if args.track_score is not None:
+        servo_config.track_score = args.track_score
     seeds = list(range(args.seed, args.seed + args.episodes))
     results, summaries = {}, {}
     for name, make in makers.items():

@@ -48,6 +48,8 @@ class FuzzyServoSettings(ServiceSettings):
     detections_stale_s: float = Field(0.6, gt=0.0, description="detections older than this are no detections")
     lost_timeout_s: float = Field(1.2, gt=0.0, description="target unseen this long: back to search")
     min_score: float = Field(0.3, ge=0.0, le=1.0, description="boxes with a lower score are not used")
+    track_score: float = Field(ServoConfig.track_score, ge=0.0, le=1.0,
+                               description="an acquired target stays tracked down to this score (hysteresis)")
     desired_v: float = Field(0.88, gt=0.0, lt=1.0, description="desired image row of the target, fraction of height")
 
 
@@ -61,7 +63,8 @@ class FuzzyServoService(Service):
         self.rules = RuleSet.load_or_default(s.rules)
         self.policy = FuzzyPolicy(self.rules, learning=s.learning, explore=s.explore)
         config = ServoConfig(grid=ImageGrid(desired_v=s.desired_v), stale_s=s.detections_stale_s,
-                             lost_timeout_s=s.lost_timeout_s, min_score=s.min_score)
+                             lost_timeout_s=s.lost_timeout_s, min_score=s.min_score,
+                             track_score=s.track_score)
         self.controller = CaptureController(self.policy, config)
         self._lock = threading.Lock()
         self._captures_pending = 0
