@@ -54,11 +54,14 @@ def test_the_served_model_detects_exactly_what_the_trained_one_does(tmp_path):
         tensor, _ = preprocess([frame], cfg.input_scale, torch.device("cpu"))
         ref = plain(tensor)[0]
     got = det.predict(frame)
-    # the same detections in the same (score) order; compare the confident ones (a score within
-    # float rounding of the threshold may fall either side of it)
-    n = int((ref["scores"] >= 0.1).sum())
+    # the reference as the Detector reports it: boxes in frame pixels, clipped to the frame, those
+    # left without area dropped; then the same detections in the same (score) order. Compare the
+    # confident ones (a score within float rounding of the threshold may fall either side of it).
+    boxes = np.clip(ref["boxes"].numpy() / cfg.input_scale, 0, [640, 480, 640, 480])
+    keep = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]) & (ref["scores"].numpy() >= 0.1)
+    boxes, scores, labels = boxes[keep], ref["scores"].numpy()[keep], ref["labels"].numpy()[keep]
+    n = len(scores)
     assert n > 0 and len(got.scores) >= n
-    np.testing.assert_allclose(got.scores[:n], ref["scores"].numpy()[:n], atol=1e-4)
-    np.testing.assert_array_equal(got.labels[:n], ref["labels"].numpy()[:n])
-    expected = np.clip(ref["boxes"].numpy()[:n] / cfg.input_scale, 0, [640, 480, 640, 480])
-    np.testing.assert_allclose(got.boxes[:n], expected, atol=0.05)
+    np.testing.assert_allclose(got.scores[:n], scores, atol=1e-4)
+    np.testing.assert_array_equal(got.labels[:n], labels)
+    np.testing.assert_allclose(got.boxes[:n], boxes, atol=0.05)
