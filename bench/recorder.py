@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -166,6 +167,8 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 proc.kill()
         log.close()
+    # the recording is ~100 MB; the work folder is kept only when the run failed (its processes.log)
+    shutil.rmtree(work, ignore_errors=True)
 
     result = {
         "seconds": args.seconds, "camera_size": args.size, "published": published, "recorded": recorded, "dropped": dropped,

@@ -446,6 +446,8 @@ def main(args) -> int:
                     mission.results["plot"] = str(plot)
             except Exception as exc:
                 mission.results["plot"] = f"not drawn: {exc}"
+        # the state directory holds only the recording, copied above; each demo left ~100 MB behind
+        shutil.rmtree(state_dir, ignore_errors=True)
     if mission is None:
         return 1
     print(summary(mission, passed))
