@@ -165,11 +165,8 @@ def run_eval(model_path: Path, data: Path, split: str = "test", device: str = "a
     from services.detector.inference import Detector
 
     detector = Detector(model_path, device=device)
-    # Evaluate at a low threshold: AP needs the whole precision-recall curve. The models filter
-    # by their own threshold before the Detector does, so lower both.
+    # Evaluate at a low threshold: AP needs the whole precision-recall curve.
     detector.score_threshold = min(detector.score_threshold, 0.01)
-    if hasattr(detector.model, "score_threshold"):
-        detector.model.score_threshold = min(detector.model.score_threshold, 0.01)
     dataset = VOCDataset(data, split, tuple(detector.classes))
     if limit:
         dataset.ids, dataset.annotations = dataset.ids[:limit], dataset.annotations[:limit]

@@ -178,3 +178,15 @@ class Detector:
 
     def predict(self, image: np.ndarray) -> Prediction:
         return self.predict_batch([image])[0]
+
+    @property
+    def score_threshold(self) -> float:
+        return self._score_threshold
+
+    @score_threshold.setter
+    def score_threshold(self, value: float) -> None:
+        # The models pre-filter their candidates by their own threshold (before NMS, to bound
+        # its cost); a Detector threshold below it must reach them, or it would change nothing.
+        self._score_threshold = float(value)
+        if hasattr(self.model, "score_threshold"):
+            self.model.score_threshold = min(float(self.cfg.score_threshold), self._score_threshold)

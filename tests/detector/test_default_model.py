@@ -65,3 +65,8 @@ def test_the_served_model_detects_exactly_what_the_trained_one_does(tmp_path):
     np.testing.assert_allclose(got.scores[:n], scores, atol=1e-4)
     np.testing.assert_array_equal(got.labels[:n], labels)
     np.testing.assert_allclose(got.boxes[:n], boxes, atol=0.05)
+    # A threshold below the model's own pre-filter reaches the model (eval needs the whole
+    # precision-recall curve): boxes under the checkpoint's threshold come out.
+    det.score_threshold = 0.01
+    low = det.predict(frame)
+    assert len(low.scores) > len(got.scores) and low.scores.min() < cfg.score_threshold
