@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="use the simulator's ground-truth boxes instead of rendering + the shipped detector")
     ev.add_argument("--detector-model", type=Path, default=None, help="detector checkpoint (default: shipped)")
     ev.add_argument("--max-time", type=float, default=60.0, help="simulated seconds per episode (default 60)")
-    ev.add_argument("--min-score", type=float, default=0.3, help="detections below this score are not used")
+    ev.add_argument("--min-score", type=float, default=None,
+                    help="score a box needs to become the target (default the controller's)")
     ev.add_argument("--track-score", type=float, default=None,
                     help="score that keeps an acquired target tracked (hysteresis; default the controller's)")
     ev.add_argument("--control-hz", type=float, default=10.0, help="control (and detection) rate, simulated Hz")
@@ -140,9 +141,9 @@ def _eval(args: argparse.Namespace) -> int:
                                truth=args.truth_detections, control_hz=args.control_hz)
     from services.fuzzy_servo.controller import ServoConfig
 
-    servo_config = ServoConfig(min_score=args.min_score)
-    if args.track_score is not None:
-        servo_config.track_score = args.track_score
+    servo_config = ServoConfig(**{name: value for name, value in
+                                  (("min_score", args.min_score), ("track_score", args.track_score))
+                                  if value is not None})
     seeds = list(range(args.seed, args.seed + args.episodes))
     results, summaries = {}, {}
     for name, make in makers.items():

@@ -114,8 +114,12 @@ class ServoConfig:
     absorb_speed_mps: float = 0.155   # steady speed at absorb_surge (measured on the simulator)
     absorb_lag_s: float = 0.5
     absorb_overrun_m: float = 0.12
-    min_score: float = 0.3          # to acquire a new target (the detector service publishes from 0.3 by default)
-    track_score: float = 0.15       # to keep tracking the acquired target inside its gate (hysteresis)
+    # The score thresholds are the shipped detector's operating point, not the rules': measured on
+    # the stack demo's frames with the step-15355 model, at 0.3 most boxes were rocks (1394 false
+    # against 596 true for 15-25 px boxes), at 0.5 few (27 against 243); a target already acquired
+    # is kept down to 0.25 (real organisms dip there between frames). docs/fuzzy_servo.md.
+    min_score: float = 0.5          # to acquire a new target
+    track_score: float = 0.25       # to keep tracking the acquired target inside its gate (hysteresis)
     miss_hold_s: float = 0.35       # a missed detection keeps half the last command this long, then neutral
     min_box_px: float = 6.0         # smaller boxes are too weak a cue (the simulator's truth boxes start at 6 px)
     lost_timeout_s: float = 1.2

@@ -47,7 +47,8 @@ class FuzzyServoSettings(ServiceSettings):
     telemetry_stale_s: float = Field(1.0, gt=0.0, description="telemetry older than this is not used")
     detections_stale_s: float = Field(0.6, gt=0.0, description="detections older than this are no detections")
     lost_timeout_s: float = Field(1.2, gt=0.0, description="target unseen this long: back to search")
-    min_score: float = Field(0.3, ge=0.0, le=1.0, description="boxes with a lower score are not used")
+    min_score: float = Field(ServoConfig.min_score, ge=0.0, le=1.0,
+                             description="a new target needs this score (the detector must publish from track_score)")
     track_score: float = Field(ServoConfig.track_score, ge=0.0, le=1.0,
                                description="an acquired target stays tracked down to this score (hysteresis)")
     desired_v: float = Field(0.88, gt=0.0, lt=1.0, description="desired image row of the target, fraction of height")

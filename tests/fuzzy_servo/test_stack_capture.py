@@ -12,15 +12,22 @@ import httpx
 import pytest
 
 from services.detector.inference import DEFAULT_MODEL
+from services.fuzzy_servo.controller import ServoConfig
 from services.fuzzy_servo.mission import run_capture_mission
 from shared import topics
 from shared.bus import open_bus
+from shared.demo import STACK_ENV
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 from shared.settings import BusSettings
 from tests.helpers import wait_until
 
 SERVICES = ("simulator", "vehicle_gateway", "control_plane", "detector", "fuzzy_servo")
+
+
+def test_the_stack_publishes_every_box_the_servo_would_track():
+    # a detector threshold above the servo's tracking score would cut its hysteresis off
+    assert float(STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"]) <= ServoConfig.track_score < ServoConfig.min_score
 
 
 @pytest.mark.slow
@@ -40,8 +47,8 @@ def test_autonomous_capture_through_the_whole_stack(router_endpoint, tmp_path, v
         "TREPANG_SIMULATOR_SEED": "8",
         "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mav}",
         "TREPANG_DETECTOR_THREADS": "1",
-        # the servo acquires at 0.3 and keeps tracking down to 0.15 (hysteresis): let those boxes through
-        "TREPANG_DETECTOR_SCORE_THRESHOLD": "0.15",
+        # the servo acquires at 0.5 and keeps tracking down to 0.25 (hysteresis): let those boxes through
+        "TREPANG_DETECTOR_SCORE_THRESHOLD": STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"],
     }
     launcher = Launcher([specs[n] for n in SERVICES], router_endpoint, start_router=False, env=env,
                         vehicle=vehicle, quiet=True, output=open(tmp_path / "stack.log", "w"))
