@@ -234,6 +234,21 @@ def lr_at(step: int, total: int, cfg: TrainConfig, time_fraction: float = 0.0) -
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
+def run_time_fraction(t0: float, max_minutes: float, world: int, device: torch.device) -> float:
+    """The fraction of the time budget used (0 without one). Under DDP the ranks take the
+    largest of theirs: each rank's clock differs by milliseconds (rank 0 also evaluates), and a
+    rank that stopped alone, or stepped at another learning rate, would hang the others in
+    their next all-reduce or let the replicas drift apart."""
+    if max_minutes <= 0:
+        return 0.0
+    fraction = (time.monotonic() - t0) / (max_minutes * 60)
+    if world > 1:
+        agreed = torch.tensor([fraction], dtype=torch.float64, device=device)
+        dist.all_reduce(agreed, op=dist.ReduceOp.MAX)
+        fraction = float(agreed.item())
+    return fraction
+
+
 def parameter_groups(model: torch.nn.Module, arch: str, offset_lr_scale: float) -> list[dict]:
     """Optimiser groups: the R-FCN's deformable offset layers at ``offset_lr_scale`` x the rate."""
     trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
@@ -304,7 +319,6 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                         generator=generator, persistent_workers=False,
                         worker_init_fn=lambda wid: train_voc.reseed(cfg.seed * 1000 + wid + random.randint(0, 1 << 30)))
     total_steps = cfg.epochs * max(1, len(loader))
-    deadline = time.monotonic() + cfg.max_minutes * 60 if cfg.max_minutes > 0 else float("inf")
     out.mkdir(parents=True, exist_ok=True)
     log_file = open(out / "log.jsonl", "a") if rank == 0 else None
     t0 = time.monotonic()
@@ -326,8 +340,11 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
                    disable=not progress or rank != 0, leave=False)
         for images, targets in bar:
-            lr = lr_at(step, total_steps, cfg, (time.monotonic() - t0) / (cfg.max_minutes * 60)
-                       if cfg.max_minutes > 0 else 0.0)
+            time_fraction = run_time_fraction(t0, cfg.max_minutes, world, device)
+            if time_fraction >= 1.0:
+                stopped_early = True
+                break
+            lr = lr_at(step, total_steps, cfg, time_fraction)
             for g in optimizer.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
             images = images.to(device, non_blocking=True)
@@ -347,9 +364,6 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
             sums["total"] = sums.get("total", 0.0) + float(loss.detach())
             bar.set_postfix(loss=f"{float(loss.detach()):.3f}", lr=f"{optimizer.param_groups[0]['lr']:.1e}")
-            if time.monotonic() > deadline:
-                stopped_early = True
-                break
         bar.close()
         n_batches = max(1, len(loader))
         record = {"epoch": epoch + 1, "step": step, "minutes": (time.monotonic() - t0) / 60,

@@ -79,3 +79,43 @@ def test_deformable_offsets_learn_at_their_own_rate(tiny_voc, tmp_path):
     state = load_checkpoint(tmp_path / "last.pt")["state_dict"]
     moved = state["stage5.1.conv2.offset.weight"].abs().max().item()
     assert 0 < moved <= 1.5e-4, moved        # one step (5 images, batch 5), warm-up step 0 at lr
+
+
+def test_ddp_training_under_torchrun_two_processes(tiny_voc, tmp_path):
+    """`torchrun --nproc-per-node 2` (DDP; gloo on CPU, the code path of several GPUs): the ranks
+    split the data, only rank 0 writes, and a time budget stops both ranks together (a rank
+    stopping alone would hang the other in its next all-reduce)."""
+    import os
+    import subprocess
+    import sys
+
+    from shared.launcher import free_port
+    from tests.stack.conftest import REPO
+
+    config = tmp_path / "ddp.toml"
+    config.write_text('[model]\narch = "centernet"\ninput_scale = 0.5\nwidths = [8, 8, 16, 16]\n'
+                      'blocks = [0, 0, 0]\nhead_channels = 8\n\n[train]\nbatch_size = 5\neval_every = 1\n'
+                      'threads = 1\nwarmup_steps = 1\n')
+    env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1", GLOO_SOCKET_IFNAME="lo")
+
+    def torchrun(out, *extra):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2",
+               "--rdzv-backend", "c10d", "--rdzv-endpoint", f"127.0.0.1:{free_port()}",
+               "-m", "services.detector.train", "--config", str(config), "--data", str(tiny_voc),
+               "--out", str(out), "--device", "cpu", "--no-progress", *extra]
+        return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+
+    proc = torchrun(tmp_path / "epochs", "--epochs", "3")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    log = [json.loads(line) for line in (tmp_path / "epochs" / "log.jsonl").read_text().splitlines()]
+    # 10 images, 2 ranks of 5, batch 5: one step per epoch each (one process would take two)
+    assert [r["epoch"] for r in log] == [1, 2, 3] and log[-1]["step"] == 3
+    ckpt = load_checkpoint(tmp_path / "epochs" / "last.pt")
+    assert ckpt["epoch"] == 3 and ckpt["step"] == 3
+    assert Detector(tmp_path / "epochs" / "best.pt", "cpu").classes == ["sea_cucumber", "sea_urchin", "scallop"]
+
+    proc = torchrun(tmp_path / "budget", "--epochs", "100000", "--max-minutes", "0.1")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    summary = json.loads(proc.stdout[proc.stdout.index("{"):])
+    assert summary["stopped_by_time"] and 0 < summary["steps"] < 100000
+    assert load_checkpoint(tmp_path / "budget" / "last.pt")["step"] == summary["steps"]
