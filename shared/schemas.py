@@ -21,11 +21,22 @@ in MCAP as the channel's ``jsonschema`` schema.
 from __future__ import annotations
 
 import json
+import math
 import time
 from enum import Enum
 from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+
+
+def finite_or_none(value: Any) -> float | None:
+    """``value`` as a float, or None when it is missing, not a number, NaN or infinite (an
+    optional schema field then says "unknown" rather than carrying a NaN onto the bus)."""
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
 
 __all__ = [
     "Message", "now_ns",
@@ -319,6 +330,12 @@ class ServoState(Message):
     error_y_px: float | None = None
     area: str = ""
     captured: int = 0
+    # Why the servo is where it is, for the console and the recording (a servo stuck in
+    # `approach` is otherwise hard to read): the latest phase change and the depth cues.
+    reason: str = Field(default="", description="why the servo entered its current phase")
+    depth_error_m: float | None = Field(default=None, description="eq. 8's e_d: capture depth minus depth (m)")
+    seabed_depth_m: float | None = Field(default=None, description="the servo's seabed depth estimate (m)")
+    range_m: float | None = Field(default=None, description="range to the target from its box size (m)")
 
 
 class RecordingStatus(Message):

@@ -29,7 +29,7 @@ from services.fuzzy_servo.image_grid import ImageGrid
 from services.fuzzy_servo.rules import RuleSet
 from shared import topics
 from shared.runtime import Service, run_service
-from shared.schemas import BoundingBox, Command, CommandSource, Controller, OperatingMode, ServoState
+from shared.schemas import BoundingBox, Command, CommandSource, Controller, OperatingMode, ServoState, finite_or_none
 from shared.settings import ServiceSettings, write_atomic
 
 
@@ -131,7 +131,10 @@ class FuzzyServoService(Service):
         state = ServoState(phase=out.phase, target=target if out.phase not in ("search", "idle") else None,
                            error_x_px=None if out.error_px is None else float(out.error_px[0]),
                            error_y_px=None if out.error_px is None else float(out.error_px[1]),
-                           area=out.area, captured=out.captured)
+                           area=out.area, captured=out.captured,
+                           reason=c.transitions[-1][3] if c.transitions else "",
+                           depth_error_m=finite_or_none(out.e_d), seabed_depth_m=finite_or_none(out.seabed_depth_m),
+                           range_m=finite_or_none(out.range_m))
         return command, state
 
     def _report_rejects(self) -> None:

@@ -15,23 +15,15 @@ Also: a second MANUAL_CONTROL / RC_CHANNELS_OVERRIDE source seen on the link
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
 from services.vehicle_gateway.ardusub import depth_from_pressure, heading_from_yaw, mode_name
+from shared.schemas import finite_or_none
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_STATE = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL",
              6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}
-
-
-def _finite(value: Any) -> float | None:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        return None
-    return value if math.isfinite(value) else None
 
 
 @dataclass
@@ -86,14 +78,14 @@ class VehicleState:
         elif self.vehicle_system and msg.get_srcSystem() != self.vehicle_system:
             return False  # another system's telemetry (a companion, a second vehicle) is not ours
         elif kind == "ATTITUDE":
-            roll, pitch, yaw = _finite(msg.roll), _finite(msg.pitch), _finite(msg.yaw)
+            roll, pitch, yaw = finite_or_none(msg.roll), finite_or_none(msg.pitch), finite_or_none(msg.yaw)
             if roll is None or pitch is None or yaw is None:
                 self.bad_values += 1
                 return False
             self.roll_rad, self.pitch_rad, self.yaw_rad = roll, pitch, yaw
             self.heading_deg = heading_from_yaw(yaw)
         elif kind == "SCALED_PRESSURE2":
-            press = _finite(msg.press_abs)
+            press = finite_or_none(msg.press_abs)
             depth = depth_from_pressure(press, self.surface_pressure_hpa, self.water_density) if press else None
             if depth is None:
                 self.bad_values += 1
@@ -102,7 +94,7 @@ class VehicleState:
         elif kind == "GLOBAL_POSITION_INT":
             self._altitude(msg.relative_alt / 1000.0)
         elif kind == "VFR_HUD":
-            self._altitude(_finite(msg.alt))
+            self._altitude(finite_or_none(msg.alt))
         elif kind in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
             if not self.altitude_valid:
                 # The altitude we hold was read before the origin: it is the estimator's

@@ -75,6 +75,8 @@ def test_commands_only_in_autonomous_fuzzy_and_neutral_when_detections_stop(serv
     state = states.since(t1)[-1]
     assert state.phase == "approach" and state.target is not None
     assert state.error_x_px > 100 and state.error_y_px < 0 and state.area
+    # the state says why it is there, and the range cue (a console reads a stuck approach from it)
+    assert state.reason == "target acquired" and 0 < state.range_m < 10
 
     # Detections stop: once the last one is older than detections_stale_s (0.6 s) the
     # command is neutral — never the old command — and after the lost timeout, search.
@@ -86,6 +88,7 @@ def test_commands_only_in_autonomous_fuzzy_and_neutral_when_detections_stop(serv
     late = [c for ts, c in timed if ts > t2 + 1.0]
     assert late and not any(c.yaw == steering[-1].yaw and c.surge == steering[-1].surge for c in late)
     assert states.since(t2)[-1].phase == "search"
+    assert states.since(t2)[-1].reason.startswith("target lost for")
 
     # Absurd boxes (valid on the wire, nonsense as boxes) and garbage bytes: ignored and counted.
     t3 = time.monotonic()
