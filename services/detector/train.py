@@ -322,6 +322,7 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     out.mkdir(parents=True, exist_ok=True)
     log_file = open(out / "log.jsonl", "a") if rank == 0 else None
     t0 = time.monotonic()
+    time_fraction = 0.0
     stopped_early = False
     epoch = start_epoch
     last_eval: dict | None = None
@@ -340,10 +341,6 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
                    disable=not progress or rank != 0, leave=False)
         for images, targets in bar:
-            time_fraction = run_time_fraction(t0, cfg.max_minutes, world, device)
-            if time_fraction >= 1.0:
-                stopped_early = True
-                break
             lr = lr_at(step, total_steps, cfg, time_fraction)
             for g in optimizer.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
@@ -364,6 +361,11 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
             sums["total"] = sums.get("total", 0.0) + float(loss.detach())
             bar.set_postfix(loss=f"{float(loss.detach()):.3f}", lr=f"{optimizer.param_groups[0]['lr']:.1e}")
+            # checked after the step, so a budget spent at an epoch's end starts no empty epoch
+            time_fraction = run_time_fraction(t0, cfg.max_minutes, world, device)
+            if time_fraction >= 1.0:
+                stopped_early = True
+                break
         bar.close()
         n_batches = max(1, len(loader))
         record = {"epoch": epoch + 1, "step": step, "minutes": (time.monotonic() - t0) / 60,
