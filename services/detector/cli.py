@@ -67,6 +67,8 @@ def _dataset(args: argparse.Namespace) -> int:
         argv += ["--split", args.split]
     if args.min_contrast is not None:
         argv += ["--min-contrast", str(args.min_contrast)]
+    if args.close_fraction:
+        argv += ["--close-fraction", str(args.close_fraction)]
     if args.overwrite:
         argv.append("--overwrite")
     return trepang(argv)
@@ -119,5 +121,7 @@ def register(sub) -> None:
     ds.add_argument("--split", help="train,val,test fractions (simulator default 0.8,0.1,0.1)")
     ds.add_argument("--min-contrast", type=float, metavar="LEVELS",
                     help="objects rendered with less contrast (8-bit grey levels) are difficult (simulator default 10)")
+    ds.add_argument("--close-fraction", type=float, default=0.0, metavar="F",
+                    help="fraction of forward views close up, as the servo sees its target (default 0)")
     ds.add_argument("--overwrite", action="store_true")
     ds.set_defaults(func=_dataset)

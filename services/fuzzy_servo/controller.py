@@ -111,6 +111,14 @@ class ServoConfig:
     depth_band_m: float = 0.3         # depth error that gives full heave authority
     depth_tolerance_m: float = 0.1    # |e_d| below this counts as at capture depth
     seabed_min_samples: int = 8
+    # Touchdown: heave commanded at or below contact_heave (past ArduSub's 0.1 throttle dead
+    # zone) for contact_s while the depth changes less than contact_depth_change_m means the
+    # hull rests on the seabed; the floor is then hull_bottom_below_center_m below the depth
+    # sensor (BlueROV2 Heavy frame: 0.254 m high). See SeabedEstimator.touch.
+    hull_bottom_below_center_m: float = 0.127
+    contact_heave: float = -0.3
+    contact_s: float = 1.5
+    contact_depth_change_m: float = 0.02
     absorb_speed_mps: float = 0.155   # steady speed at absorb_surge (measured on the simulator)
     absorb_lag_s: float = 0.5
     absorb_overrun_m: float = 0.12
@@ -233,6 +241,7 @@ class ServoOutput:
     area: str = ""
     captured: int = 0
     fresh: bool = False         # this step used a new detection frame
+    reason: str = ""            # why the servo entered its current phase (the latest transition's)
 
 
 class SeabedEstimator:
@@ -244,13 +253,26 @@ class SeabedEstimator:
 
     def __init__(self, window: int = 150) -> None:
         self.samples: deque[float] = deque(maxlen=window)
+        self.contact: float | None = None   # the floor as measured by resting on it
+
+    def touch(self, floor_depth_m: float) -> None:
+        """The vehicle rests on the seabed: the floor there is at ``floor_depth_m``."""
+        self.contact = floor_depth_m
 
     def add(self, depth_camera_m: float, range_m: float, depression_rad: float) -> None:
         if 0.05 < depression_rad < 1.55 and 0.05 < range_m < 10.0:
             self.samples.append(depth_camera_m + range_m * math.sin(depression_rad))
 
     def estimate(self, min_samples: int) -> float | None:
-        return float(np.median(self.samples)) if len(self.samples) >= min_samples else None
+        """The range cue's median, bounded by a touchdown: where the hull rested the floor is
+        no deeper. The bound matters because the cue is biased by the detector: boxes a few
+        pixels small for their class put the floor 0.2-0.4 m too deep (measured with the
+        full-resolution model), and a vehicle already on the sand then pushed down for ever,
+        never at capture depth, and never aligned (docs/fuzzy_servo.md)."""
+        median = float(np.median(self.samples)) if len(self.samples) >= min_samples else None
+        if self.contact is None:
+            return median
+        return self.contact if median is None else min(median, self.contact)
 
 
 class CaptureController:
@@ -272,6 +294,7 @@ class CaptureController:
         self.rejected: Counter[str] = Counter()
         self.captured = 0
         self.attempts = 0
+        self.touchdowns = 0   # times the hull was found resting on the seabed
         self.transitions: deque[tuple[float, str, str, str]] = deque(maxlen=500)   # (t, from, to, why)
         self.seabed = SeabedEstimator()
         self.reset()
@@ -293,6 +316,8 @@ class CaptureController:
         self.align_since: float | None = None
         self.absorb_run_s = 0.0
         self._last_axes = NEUTRAL
+        self._commanded_heave = 0.0
+        self._push: tuple[float, float] | None = None   # (since, depth) while pushing down
         self.policy.reset_episode()
 
     def enable(self, now_s: float, vehicle: VehicleView | None = None) -> None:
@@ -384,6 +409,24 @@ class CaptureController:
                 continue  # a clipped box understates the size
             self.seabed.add(cam_depth, self.range_estimate(b), self.depression(b.center[1], vehicle))
 
+    def _check_touchdown(self, now_s: float, vehicle: VehicleView) -> None:
+        """Pushing down without sinking is resting on the seabed: a direct measurement of the
+        floor, which bounds the range cue's estimate (``SeabedEstimator.touch``)."""
+        cfg = self.config
+        if vehicle.depth_m is None or self._commanded_heave > cfg.contact_heave:
+            self._push = None
+            return
+        if self._push is None:
+            self._push = (now_s, vehicle.depth_m)
+            return
+        since, start_depth = self._push
+        if vehicle.depth_m - start_depth >= cfg.contact_depth_change_m:
+            self._push = (now_s, vehicle.depth_m)   # still sinking: the window starts again
+        elif now_s - since >= cfg.contact_s:
+            self.seabed.touch(vehicle.depth_m + cfg.hull_bottom_below_center_m)
+            self.touchdowns += 1
+            self._push = None
+
     def depth_error(self, vehicle: VehicleView) -> float | None:
         """Eq. 8's depth error ``e_d = z_d - z``: the capture depth minus the depth."""
         floor = self.seabed.estimate(self.config.seabed_min_samples)
@@ -401,8 +444,19 @@ class CaptureController:
         if self.target is not None:
             tu, tv = self.target.center
             gate = self.config.gate_fraction * diag + 0.5 * self.target.size
-            near = [(math.hypot(b.center[0] - tu, b.center[1] - tv), b) for b in boxes
-                    if b.score >= self.config.track_score]
+            # The weaker tracking score holds for a box of the target's own class, or one on the
+            # target itself (the detector may flip the class of one organism between frames).
+            # With any weak box let in anywhere in the gate, the track hopped between a scallop
+            # and rocks scored 0.25-0.4 some 170 px apart (docs/fuzzy_servo.md). Anything else
+            # must be strong enough to acquire.
+            def may_continue(b: Box, distance: float) -> bool:
+                if b.score >= self.config.min_score:
+                    return True
+                on_target = distance <= 0.5 * (self.target.size + b.size)
+                return b.score >= self.config.track_score and (b.label == self.target.label or on_target)
+
+            near = [(math.hypot(b.center[0] - tu, b.center[1] - tv), b) for b in boxes]
+            near = [(d, b) for d, b in near if may_continue(b, d)]
             near = [(d, b) for d, b in near if d <= gate]
             return min(near, key=lambda t: t[0])[1] if near else None
 
@@ -424,6 +478,7 @@ class CaptureController:
             return self._out(NEUTRAL, False)
         if self.cruise_depth is None and vehicle.depth_m is not None:
             self.cruise_depth = vehicle.depth_m
+        self._check_touchdown(now_s, vehicle)
 
         fresh = False
         seen = None
@@ -609,9 +664,11 @@ class CaptureController:
     def _out(self, axes: np.ndarray, pump: bool, target: Box | None = None, fresh: bool = False,
              e_d: float | None = None) -> ServoOutput:
         cfg = self.config
+        self._commanded_heave = float(np.clip(axes[2], -1.0, 1.0)) if np.isfinite(axes[2]) else 0.0
         out = ServoOutput(np.clip(np.asarray(axes, float), -1.0, 1.0), pump, self.phase, target or self.target,
                           captured=self.captured, fresh=fresh, e_d=e_d,
-                          seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples))
+                          seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples),
+                          reason=self.transitions[-1][3] if self.transitions else "")
         t = out.target
         if t is not None and self.phase not in ("idle", "search"):
             u, v = t.center

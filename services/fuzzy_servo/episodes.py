@@ -59,6 +59,7 @@ class EpisodeResult:
     rejected: dict = field(default_factory=dict)
     wall_s: float = 0.0
     phases: dict = field(default_factory=dict)   # seconds spent per phase
+    touchdowns: int = 0          # times the hull rested on the seabed (the floor measured)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -139,7 +140,7 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
         fitness_eq18=float(np.mean(fitness)) if fitness else 0.0,
         captures=1 if captured_at is not None else 0, attempts=controller.attempts,
         rejected=dict(controller.rejected), wall_s=time.perf_counter() - t_wall,
-        phases={k: round(v, 2) for k, v in phase_time.items()})
+        phases={k: round(v, 2) for k, v in phase_time.items()}, touchdowns=controller.touchdowns)
 
 
 def episode_fitness(result: EpisodeResult, max_time_s: float = 60.0) -> float:

@@ -132,7 +132,7 @@ class FuzzyServoService(Service):
                            error_x_px=None if out.error_px is None else float(out.error_px[0]),
                            error_y_px=None if out.error_px is None else float(out.error_px[1]),
                            area=out.area, captured=out.captured,
-                           reason=c.transitions[-1][3] if c.transitions else "",
+                           reason=out.reason,
                            depth_error_m=finite_or_none(out.e_d), seabed_depth_m=finite_or_none(out.seabed_depth_m),
                            range_m=finite_or_none(out.range_m))
         return command, state
@@ -187,7 +187,8 @@ class FuzzyServoService(Service):
         if not hasattr(self, "controller"):
             return {}
         c = self.controller
-        return {"phase": c.phase, "captured": c.captured, "attempts": c.attempts, "rules": self.rules.name,
+        return {"phase": c.phase, "captured": c.captured, "attempts": c.attempts, "touchdowns": c.touchdowns,
+                "rules": self.rules.name,
                 "learning": self.settings.learning, "commands": self.commands,
                 "active_commands": self.active_commands, "rejected": dict(c.rejected)}
 

@@ -64,4 +64,7 @@ def register(sub) -> None:
     ds.add_argument("--min-contrast", type=float, default=None, metavar="LEVELS",
                     help="mark objects rendered with less contrast than this (8-bit grey levels) difficult "
                          "(default 10: below it most organisms cannot be seen, docs/detector.md)")
+    ds.add_argument("--close-fraction", type=float, default=0.0, metavar="F",
+                    help="fraction of forward views taken close up, as the servo sees its target in a "
+                         "capture's last metre (camera 0.25-0.7 m above the sand; default 0)")
     ds.set_defaults(func=_run_dataset)

@@ -108,14 +108,23 @@ def _parse_split(text: str) -> tuple[float, float, float]:
 def export(out: Path, images: int, seed: int, split: tuple[float, float, float] = (0.8, 0.1, 0.1),
            images_per_scene: int = 25, min_objects: int = 1, jpeg_quality: int = 90, width: int = 640,
            height: int = 480, overwrite: bool = False, progress: bool = True,
-           min_contrast: float = MIN_CONTRAST_LEVELS) -> dict:
-    """Render ``images`` images into a VOC folder; returns the summary written to dataset.json."""
+           min_contrast: float = MIN_CONTRAST_LEVELS, close_fraction: float = 0.0) -> dict:
+    """Render ``images`` images into a VOC folder; returns the summary written to dataset.json.
+
+    ``close_fraction`` of the forward views are taken as the fuzzy servo sees its target in
+    the last metre of a capture: camera 0.25-0.7 m above the sand, tilted 30-45 deg, an
+    organism ahead in the lower half of the image (60-150 px). The default views (altitude
+    0.4-3 m, tilt 20-75 deg) give almost none: 0.9 % of the boxes over 70 px, and the
+    full-resolution detector lost scallops at 78-90 px that the servo was closing in on
+    (docs/detector.md). 0 draws no extra random numbers: older seeds render as before."""
     from tqdm import tqdm
 
     if images < 1:
         raise ValueError("--images must be at least 1")
     if images_per_scene < 1:
         raise ValueError("--images-per-scene must be at least 1")
+    if not 0.0 <= close_fraction <= 1.0:
+        raise ValueError(f"--close-fraction must be in [0, 1], got {close_fraction}")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out} exists and is not a folder")
@@ -148,9 +157,14 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
         style = random_style(view_rng)
         visibility = min(6.0, 1.6 / max(style.beta[1], 1e-3))  # green transmission ~0.2
         best = None
+        close = close_fraction > 0 and view_rng.random() < close_fraction
         for attempt in range(6):
-            down = view_rng.random() < 0.1
-            if down:
+            down = not close and view_rng.random() < 0.1
+            if close:
+                tilt = float(view_rng.uniform(30.0, 45.0))
+                cam = Camera(CameraConfig(width=width, height=height, tilt_deg=tilt, max_range_m=visibility))
+                altitude = float(view_rng.uniform(0.25, 0.7))
+            elif down:
                 cam = Camera(down_camera_config(width=width, height=height, max_range_m=visibility))
                 altitude = float(view_rng.uniform(0.3, 1.2))
                 tilt = 90.0
@@ -162,7 +176,9 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
             org = scene.organisms
             look_at = org.position[view_rng.integers(len(org))] if len(org) else np.zeros(2)
             ahead = 0.0 if down else altitude / math.tan(math.radians(tilt))
-            offset = view_rng.normal(0.0, 0.4, 2)
+            if close:   # nearer than the optical axis' footprint: the lower half of the image
+                ahead *= float(view_rng.uniform(0.45, 1.0))
+            offset = view_rng.normal(0.0, 0.1 if close else 0.4, 2)
             n = look_at[0] - ahead * math.cos(heading) + offset[0]
             e = look_at[1] - ahead * math.sin(heading) + offset[1]
             lim = scene.half_size - 0.5
@@ -170,6 +186,8 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
             rot = quat_to_rot(euler_to_quat(float(view_rng.normal(0, 0.05)), float(view_rng.normal(0, 0.05)),
                                             heading))
             position = np.array([n, e, scene.floor_depth_m - altitude])
+            if close:   # at 0.3 m the camera's mount offset matters: place the camera, not the hull
+                position = position - rot @ cam.t_body
             r_wc, centre = cam.pose(position, rot)
             boxes = cam.truth_boxes(scene, r_wc, centre)
             if best is None or len(boxes) > len(best[3]):
@@ -192,7 +210,7 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
             counts[b.label] += 1
         records.append({"id": image_id, "objects": len(boxes), "difficult": int(sum(difficult)),
                         "contrast": [round(c, 1) for c in contrast], "altitude_m": round(altitude, 3),
-                        "tilt_deg": round(tilt, 1), "camera": "down" if down else "forward",
+                        "tilt_deg": round(tilt, 1), "camera": "down" if down else "forward", "close_up": close,
                         "floor_depth_m": round(scene.floor_depth_m, 2),
                         "style": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(style).items()}})
         ids.append(image_id)
@@ -222,7 +240,8 @@ def main(args: argparse.Namespace) -> int:
         split = _parse_split(args.split)
         summary = export(Path(args.out), args.images, args.seed, split, args.images_per_scene, args.min_objects,
                          args.jpeg_quality, overwrite=args.overwrite,
-                         min_contrast=MIN_CONTRAST_LEVELS if args.min_contrast is None else args.min_contrast)
+                         min_contrast=MIN_CONTRAST_LEVELS if args.min_contrast is None else args.min_contrast,
+                         close_fraction=args.close_fraction)
     except (ValueError, OSError) as exc:
         print(f"trepang sim dataset: {exc}", file=sys.stderr)
         return 2

@@ -230,3 +230,57 @@ def test_score_hysteresis_acquire_strong_track_weaker():
     assert out.fresh and out.target.score == pytest.approx(0.2)
     out = clock.frame([box(505, 205, score=0.1)])               # but not below the tracking score
     assert not out.fresh
+
+
+def test_a_weak_box_of_another_class_does_not_take_over_the_track():
+    c = controller(min_score=0.5, track_score=0.25)
+    clock = Clock(c)
+    clock.frame([box(500, 200, label="scallop", score=0.6)])
+    assert clock.frame([box(500, 200, label="scallop", score=0.6)]).phase == "approach"
+    out = clock.frame([box(420, 150, label="sea_cucumber", score=0.35)])   # a rock 94 px away, scored 0.35
+    assert not out.fresh and out.target.label == "scallop"
+    out = clock.frame([box(510, 205, label="sea_cucumber", score=0.3)])    # the scallop, its class flipped
+    assert out.fresh and out.target.center[0] == pytest.approx(510)
+    clock.frame([box(500, 200, label="scallop", score=0.6)])
+    out = clock.frame([box(420, 150, label="sea_cucumber", score=0.35), box(510, 205, label="scallop", score=0.3)])
+    assert out.fresh and out.target.label == "scallop" and out.target.score == pytest.approx(0.3)
+    out = clock.frame([box(420, 150, label="sea_cucumber", score=0.7)])    # strong enough to acquire
+    assert out.fresh and out.target.label == "sea_cucumber"
+
+
+def test_resting_on_the_seabed_measures_the_floor_and_the_vehicle_climbs():
+    """Searching with nothing in view the servo sinks; a hull that stops sinking while it
+    pushes down rests on the sand, which gives the floor (and the search depth above it)."""
+    c = controller()
+    clock = Clock(c)
+    on_the_sand = VehicleView(5.0, 90.0, 0.0)
+    heaves = [clock.tick(0.1, vehicle=on_the_sand).axes[2] for _ in range(50)]   # 5 s
+    assert min(heaves) <= -0.5 and c.touchdowns == 0 and c.seabed.estimate(8) is None
+    for _ in range(20):                                                          # 2 s more, still 5.0 m
+        out = clock.tick(0.1, vehicle=on_the_sand)
+    assert c.touchdowns == 1
+    assert c.seabed.estimate(8) == pytest.approx(5.0 + c.config.hull_bottom_below_center_m)
+    assert out.axes[2] > 0.3                                                     # climbs to search depth
+
+
+def test_a_vehicle_still_sinking_is_not_on_the_seabed():
+    c = controller()
+    clock = Clock(c)
+    depth = 5.0
+    for _ in range(100):
+        out = clock.tick(0.1, vehicle=VehicleView(depth, 90.0, 0.0))
+        depth += 0.05 * 0.1 if out.axes[2] < 0 else 0.0                          # 5 cm/s down
+    assert c.touchdowns == 0
+
+
+def test_a_touchdown_bounds_a_too_deep_range_estimate():
+    from services.fuzzy_servo.controller import SeabedEstimator
+
+    est = SeabedEstimator()
+    for _ in range(10):
+        est.add(5.0, 1.0, math.radians(30))          # the cue says 5.5 m
+    assert est.estimate(8) == pytest.approx(5.5)
+    est.touch(5.2)                                     # but the hull rested at 5.2 m
+    assert est.estimate(8) == pytest.approx(5.2)
+    est.touch(5.8)                                     # a deeper touch does not deepen a shallower cue
+    assert est.estimate(8) == pytest.approx(5.5)

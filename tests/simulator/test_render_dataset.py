@@ -187,3 +187,29 @@ def test_dataset_export_refuses_bad_arguments_clearly(tmp_path):
                              "--images", "2", "--split", "a,b"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "--split" in result.stderr
     assert (tmp_path / "full" / "x").read_text() == "keep me"
+
+
+def test_close_up_views_show_organisms_as_large_as_the_servo_sees_them_at_capture(tmp_path):
+    """--close-fraction: the camera 0.25-0.7 m above the sand, an organism ahead in the lower
+    half of the image; the default views almost never show one that large."""
+    from services.simulator.dataset import export
+
+    def largest_boxes(folder: Path) -> list[float]:
+        sizes = []
+        for xml in sorted((folder / "Annotations").glob("*.xml")):
+            boxes = [[int(o.find("bndbox").findtext(k)) for k in ("xmin", "ymin", "xmax", "ymax")]
+                     for o in ET.parse(xml).getroot().findall("object")]
+            sizes.append(max((((b[2] - b[0]) * (b[3] - b[1])) ** 0.5 for b in boxes), default=0.0))
+        return sizes
+
+    close = export(tmp_path / "close", 10, seed=5, images_per_scene=5, progress=False, close_fraction=1.0)
+    usual = export(tmp_path / "usual", 10, seed=5, images_per_scene=5, progress=False)
+    assert all(r["close_up"] for r in close["records"]) and not any(r["close_up"] for r in usual["records"])
+    close_sizes, usual_sizes = largest_boxes(tmp_path / "close"), largest_boxes(tmp_path / "usual")
+    # measured at seed 5: close-up medians 54 px (half of them 54-104 px), usual views 31 px
+    assert sum(s >= 38 for s in close_sizes) >= 8, close_sizes
+    assert sorted(close_sizes)[5] > 1.4 * sorted(usual_sizes)[5], (close_sizes, usual_sizes)
+    result = subprocess.run([sys.executable, "-m", "shared.cli", "sim", "dataset", "--out", str(tmp_path / "bad"),
+                             "--images", "2", "--close-fraction", "1.5"], cwd=REPO, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and "--close-fraction" in result.stderr
