@@ -116,7 +116,7 @@ class ServoConfig:
     # hull rests on the seabed; the floor is then hull_bottom_below_center_m below the depth
     # sensor (BlueROV2 Heavy frame: 0.254 m high). See SeabedEstimator.touch.
     hull_bottom_below_center_m: float = 0.127
-    contact_heave: float = -0.3
+    contact_heave: float = -0.2      # ALT_HOLD: 0.055 m/s down; a free hull sinks >= 3 cm in contact_s
     contact_s: float = 1.5
     contact_depth_change_m: float = 0.02
     absorb_speed_mps: float = 0.155   # steady speed at absorb_surge (measured on the simulator)
@@ -147,6 +147,15 @@ class ServoConfig:
     search_descend_after_s: float = 4.0
     search_descend: float = 0.5       # heave while searching with no seabed estimate yet
     rise_m: float = 0.8               # climb after a capture attempt (towards the cruise depth)
+    # Head current: the rules' surge near the target (~0.3, 0.15 m/s in still water) is no more
+    # than the simulated current (up to 0.25 m/s). A target that has come no nearer in the image
+    # (|e_y| down by less than stall_progress) for stall_s while surging adds stall_step of surge,
+    # up to stall_max, kept for this target and for its absorption run (integral action against
+    # a steady current, which the paper's rule base does not have).
+    stall_s: float = 3.0
+    stall_progress: float = 0.05
+    stall_step: float = 0.1
+    stall_max: float = 0.4
     depth_p: float = 1.5
     class_size_m: dict = field(default_factory=lambda: dict(CLASS_SIZE_M))
     focal_px: float | None = None
@@ -318,6 +327,8 @@ class CaptureController:
         self._last_axes = NEUTRAL
         self._commanded_heave = 0.0
         self._push: tuple[float, float] | None = None   # (since, depth) while pushing down
+        self.surge_boost = 0.0
+        self._stall_ref: tuple[float, float] | None = None   # (since, |e_y|) while approaching
         self.policy.reset_episode()
 
     def enable(self, now_s: float, vehicle: VehicleView | None = None) -> None:
@@ -345,6 +356,7 @@ class CaptureController:
                 self.leg_start_s = now_s
                 self.turn_start_heading = None
                 self._last_axes = NEUTRAL
+                self.surge_boost, self._stall_ref = 0.0, None
                 self.policy.reset_episode()
             if phase == "align":
                 self.align_since = now_s
@@ -413,7 +425,12 @@ class CaptureController:
         """Pushing down without sinking is resting on the seabed: a direct measurement of the
         floor, which bounds the range cue's estimate (``SeabedEstimator.touch``)."""
         cfg = self.config
-        if vehicle.depth_m is None or self._commanded_heave > cfg.contact_heave:
+        if vehicle.depth_m is None:
+            return
+        contact = self.seabed.contact
+        if contact is not None and vehicle.depth_m + cfg.hull_bottom_below_center_m > contact + cfg.contact_depth_change_m:
+            self.seabed.contact = None   # the hull is below that floor now: it sloped, or the touch was no touch
+        if self._commanded_heave > cfg.contact_heave:
             self._push = None
             return
         if self._push is None:
@@ -533,6 +550,9 @@ class CaptureController:
         raw = np.clip(self.policy.act(ex, ey), -1.0, 1.0)
         axes = raw.copy()
         axes[2] = self._heave(raw[2], e_d)
+        self._update_stall(now_s, ey, raw[0])
+        if raw[0] > 0:
+            axes[0] = min(1.0, raw[0] + self.surge_boost)
 
         at_depth = e_d is not None and abs(e_d) <= cfg.depth_tolerance_m
         if self.phase == "approach" and at_depth and area == "desirable":
@@ -549,6 +569,18 @@ class CaptureController:
         # may pass under the mouth before the alignment is perfect.
         pump = at_depth and self.range_estimate(seen) <= cfg.pump_range_m and area in ("desirable", "approaching")
         return self._out(axes, pump, seen, fresh=True, e_d=e_d)
+
+    def _update_stall(self, now_s: float, ey: float, surge: float) -> None:
+        """Raise the surge boost while the target comes no nearer in the image."""
+        cfg = self.config
+        if surge <= 0 or ey >= 0:   # not closing in (the target at or below the desired row)
+            self._stall_ref = None
+            return
+        if self._stall_ref is None or abs(ey) < self._stall_ref[1] - cfg.stall_progress:
+            self._stall_ref = (now_s, abs(ey))
+        elif now_s - self._stall_ref[0] >= cfg.stall_s:
+            self.surge_boost = min(cfg.stall_max, self.surge_boost + cfg.stall_step)
+            self._stall_ref = (now_s, abs(ey))
 
     def _heave(self, authority_axis: float, e_d: float | None) -> float:
         """Heave from the rules' descent authority (``-heave`` consequent) and eq. 8's e_d."""
@@ -603,7 +635,7 @@ class CaptureController:
     def _capture_run(self, now_s: float, vehicle: VehicleView, seen: Box | None) -> ServoOutput:
         cfg = self.config
         if self.phase == "absorb":
-            axes = np.array([cfg.absorb_surge, 0.0, 0.0, 0.0])
+            axes = np.array([min(1.0, cfg.absorb_surge + self.surge_boost), 0.0, 0.0, 0.0])
             if seen is not None:
                 # Still in view: keep correcting sideways (currents drift the vehicle while the
                 # autopilot holds the heading) and re-plan the remaining run from the new row.

@@ -284,3 +284,47 @@ def test_a_touchdown_bounds_a_too_deep_range_estimate():
     assert est.estimate(8) == pytest.approx(5.2)
     est.touch(5.8)                                     # a deeper touch does not deepen a shallower cue
     assert est.estimate(8) == pytest.approx(5.5)
+
+
+def test_a_touchdown_is_forgotten_once_the_hull_goes_below_that_floor():
+    c = controller()
+    c.seabed.touch(5.1)
+    clock = Clock(c)
+    clock.tick(0.1, vehicle=VehicleView(4.9, 90.0, 0.0))
+    assert c.seabed.contact == pytest.approx(5.1)
+    clock.tick(0.1, vehicle=VehicleView(5.1, 90.0, 0.0))     # the hull's bottom at 5.23 m: no floor at 5.1
+    assert c.seabed.contact is None
+
+
+def test_a_target_that_comes_no_nearer_gets_more_surge_and_a_closing_one_does_not():
+    """A head current as strong as the rules' surge near the target holds the vehicle still:
+    the servo adds surge while the target's image error does not shrink (integral action)."""
+    c = controller()
+    clock = Clock(c)
+    clock.frame([box(320, 200)])
+    first = clock.frame([box(320, 200)])
+    assert first.phase == "approach" and first.axes[0] > 0
+    for _ in range(35):                                   # 3.5 s, the target stays put in the image
+        out = clock.frame([box(320, 200)])
+    assert c.surge_boost == pytest.approx(c.config.stall_step)
+    assert out.axes[0] == pytest.approx(min(1.0, first.axes[0] + c.config.stall_step), abs=0.02)
+    for _ in range(60):
+        out = clock.frame([box(320, 200)])
+    assert c.surge_boost == pytest.approx(3 * c.config.stall_step)
+
+    closing = controller()
+    clock = Clock(closing)
+    for i in range(60):                                   # the target slides down the image: progress
+        clock.frame([box(320, 120 + 2 * i)])
+    assert closing.surge_boost == 0.0
+
+
+def test_the_surge_boost_ends_with_the_target():
+    c = controller(lost_timeout_s=1.0)
+    clock = Clock(c)
+    for _ in range(40):
+        clock.frame([box(320, 200)])
+    assert c.surge_boost > 0
+    for _ in range(12):
+        out = clock.frame([])
+    assert out.phase == "search" and c.surge_boost == 0.0
