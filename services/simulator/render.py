@@ -100,6 +100,30 @@ NET_ALBEDO = 0.55    # greyish twine
 # this far (median range): there forward scattering's range blur and the veil leave no detail
 # finer than two pixels (our reading of "blur grows with range"); nearer, full resolution.
 FAR_HALF_RES_MIN_RANGE_M = 3.0
+# The camera's highlight knee: where the lamps would light plain sand brighter than KNEE grey
+# levels, the exposure is lowered locally (per 16-px cell of the light field) so that sand
+# approaches CEILING instead of clipping, as a camera's tone curve compresses highlights.
+# Without it the lamp's 1/r^2 spot at 0.3-0.5 m above the sand was pure white and an organism
+# in it vanished: the servo lost a scallop it was closing in on, climbed, saw it again, and
+# looped for 40 s (a `make demo` recording, 2026-12-14; docs/simulator.md).
+HIGHLIGHT_KNEE = 150.0
+HIGHLIGHT_CEILING = 205.0   # a scallop shell (up to 1.42x the sand) clips only in the spot's core
+
+
+def highlight_knee(gain: np.ndarray, offset: np.ndarray, sand_bgr) -> tuple[np.ndarray, np.ndarray]:
+    """Scale the (N, 3) gain and offset fields where sand of colour ``sand_bgr`` would be
+    brighter than ``HIGHLIGHT_KNEE``: its brightness ``b`` becomes ``knee + (ceiling - knee)
+    (1 - exp(-(b - knee) / (ceiling - knee)))``, continuous and smooth at the knee."""
+    sand = gain * np.asarray(sand_bgr, float)[None, :] + offset
+    peak = sand.max(axis=1)
+    over = peak > HIGHLIGHT_KNEE
+    if not over.any():
+        return gain, offset
+    span = HIGHLIGHT_CEILING - HIGHLIGHT_KNEE
+    target = HIGHLIGHT_KNEE + span * (1.0 - np.exp(-(peak[over] - HIGHLIGHT_KNEE) / span))
+    scale = np.ones(len(peak))
+    scale[over] = target / peak[over]
+    return gain * scale[:, None], offset * scale[:, None]
 
 _SCALLOP = [(150, 190, 235), (120, 160, 230), (200, 215, 240), (110, 140, 210)]
 
@@ -434,6 +458,7 @@ class Renderer:
             dim = 0.35 * net[0].astype(np.float64)
             gain = gain * (1.0 - dim)[:, None]
             offset = offset * (1.0 - dim)[:, None] + np.clip(net[3], 0, 255) * dim[:, None]
+        gain, offset = highlight_knee(gain, offset, self.border)
         # fields to uint8 (gain in 1/64 steps, up to 4x), composed with the floor texture band by band
         gain_u8 = np.clip(gain * 64.0, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
         offset_u8 = np.clip(offset, 0, 255).astype(np.uint8).reshape(gh, gw, 3)

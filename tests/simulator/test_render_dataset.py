@@ -213,3 +213,32 @@ def test_close_up_views_show_organisms_as_large_as_the_servo_sees_them_at_captur
                              "--images", "2", "--close-fraction", "1.5"], cwd=REPO, capture_output=True, text=True,
                             timeout=60)
     assert result.returncode == 2 and "--close-fraction" in result.stderr
+
+
+def test_the_highlight_knee_compresses_only_what_would_clip():
+    from services.simulator.render import HIGHLIGHT_CEILING, HIGHLIGHT_KNEE, highlight_knee
+
+    sand = (111.0, 146.0, 169.0)
+    gain = np.array([[0.5, 0.5, 0.5], [1.0, 1.0, 1.0], [3.0, 3.0, 3.0], [10.0, 10.0, 10.0]])
+    offset = np.full((4, 3), 5.0)
+    new_gain, new_offset = highlight_knee(gain, offset, sand)
+    before = (gain * np.array(sand) + offset).max(axis=1)
+    after = (new_gain * np.array(sand) + new_offset).max(axis=1)
+    assert after[0] == pytest.approx(before[0])                          # 90 levels: untouched
+    assert HIGHLIGHT_KNEE < after[1] < before[1]                          # 174 -> a little less
+    assert after[1] < after[2] < after[3] < HIGHLIGHT_CEILING             # order kept, never clipped
+    assert np.allclose(new_gain / gain, new_offset / offset)              # one exposure per cell
+
+
+def test_an_organism_under_the_lamp_at_30_cm_is_not_lost_in_a_white_spot():
+    """The lamp's spot on the sand right under the camera used to clip to white."""
+    from services.simulator.render import WaterStyle
+
+    world, object_id = looking_at_organism()
+    target = world.scene.organisms.position[0]
+    world.vehicle.state.position = np.array([target[0] - 0.45, target[1], world.scene.floor_depth_m - 0.35])
+    world._renderer.style = WaterStyle(lamp=2.0, lamp_cone_deg=35.0)      # the brightest lamp of the dataset
+    image, boxes = world.render()
+    blown = (image.min(axis=2) >= 250).mean()
+    assert blown < 0.02, f"{blown:.1%} of the image is white"              # 31 % without the knee
+    assert object_id in [b.object_id for b in boxes]
