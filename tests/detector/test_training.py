@@ -52,6 +52,26 @@ def test_resume_continues_from_the_saved_epoch(tiny_voc, tmp_path):
     assert Detector(tmp_path / "last.pt", "cpu").classes == model.classes
 
 
+def test_resuming_onto_other_validation_images_starts_best_afresh(tiny_voc, tmp_path):
+    import shutil
+
+    torch.manual_seed(0)
+    model = ModelConfig(arch="centernet", input_scale=0.5, widths=[8, 8, 16, 16], blocks=[0, 0, 0],
+                        head_channels=8)
+    cfg = TrainConfig(data=str(tiny_voc), out=str(tmp_path / "a"), epochs=1, batch_size=5, eval_every=1)
+    train(model, cfg, progress=False)
+    ckpt = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    ckpt["best"] = 1.0                                   # a bar no validation here can pass
+    torch.save(ckpt, tmp_path / "a" / "start.pt")
+    same = TrainConfig(data=str(tiny_voc), out=str(tmp_path / "same"), epochs=2, batch_size=5, eval_every=1)
+    train(model, same, resume=tmp_path / "a" / "start.pt", progress=False)
+    assert not (tmp_path / "same" / "best.pt").exists()  # the same images: the old best stands
+    other_voc = shutil.copytree(tiny_voc, tmp_path / "other_voc")
+    other = TrainConfig(data=str(other_voc), out=str(tmp_path / "other"), epochs=2, batch_size=5, eval_every=1)
+    train(model, other, resume=tmp_path / "a" / "start.pt", progress=False)
+    assert (tmp_path / "other" / "best.pt").exists()     # other images: measured afresh
+
+
 def test_deformable_offsets_learn_at_their_own_rate(tiny_voc, tmp_path):
     """offset_lr_scale puts the R-FCN's offset layers (and only those) in a slower group."""
     from services.detector.models import build_model
