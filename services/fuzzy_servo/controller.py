@@ -150,8 +150,9 @@ class ServoConfig:
     # Head current: the rules' surge near the target (~0.3, 0.15 m/s in still water) is no more
     # than the simulated current (up to 0.25 m/s). A target that has come no nearer in the image
     # (|e_y| down by less than stall_progress) for stall_s while surging adds stall_step of surge,
-    # up to stall_max, kept for this target and for its absorption run (integral action against
-    # a steady current, which the paper's rule base does not have).
+    # up to stall_max, kept for this target and its absorption run (integral action against a
+    # steady current, which the paper's rule base does not have). Only at capture depth: while
+    # descending, the rules hold the target on its row by design (line-of-sight descent).
     stall_s: float = 3.0
     stall_progress: float = 0.05
     stall_step: float = 0.1
@@ -550,7 +551,7 @@ class CaptureController:
         raw = np.clip(self.policy.act(ex, ey), -1.0, 1.0)
         axes = raw.copy()
         axes[2] = self._heave(raw[2], e_d)
-        self._update_stall(now_s, ey, raw[0])
+        self._update_stall(now_s, ey, raw[0], e_d)
         if raw[0] > 0:
             axes[0] = min(1.0, raw[0] + self.surge_boost)
 
@@ -570,10 +571,11 @@ class CaptureController:
         pump = at_depth and self.range_estimate(seen) <= cfg.pump_range_m and area in ("desirable", "approaching")
         return self._out(axes, pump, seen, fresh=True, e_d=e_d)
 
-    def _update_stall(self, now_s: float, ey: float, surge: float) -> None:
-        """Raise the surge boost while the target comes no nearer in the image."""
+    def _update_stall(self, now_s: float, ey: float, surge: float, e_d: float | None) -> None:
+        """Raise the surge boost while the target comes no nearer in the image at capture depth."""
         cfg = self.config
-        if surge <= 0 or ey >= 0:   # not closing in (the target at or below the desired row)
+        at_depth = e_d is not None and abs(e_d) <= cfg.depth_tolerance_m
+        if surge <= 0 or ey >= 0 or not at_depth:   # not closing in at capture depth
             self._stall_ref = None
             return
         if self._stall_ref is None or abs(ey) < self._stall_ref[1] - cfg.stall_progress:
@@ -635,6 +637,8 @@ class CaptureController:
     def _capture_run(self, now_s: float, vehicle: VehicleView, seen: Box | None) -> ServoOutput:
         cfg = self.config
         if self.phase == "absorb":
+            # The boost (earned only at capture depth, against a current) carries into the run:
+            # its length is timed for absorb_speed_mps, which a head current would cut short.
             axes = np.array([min(1.0, cfg.absorb_surge + self.surge_boost), 0.0, 0.0, 0.0])
             if seen is not None:
                 # Still in view: keep correcting sideways (currents drift the vehicle while the

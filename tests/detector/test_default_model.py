@@ -67,6 +67,12 @@ def test_the_served_model_detects_exactly_what_the_trained_one_does(tmp_path):
     np.testing.assert_allclose(got.boxes[:n], boxes, atol=0.05)
     # A threshold below the model's own pre-filter reaches the model (eval needs the whole
     # precision-recall curve): boxes under the checkpoint's threshold come out.
+    # (A quarter of the frame: on the whole one the model's 100-peak cap can already be full at
+    # its own threshold.)
+    corner = np.ascontiguousarray(frame[:240, :320])
+    det.score_threshold = cfg.score_threshold
+    usual = det.predict(corner)
     det.score_threshold = 0.01
-    low = det.predict(frame)
-    assert len(low.scores) > len(got.scores) and low.scores.min() < cfg.score_threshold
+    low = det.predict(corner)
+    assert len(usual.scores) < 100, len(usual.scores)
+    assert len(low.scores) > len(usual.scores) and low.scores.min() < cfg.score_threshold

@@ -300,6 +300,7 @@ def test_a_target_that_comes_no_nearer_gets_more_surge_and_a_closing_one_does_no
     """A head current as strong as the rules' surge near the target holds the vehicle still:
     the servo adds surge while the target's image error does not shrink (integral action)."""
     c = controller()
+    c.seabed.touch(5.0 + c.config.mouth_clearance_m + c.config.mouth_below_center_m)   # at capture depth
     clock = Clock(c)
     clock.frame([box(320, 200)])
     first = clock.frame([box(320, 200)])
@@ -313,14 +314,24 @@ def test_a_target_that_comes_no_nearer_gets_more_surge_and_a_closing_one_does_no
     assert c.surge_boost == pytest.approx(3 * c.config.stall_step)
 
     closing = controller()
+    closing.seabed.touch(5.0 + closing.config.mouth_clearance_m + closing.config.mouth_below_center_m)
     clock = Clock(closing)
     for i in range(60):                                   # the target slides down the image: progress
         clock.frame([box(320, 120 + 2 * i)])
     assert closing.surge_boost == 0.0
 
 
-def test_the_surge_boost_ends_with_the_target():
+def test_the_surge_boost_is_earned_only_at_capture_depth_and_ends_with_the_target():
+    descending = controller()
+    clock = Clock(descending)
+    depth = 5.0
+    for _ in range(40):                                   # a far target, the vehicle sinking slowly
+        out = clock.frame([box(320, 200, size=20.0)], vehicle=VehicleView(depth, 90.0, 0.0))
+        depth -= 0.005 * out.axes[2]                        # heave < 0 is down
+    assert out.e_d > 0.2 and descending.touchdowns == 0 and descending.surge_boost == 0.0
+
     c = controller(lost_timeout_s=1.0)
+    c.seabed.touch(5.0 + c.config.mouth_clearance_m + c.config.mouth_below_center_m)
     clock = Clock(c)
     for _ in range(40):
         clock.frame([box(320, 200)])
