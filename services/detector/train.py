@@ -308,15 +308,15 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
         best = float(ckpt.get("best", -1.0))
         history = list(ckpt.get("history", []))
         before = ckpt.get("train") or {}
-        validation = ("data", "val_split", "eval_limit")
-        if any(before.get(key) != getattr(cfg, key) for key in validation):
+        changed = [f"{key} {before.get(key)!r} -> {getattr(cfg, key)!r}" for key in ("data", "val_split", "eval_limit")
+                   if before.get(key) != getattr(cfg, key)]
+        if changed:
             # A best mAP measured on other validation images is no bar for these: carried over, it
             # kept a leg on a larger data set from ever writing best.pt (0.851 on the old 120
             # images against 0.843 on the new ones, 2026-12-14).
             if rank == 0:
-                print(f"train: the validation set differs from the resumed run's "
-                      f"({', '.join(f'{k} {before.get(k)!r} -> {getattr(cfg, k)!r}' for k in validation if before.get(k) != getattr(cfg, k))}); "
-                      f"best.pt starts afresh", file=sys.stderr)
+                print(f"train: the validation set differs from the resumed run's ({', '.join(changed)}); "
+                      "best.pt starts afresh", file=sys.stderr)
             best = -1.0
     net = model
     if world > 1:

@@ -551,11 +551,11 @@ class CaptureController:
         raw = np.clip(self.policy.act(ex, ey), -1.0, 1.0)
         axes = raw.copy()
         axes[2] = self._heave(raw[2], e_d)
-        self._update_stall(now_s, ey, raw[0], e_d)
+        at_depth = e_d is not None and abs(e_d) <= cfg.depth_tolerance_m
+        self._update_stall(now_s, ey, raw[0], at_depth)
         if raw[0] > 0:
             axes[0] = min(1.0, raw[0] + self.surge_boost)
 
-        at_depth = e_d is not None and abs(e_d) <= cfg.depth_tolerance_m
         if self.phase == "approach" and at_depth and area == "desirable":
             self._go(now_s, "align", "target in the desirable area at capture depth")
         elif self.phase == "align" and (area != "desirable" or not at_depth):
@@ -571,10 +571,9 @@ class CaptureController:
         pump = at_depth and self.range_estimate(seen) <= cfg.pump_range_m and area in ("desirable", "approaching")
         return self._out(axes, pump, seen, fresh=True, e_d=e_d)
 
-    def _update_stall(self, now_s: float, ey: float, surge: float, e_d: float | None) -> None:
+    def _update_stall(self, now_s: float, ey: float, surge: float, at_depth: bool) -> None:
         """Raise the surge boost while the target comes no nearer in the image at capture depth."""
         cfg = self.config
-        at_depth = e_d is not None and abs(e_d) <= cfg.depth_tolerance_m
         if surge <= 0 or ey >= 0 or not at_depth:   # not closing in at capture depth
             self._stall_ref = None
             return
