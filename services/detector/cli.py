@@ -15,7 +15,7 @@ def _train(args: argparse.Namespace) -> int:
     argv = [a for a in sys.argv[1:]]
     recipe = " ".join(["trepang", *argv]) if argv[:2] == ["detector", "train"] else "trepang detector train"
     try:
-        summary = train.train(model_cfg, cfg, args.resume, not args.no_progress, recipe)
+        summary = train.train(model_cfg, cfg, args.resume, not args.no_progress, recipe, args.init)
     except (ValueError, FileNotFoundError) as exc:
         print(f"detector train: {exc}", file=sys.stderr)
         return 2

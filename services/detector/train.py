@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from services.detector.data import AugmentConfig, VOCDataset, photometric
 from services.detector.train_args import add_arguments  # noqa: F401  (the options live without torch)
-from services.detector.inference import PAD, load_checkpoint, save_checkpoint
+from services.detector.inference import PAD, CheckpointError, load_checkpoint, save_checkpoint
 from services.detector.models import MEAN, STD, ModelConfig, build_model
 
 
@@ -259,8 +259,30 @@ def parameter_groups(model: torch.nn.Module, arch: str, offset_lr_scale: float) 
     return [{"params": rest, "lr_scale": 1.0}, {"params": offsets, "lr_scale": offset_lr_scale}]
 
 
+# Parameters a config may add to a trained model: each starts as a no-op (zero last layer), so
+# `--init` from a checkpoint without them starts as exactly the checkpoint's detector.
+GROWABLE_PREFIXES = ("box_branch.",)
+
+
+def init_weights(model: torch.nn.Module, path: Path, classes: list[str]) -> list[str]:
+    """Load a checkpoint's weights into ``model`` (``train --init``); returns the added parameter
+    names. Anything else that does not match is a clear error, never a silent partial load."""
+    ckpt = load_checkpoint(path, classes)
+    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
+    try:
+        result = model.load_state_dict(state, strict=False)
+    except RuntimeError as exc:          # shapes differ (another width): the first lines name them
+        detail = "; ".join(line.strip() for line in str(exc).splitlines()[1:4])
+        raise CheckpointError(f"{path}: its weights do not fit this model config ({detail})") from None
+    bad_missing = [k for k in result.missing_keys if not k.startswith(GROWABLE_PREFIXES)]
+    if bad_missing or result.unexpected_keys:
+        raise CheckpointError(f"{path}: its weights do not fit this model config (missing {bad_missing[:5]}, "
+                              f"unexpected {result.unexpected_keys[:5]}); only {GROWABLE_PREFIXES} may be added")
+    return list(result.missing_keys)
+
+
 def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, progress: bool = True,
-          recipe: str = "") -> dict:
+          recipe: str = "", init: Path | None = None) -> dict:
     """Train; returns the final summary (best mAP, paths). Works alone or under torchrun."""
     from tqdm import tqdm
 
@@ -299,6 +321,13 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     start_epoch, step, best, history = 0, 0, -1.0, []
     out = Path(cfg.out)
+    if init is not None and resume is not None:
+        raise ValueError("give --resume (continue a run) or --init (new run from its weights), not both")
+    if init is not None:
+        added = init_weights(model, init, model_cfg.classes)
+        if rank == 0:
+            print(f"train: weights from {init}" + (f"; new (start as no-ops): {', '.join(added)}" if added else ""),
+                  file=sys.stderr)
     if resume is not None:
         ckpt = load_checkpoint(resume, model_cfg.classes)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()})
@@ -433,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     model_cfg, cfg = from_args(args)
     recipe = " ".join(["trepang detector train", *(argv if argv is not None else sys.argv[1:])])
-    summary = train(model_cfg, cfg, args.resume, not args.no_progress, recipe)
+    summary = train(model_cfg, cfg, args.resume, not args.no_progress, recipe, getattr(args, "init", None))
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))
     return 0

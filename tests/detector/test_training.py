@@ -139,3 +139,39 @@ def test_ddp_training_under_torchrun_two_processes(tiny_voc, tmp_path):
     summary = json.loads(proc.stdout[proc.stdout.index("{"):])
     assert summary["stopped_by_time"] and 0 < summary["steps"] < 100000
     assert load_checkpoint(tmp_path / "budget" / "last.pt")["step"] == summary["steps"]
+
+
+def test_init_grows_a_box_branch_that_starts_as_the_same_detector(tiny_model, tiny_voc, tmp_path):
+    """`train --init`: the trained weights go into a model with a 3x3 box branch, which starts as
+    a no-op (same detections) and then trains; weights of another shape are refused by name."""
+    import numpy as np
+    import pytest
+
+    from services.detector.data import VOCDataset, load_rgb
+    from services.detector.models import build_model
+    from services.detector.train import init_weights
+
+    trained = ModelConfig(**load_checkpoint(tiny_model)["model"])
+    grown_cfg = ModelConfig(**{**trained.to_dict(), "box_head_channels": 8})
+    grown = build_model(grown_cfg).eval()
+    added = init_weights(grown, tiny_model, grown_cfg.classes)
+    assert added and all(name.startswith("box_branch.") for name in added)
+    plain = Detector(tiny_model, "cpu")
+    image = load_rgb(VOCDataset(tiny_voc, "test", tuple(trained.classes)).image_path(0))
+    before = plain.predict(image)
+    plain.model = grown                                  # the same serving path, the grown network
+    same = plain.predict(image)
+    assert len(before.scores) > 0 and np.allclose(same.boxes, before.boxes, atol=1e-4)
+
+    cfg = TrainConfig(data=str(tiny_voc), out=str(tmp_path / "grown"), epochs=2, batch_size=5, eval_every=1)
+    summary = train(grown_cfg, cfg, progress=False, init=tiny_model)
+    assert summary["steps"] == 4                         # a fresh schedule, not the checkpoint's epochs
+    ckpt = load_checkpoint(tmp_path / "grown" / "last.pt")
+    assert ckpt["model"]["box_head_channels"] == 8
+    assert ckpt["state_dict"]["box_branch.1.weight"].abs().sum() > 0   # the branch has learned
+
+    wider = ModelConfig(**{**trained.to_dict(), "head_channels": trained.head_channels * 2})
+    with pytest.raises(CheckpointError, match="do not fit"):
+        init_weights(build_model(wider), tiny_model, wider.classes)
+    with pytest.raises(ValueError, match="not both"):
+        train(grown_cfg, cfg, resume=tiny_model, progress=False, init=tiny_model)

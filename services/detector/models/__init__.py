@@ -37,6 +37,7 @@ class ModelConfig:
     widths: list[int] = field(default_factory=lambda: [24, 48, 96, 160])   # CenterNet only
     blocks: list[int] = field(default_factory=lambda: [1, 1, 1])           # CenterNet residual blocks per stage
     head_channels: int = 64
+    box_head_channels: int = 0         # CenterNet: a 3x3 box branch of this width (0: the 1x1 heads alone)
     score_threshold: float = 0.05
     max_detections: int = 100
     anchor_sizes: list[int] | None = None   # R-FCN: None = the arch's (128..512 plain, 64..512 improved)
@@ -96,7 +97,7 @@ def build_model(cfg: ModelConfig) -> nn.Module:
         from services.detector.models.centernet import CenterNet
 
         return CenterNet(n, tuple(cfg.widths), cfg.head_channels, cfg.score_threshold, cfg.max_detections,
-                         tuple(cfg.blocks))
+                         tuple(cfg.blocks), cfg.box_head_channels)
     if cfg.arch in ("rfcn", "rfcn_improved"):
         from services.detector.models.rfcn import IMPROVED_ANCHORS, PLAIN_ANCHORS, RFCN
 

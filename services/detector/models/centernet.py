@@ -84,7 +84,7 @@ class CenterNet(nn.Module):
 
     def __init__(self, num_classes: int, widths: tuple[int, int, int, int] = (24, 48, 96, 160),
                  head_channels: int = 64, score_threshold: float = 0.05, max_detections: int = 100,
-                 blocks: tuple[int, int, int] = (1, 1, 1)) -> None:
+                 blocks: tuple[int, int, int] = (1, 1, 1), box_head_channels: int = 0) -> None:
         super().__init__()
         self.num_classes = num_classes
         self.score_threshold = score_threshold
@@ -102,6 +102,14 @@ class CenterNet(nn.Module):
         # CenterNet's 3x3 branch per head; the heatmap keeps its own 3x3 conv)
         self.size = nn.Conv2d(h, 2, 1)
         self.offset = nn.Conv2d(h, 2, 1)
+        # Optional 3x3 box branch (CenterNet's own head shape) added onto the 1x1 size and offset
+        # predictions. Its last layer starts at zero, so a checkpoint without it loads into a model
+        # with it (`train --init`) and starts as exactly the same detector.
+        self.box_branch = None
+        if box_head_channels > 0:
+            self.box_branch = nn.Sequential(conv_bn(h, box_head_channels), nn.Conv2d(box_head_channels, 4, 1))
+            nn.init.zeros_(self.box_branch[-1].weight)
+            nn.init.zeros_(self.box_branch[-1].bias)
         # Focal-loss prior: every cell starts at p = 0.1 (CenterNet's -2.19 bias).
         nn.init.constant_(self.heatmap[-1].bias, -2.19)
 
@@ -117,6 +125,10 @@ class CenterNet(nn.Module):
         heat = self.heatmap(feat)
         size = self.size(feat)
         offset = self.offset(feat)
+        if self.box_branch is not None:
+            box = self.box_branch(feat)
+            size = size + box[:, :2]
+            offset = offset + box[:, 2:]
         if targets is not None:
             return self.loss(heat, size, offset, targets)
         return self.decode(heat, size, offset)
