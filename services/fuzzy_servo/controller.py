@@ -146,6 +146,13 @@ class ServoConfig:
     search_turn_deg: float = 75.0
     search_descend_after_s: float = 4.0
     search_descend: float = 0.5       # heave while searching with no seabed estimate yet
+    # A target tracked only by weak boxes (below min_score) feeds no seabed estimate, and without
+    # one the depth was held: in a demo the vehicle hovered 20 s at 2 m over a sea cucumber
+    # scoring 0.3-0.49, 3.5 m above the sand. After approach_descend_after_s with no estimate
+    # it sinks at approach_descend: nearer, the boxes grow and score higher, or the hull
+    # touches down and measures the floor.
+    approach_descend_after_s: float = 3.0
+    approach_descend: float = 0.3
     rise_m: float = 0.8               # climb after a capture attempt (towards the cruise depth)
     # Head current: the rules' surge near the target (~0.3, 0.15 m/s in still water) is no more
     # than the simulated current (up to 0.25 m/s). A target that has come no nearer in the image
@@ -551,6 +558,8 @@ class CaptureController:
         raw = np.clip(self.policy.act(ex, ey), -1.0, 1.0)
         axes = raw.copy()
         axes[2] = self._heave(raw[2], e_d)
+        if e_d is None and now_s - self.phase_since > cfg.approach_descend_after_s:
+            axes[2] = -cfg.approach_descend
         at_depth = e_d is not None and abs(e_d) <= cfg.depth_tolerance_m
         self._update_stall(now_s, ey, raw[0], at_depth)
         if raw[0] > 0:

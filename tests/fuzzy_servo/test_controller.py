@@ -339,3 +339,23 @@ def test_the_surge_boost_is_earned_only_at_capture_depth_and_ends_with_the_targe
     for _ in range(12):
         out = clock.frame([])
     assert out.phase == "search" and c.surge_boost == 0.0
+
+
+def test_a_target_tracked_only_by_weak_boxes_is_approached_sinking_not_hovering():
+    """Boxes under min_score keep the track but give no seabed estimate; the depth was held
+    and the vehicle hovered over the target. After approach_descend_after_s it sinks slowly."""
+    c = controller(min_score=0.5, track_score=0.25)
+    clock = Clock(c)
+    clock.frame([box(330, 420, score=0.6)])
+    assert clock.frame([box(330, 420, score=0.6)]).phase == "approach"
+    depth, heaves = 2.0, []
+    for _ in range(50):                                                               # 5 s of weak boxes
+        heaves.append(clock.frame([box(330, 420, score=0.35)], vehicle=VehicleView(depth, 90.0, 0.0)).axes[2])
+        depth += 0.01 if heaves[-1] < 0 else 0.0                                      # 10 cm/s down
+    assert c.seabed.estimate(c.config.seabed_min_samples) is None and c.touchdowns == 0
+    assert heaves[:25] == [0.0] * 25                                                  # held for the first 2.5 s
+    assert heaves[-1] == pytest.approx(-c.config.approach_descend)                    # then sinking, not hovering
+    for _ in range(10):                                                               # strong boxes: an estimate
+        out = clock.frame([box(330, 420, score=0.8)], vehicle=VehicleView(depth, 90.0, 0.0))
+    assert c.seabed.estimate(c.config.seabed_min_samples) is not None
+    assert out.axes[2] != pytest.approx(-c.config.approach_descend)                   # eq. 8 drives the heave again
