@@ -69,12 +69,16 @@ def load_checkpoint(path: Path, expected_classes: Sequence[str] | None = None,
     return ckpt
 
 
+def float_state(ckpt: dict) -> dict[str, torch.Tensor]:
+    """A checkpoint's weights as float32 (exported checkpoints store them as float16)."""
+    return {k: (v.float() if v.is_floating_point() else v) for k, v in ckpt["state_dict"].items()}
+
+
 def model_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, ModelConfig]:
     cfg = ModelConfig.from_dict(ckpt["model"])
     model = build_model(cfg)
-    state = {k: (v.float() if v.is_floating_point() else v) for k, v in ckpt["state_dict"].items()}
     try:
-        model.load_state_dict(state)
+        model.load_state_dict(float_state(ckpt))
     except RuntimeError as exc:
         raise CheckpointError(f"checkpoint weights do not fit a {cfg.arch} model: {str(exc)[:300]}") from exc
     return model.to(device).eval(), cfg

@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from services.detector.data import AugmentConfig, VOCDataset, photometric
 from services.detector.train_args import add_arguments  # noqa: F401  (the options live without torch)
-from services.detector.inference import PAD, CheckpointError, load_checkpoint, save_checkpoint
+from services.detector.inference import PAD, CheckpointError, float_state, load_checkpoint, save_checkpoint
 from services.detector.models import MEAN, STD, ModelConfig, build_model
 
 
@@ -268,9 +268,8 @@ def init_weights(model: torch.nn.Module, path: Path, classes: list[str]) -> list
     """Load a checkpoint's weights into ``model`` (``train --init``); returns the added parameter
     names. Anything else that does not match is a clear error, never a silent partial load."""
     ckpt = load_checkpoint(path, classes)
-    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
     try:
-        result = model.load_state_dict(state, strict=False)
+        result = model.load_state_dict(float_state(ckpt), strict=False)
     except RuntimeError as exc:          # shapes differ (another width): the first lines name them
         detail = "; ".join(line.strip() for line in str(exc).splitlines()[1:4])
         raise CheckpointError(f"{path}: its weights do not fit this model config ({detail})") from None
@@ -330,7 +329,7 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                   file=sys.stderr)
     if resume is not None:
         ckpt = load_checkpoint(resume, model_cfg.classes)
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()})
+        model.load_state_dict(float_state(ckpt))
         if "optimizer" in ckpt:
             optimizer.load_state_dict(ckpt["optimizer"])
         start_epoch, step = int(ckpt.get("epoch", 0)), int(ckpt.get("step", 0))
@@ -462,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     model_cfg, cfg = from_args(args)
     recipe = " ".join(["trepang detector train", *(argv if argv is not None else sys.argv[1:])])
-    summary = train(model_cfg, cfg, args.resume, not args.no_progress, recipe, getattr(args, "init", None))
+    summary = train(model_cfg, cfg, args.resume, not args.no_progress, recipe, args.init)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2))
     return 0

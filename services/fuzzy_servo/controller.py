@@ -557,9 +557,7 @@ class CaptureController:
         self._learn(ex, ey, vehicle)
         raw = np.clip(self.policy.act(ex, ey), -1.0, 1.0)
         axes = raw.copy()
-        axes[2] = self._heave(raw[2], e_d)
-        if e_d is None and now_s - self.phase_since > cfg.approach_descend_after_s:
-            axes[2] = -cfg.approach_descend
+        axes[2] = self._heave(raw[2], e_d, now_s - self.phase_since)
         at_depth = e_d is not None and abs(e_d) <= cfg.depth_tolerance_m
         self._update_stall(now_s, ey, raw[0], at_depth)
         if raw[0] > 0:
@@ -592,10 +590,11 @@ class CaptureController:
             self.surge_boost = min(cfg.stall_max, self.surge_boost + cfg.stall_step)
             self._stall_ref = (now_s, abs(ey))
 
-    def _heave(self, authority_axis: float, e_d: float | None) -> float:
+    def _heave(self, authority_axis: float, e_d: float | None, in_phase_s: float) -> float:
         """Heave from the rules' descent authority (``-heave`` consequent) and eq. 8's e_d."""
         if e_d is None:
-            return 0.0  # no seabed estimate yet: hold the depth
+            # No seabed estimate yet: hold the depth, then sink slowly (weak boxes feed no estimate)
+            return -self.config.approach_descend if in_phase_s > self.config.approach_descend_after_s else 0.0
         sat = max(-1.0, min(1.0, e_d / self.config.depth_band_m))
         if sat < 0:
             return 0.6 * -sat  # too deep: climb, whatever the rules say
