@@ -264,6 +264,26 @@ def parameter_groups(model: torch.nn.Module, arch: str, offset_lr_scale: float) 
 GROWABLE_PREFIXES = ("box_branch.",)
 
 
+def _added_residual_blocks(model: torch.nn.Module, missing: list[str]) -> list[str]:
+    """The CenterNet residual blocks whose every weight is missing from the checkpoint (a config
+    with more ``blocks`` than the checkpoint's). Each is zeroed in its last batch norm, so it starts
+    as the identity (the input is post-ReLU, hence ``relu(x + 0) = x``) and the grown model as
+    exactly the checkpoint's detector; training then opens it (Goyal et al.'s zero-init residual)."""
+    from .models.centernet import Residual
+    missing_set = set(missing)
+    added = []
+    for name, module in model.named_modules():
+        if isinstance(module, Residual):
+            # (batch norm's step counter is never reported missing: torch defaults it)
+            keys = [f"{name}.{k}" for k in module.state_dict() if not k.endswith("num_batches_tracked")]
+            if keys and all(k in missing_set for k in keys):
+                last_bn = module.body[-1]
+                torch.nn.init.zeros_(last_bn.weight)
+                torch.nn.init.zeros_(last_bn.bias)
+                added.append(f"{name}.")
+    return added
+
+
 def init_weights(model: torch.nn.Module, path: Path, classes: list[str]) -> list[str]:
     """Load a checkpoint's weights into ``model`` (``train --init``); returns the added parameter
     names. Anything else that does not match is a clear error, never a silent partial load."""
@@ -273,10 +293,12 @@ def init_weights(model: torch.nn.Module, path: Path, classes: list[str]) -> list
     except RuntimeError as exc:          # shapes differ (another width): the first lines name them
         detail = "; ".join(line.strip() for line in str(exc).splitlines()[1:4])
         raise CheckpointError(f"{path}: its weights do not fit this model config ({detail})") from None
-    bad_missing = [k for k in result.missing_keys if not k.startswith(GROWABLE_PREFIXES)]
+    growable = GROWABLE_PREFIXES + tuple(_added_residual_blocks(model, list(result.missing_keys)))
+    bad_missing = [k for k in result.missing_keys if not k.startswith(growable)]
     if bad_missing or result.unexpected_keys:
         raise CheckpointError(f"{path}: its weights do not fit this model config (missing {bad_missing[:5]}, "
-                              f"unexpected {result.unexpected_keys[:5]}); only {GROWABLE_PREFIXES} may be added")
+                              f"unexpected {result.unexpected_keys[:5]}); only {GROWABLE_PREFIXES} and "
+                              "whole residual blocks may be added")
     return list(result.missing_keys)
 
 

@@ -141,9 +141,11 @@ def test_ddp_training_under_torchrun_two_processes(tiny_voc, tmp_path):
     assert load_checkpoint(tmp_path / "budget" / "last.pt")["step"] == summary["steps"]
 
 
-def test_init_grows_a_box_branch_that_starts_as_the_same_detector(tiny_model, tiny_voc, tmp_path):
-    """`train --init`: the trained weights go into a model with a 3x3 box branch, which starts as
-    a no-op (same detections) and then trains; weights of another shape are refused by name."""
+def test_init_grows_a_box_branch_and_a_residual_block_that_start_as_the_same_detector(tiny_model, tiny_voc,
+                                                                                     tmp_path):
+    """`train --init`: the trained weights go into a model with a 3x3 box branch and one more
+    residual block at stride 4, which start as no-ops (same detections) and then train; weights
+    of another shape are refused by name."""
     import numpy as np
     import pytest
 
@@ -152,10 +154,13 @@ def test_init_grows_a_box_branch_that_starts_as_the_same_detector(tiny_model, ti
     from services.detector.train import init_weights
 
     trained = ModelConfig(**load_checkpoint(tiny_model)["model"])
-    grown_cfg = ModelConfig(**{**trained.to_dict(), "box_head_channels": 8})
+    deeper = (trained.blocks[0] + 1, *trained.blocks[1:])
+    grown_cfg = ModelConfig(**{**trained.to_dict(), "box_head_channels": 8, "blocks": deeper})
     grown = build_model(grown_cfg).eval()
     added = init_weights(grown, tiny_model, grown_cfg.classes)
-    assert added and all(name.startswith("box_branch.") for name in added)
+    new_block = f"backbone.stage1.{deeper[0]}."          # index 0 is the stage's strided conv
+    assert {name.split(".")[0] for name in added} == {"box_branch", "backbone"}
+    assert all(name.startswith(("box_branch.", new_block)) for name in added)
     plain = Detector(tiny_model, "cpu")
     image = load_rgb(VOCDataset(tiny_voc, "test", tuple(trained.classes)).image_path(0))
     before = plain.predict(image)
@@ -169,9 +174,13 @@ def test_init_grows_a_box_branch_that_starts_as_the_same_detector(tiny_model, ti
     ckpt = load_checkpoint(tmp_path / "grown" / "last.pt")
     assert ckpt["model"]["box_head_channels"] == 8
     assert ckpt["state_dict"]["box_branch.1.weight"].abs().sum() > 0   # the branch has learned
+    assert ckpt["state_dict"][new_block + "body.4.weight"].abs().sum() > 0   # so has the block
 
     wider = ModelConfig(**{**trained.to_dict(), "head_channels": trained.head_channels * 2})
     with pytest.raises(CheckpointError, match="do not fit"):
         init_weights(build_model(wider), tiny_model, wider.classes)
+    shallower = ModelConfig(**{**trained.to_dict(), "blocks": (trained.blocks[0], trained.blocks[1] - 1, trained.blocks[2])})
+    with pytest.raises(CheckpointError, match="do not fit"):            # a block may be added, not dropped
+        init_weights(build_model(shallower), tiny_model, shallower.classes)
     with pytest.raises(ValueError, match="not both"):
         train(grown_cfg, cfg, resume=tiny_model, progress=False, init=tiny_model)
