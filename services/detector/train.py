@@ -259,28 +259,26 @@ def parameter_groups(model: torch.nn.Module, arch: str, offset_lr_scale: float) 
     return [{"params": rest, "lr_scale": 1.0}, {"params": offsets, "lr_scale": offset_lr_scale}]
 
 
-# Parameters a config may add to a trained model: each starts as a no-op (zero last layer), so
-# `--init` from a checkpoint without them starts as exactly the checkpoint's detector.
-GROWABLE_PREFIXES = ("box_branch.",)
-
-
-def _added_residual_blocks(model: torch.nn.Module, missing: list[str]) -> list[str]:
-    """The CenterNet residual blocks whose every weight is missing from the checkpoint (a config
-    with more ``blocks`` than the checkpoint's). Each is zeroed in its last batch norm, so it starts
-    as the identity (the input is post-ReLU, hence ``relu(x + 0) = x``) and the grown model as
-    exactly the checkpoint's detector; training then opens it (Goyal et al.'s zero-init residual)."""
+def _added_branches(model: torch.nn.Module, missing: list[str]) -> list[str]:
+    """The additive branches of a CenterNet (each residual block's body, the 3x3 box branch: their
+    output is added onto another path) whose every weight is missing from the checkpoint: a config
+    with more ``blocks`` or a ``box_head_channels`` the checkpoint lacks. Each gets its last layer
+    zeroed, so it adds nothing and the grown model starts as exactly the checkpoint's detector (a
+    block's input is post-ReLU, hence ``relu(x + 0) = x``; Goyal et al.'s zero-init residual);
+    training then opens it. Returns their key prefixes."""
     from .models.centernet import Residual
+    branches = {f"{name}.body": m.body for name, m in model.named_modules() if isinstance(m, Residual)}
+    if getattr(model, "box_branch", None) is not None:
+        branches["box_branch"] = model.box_branch
     missing_set = set(missing)
     added = []
-    for name, module in model.named_modules():
-        if isinstance(module, Residual):
-            # (batch norm's step counter is never reported missing: torch defaults it)
-            keys = [f"{name}.{k}" for k in module.state_dict() if not k.endswith("num_batches_tracked")]
-            if keys and all(k in missing_set for k in keys):
-                last_bn = module.body[-1]
-                torch.nn.init.zeros_(last_bn.weight)
-                torch.nn.init.zeros_(last_bn.bias)
-                added.append(f"{name}.")
+    for name, branch in branches.items():
+        # (batch norm's step counter is never reported missing: torch defaults it)
+        keys = [f"{name}.{k}" for k in branch.state_dict() if not k.endswith("num_batches_tracked")]
+        if keys and all(k in missing_set for k in keys):
+            torch.nn.init.zeros_(branch[-1].weight)
+            torch.nn.init.zeros_(branch[-1].bias)
+            added.append(f"{name}.")
     return added
 
 
@@ -293,12 +291,12 @@ def init_weights(model: torch.nn.Module, path: Path, classes: list[str]) -> list
     except RuntimeError as exc:          # shapes differ (another width): the first lines name them
         detail = "; ".join(line.strip() for line in str(exc).splitlines()[1:4])
         raise CheckpointError(f"{path}: its weights do not fit this model config ({detail})") from None
-    growable = GROWABLE_PREFIXES + tuple(_added_residual_blocks(model, list(result.missing_keys)))
-    bad_missing = [k for k in result.missing_keys if not k.startswith(growable)]
+    added = tuple(_added_branches(model, list(result.missing_keys)))
+    bad_missing = [k for k in result.missing_keys if not k.startswith(added)]
     if bad_missing or result.unexpected_keys:
         raise CheckpointError(f"{path}: its weights do not fit this model config (missing {bad_missing[:5]}, "
-                              f"unexpected {result.unexpected_keys[:5]}); only {GROWABLE_PREFIXES} and "
-                              "whole residual blocks may be added")
+                              f"unexpected {result.unexpected_keys[:5]}); only whole residual blocks and "
+                              "the box branch may be added")
     return list(result.missing_keys)
 
 
