@@ -34,6 +34,10 @@ sys.path.insert(0, str(REPO))
 
 MODELS = {
     "realtime (CenterNet, default.pt)": REPO / "services/detector/models/default.pt",
+    # The "same data, same time" pair: this and runs/frcnn_mnv3 trained from scratch side by
+    # side, one core each, the same 100 minutes on the same set (commands in docs/detector.md). The
+    # shipped default.pt above had 531 CPU-minutes over seven legs (5.3 times that budget).
+    "realtime (CenterNet), Faster R-CNN's budget": REPO / "runs/realtime_same_budget/best.pt",
     "R-FCN ResNet-18": REPO / "runs/rfcn/best.pt",
     "improved R-FCN ResNet-18": REPO / "runs/rfcn_improved/best.pt",
     "Faster R-CNN MobileNetV3-FPN": REPO / "runs/frcnn_mnv3/best.pt",
