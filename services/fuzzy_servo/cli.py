@@ -154,7 +154,7 @@ def _eval(args: argparse.Namespace) -> int:
         results[name] = rows
         summaries[name] = summarise(rows)
     detections = "ground-truth boxes (--truth-detections)" if args.truth_detections else \
-        f"the shipped detector ({detector_name}) on rendered frames"
+        f"the {'chosen' if args.detector_model else 'shipped'} detector ({detector_name}) on rendered frames"
     print(format_table(summaries, detections))
     if args.json:
         payload = {"detections": "truth" if args.truth_detections else detector_name, "seeds": seeds,
