@@ -260,16 +260,13 @@ def parameter_groups(model: torch.nn.Module, arch: str, offset_lr_scale: float) 
 
 
 def _added_branches(model: torch.nn.Module, missing: list[str]) -> list[str]:
-    """The additive branches of a CenterNet (each residual block's body, the 3x3 box branch: their
-    output is added onto another path) whose every weight is missing from the checkpoint: a config
-    with more ``blocks`` or a ``box_head_channels`` the checkpoint lacks. Each gets its last layer
-    zeroed, so it adds nothing and the grown model starts as exactly the checkpoint's detector (a
-    block's input is post-ReLU, hence ``relu(x + 0) = x``; Goyal et al.'s zero-init residual);
-    training then opens it. Returns their key prefixes."""
-    from .models.centernet import Residual
-    branches = {f"{name}.body": m.body for name, m in model.named_modules() if isinstance(m, Residual)}
-    if getattr(model, "box_branch", None) is not None:
-        branches["box_branch"] = model.box_branch
+    """The model's additive branches (``additive_branches()``: a CenterNet's residual bodies and box
+    branch) whose every weight is missing from the checkpoint: a config with more ``blocks`` or a
+    ``box_head_channels`` the checkpoint lacks. Each gets its last layer zeroed, so it adds nothing
+    and the grown model starts as exactly the checkpoint's detector (a block's input is post-ReLU,
+    hence ``relu(x + 0) = x``; Goyal et al.'s zero-init residual); training then opens it.
+    Returns their key prefixes. Models without additive branches (R-FCN, Faster R-CNN) grow none."""
+    branches = model.additive_branches() if hasattr(model, "additive_branches") else {}
     missing_set = set(missing)
     added = []
     for name, branch in branches.items():

@@ -22,5 +22,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arch", help="override [model].arch (centernet, rfcn, rfcn_improved, frcnn_mnv3)")
     parser.add_argument("--resume", type=Path, help="continue from this checkpoint (its last.pt)")
     parser.add_argument("--init", type=Path, help="start from this checkpoint's weights with a fresh schedule and "
-                        "optimiser; the config may add parts that start as no-ops (box_head_channels)")
+                        "optimiser; the config may add parts that start as no-ops (more blocks, box_head_channels)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -113,6 +113,15 @@ class CenterNet(nn.Module):
         # Focal-loss prior: every cell starts at p = 0.1 (CenterNet's -2.19 bias).
         nn.init.constant_(self.heatmap[-1].bias, -2.19)
 
+    def additive_branches(self) -> dict[str, nn.Sequential]:
+        """The branches whose output is added onto another path (each residual block's body, the
+        3x3 box branch), by key prefix. One whose last layer is zero adds nothing, which is how
+        `train --init` grows a checkpoint into a config with more of them."""
+        branches = {f"{name}.body": m.body for name, m in self.named_modules() if isinstance(m, Residual)}
+        if self.box_branch is not None:
+            branches["box_branch"] = self.box_branch
+        return branches
+
     def features(self, images: torch.Tensor) -> torch.Tensor:
         c1, c2, c3 = self.backbone(images)
         p = self.lat3(c3)
