@@ -42,6 +42,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="score a box needs to become the target (default the controller's)")
     ev.add_argument("--track-score", type=float, default=None,
                     help="score that keeps an acquired target tracked (hysteresis; default the controller's)")
+    ev.add_argument("--captures", type=int, default=1,
+                    help="captures that end an episode (default 1; more measure the search between captures, "
+                         "like the stack demo's 3 in a net cage; success and time refer to the last)")
+    ev.add_argument("--start-altitude", type=float, default=1.5,
+                    help="start height above the seabed, m (default 1.5; the demo cruises ~3.5 m up)")
     ev.add_argument("--control-hz", type=float, default=10.0, help="control (and detection) rate, simulated Hz")
     ev.add_argument("--no-currents", action="store_true", help="turn the water current off")
     ev.add_argument("--no-pushes", action="store_true", help="turn the random pushes off")
@@ -109,12 +114,14 @@ def _policies(names: list[str], rules_path: Path | None):
     return makers
 
 
-def format_table(summaries: dict[str, dict], detections: str) -> str:
+def format_table(summaries: dict[str, dict], detections: str, max_time_s: float = 60.0, captures: int = 1) -> str:
     def f(v, fmt):
         return "-" if v is None else format(v, fmt)
 
     lines = [f"detections: {detections}",
-             "| controller | episodes | success (<= 60 s) | mean time to capture (s) | RMS pixel error approaching | roll std (deg) |",
+             f"| controller | episodes | success ({captures} capture{'s' if captures > 1 else ''} <= {max_time_s:g} s) "
+             f"| mean time to {'capture' if captures == 1 else f'capture {captures}'} (s) "
+             "| RMS pixel error approaching | roll std (deg) |",
              "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for name, s in summaries.items():
         lines.append(f"| {name} | {s['episodes']} | {100 * s['success_rate']:.0f} % | "
@@ -131,6 +138,12 @@ def _eval(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         print("servo eval: --episodes must be at least 1", file=sys.stderr)
         return 2
+    if args.captures < 1:
+        print("servo eval: --captures must be at least 1", file=sys.stderr)
+        return 2
+    if not 0.3 <= args.start_altitude <= 10.0:
+        print("servo eval: --start-altitude must be between 0.3 and 10 m", file=sys.stderr)
+        return 2
     try:
         makers = _policies([n.strip() for n in args.controllers.split(",") if n.strip()], args.rules)
     except (FileNotFoundError, ValueError) as exc:
@@ -138,7 +151,8 @@ def _eval(args: argparse.Namespace) -> int:
         return 2
     detect, detector_name = (None, "truth") if args.truth_detections else _detect_fn(args.detector_model)
     settings = EpisodeSettings(max_time_s=args.max_time, currents=not args.no_currents, pushes=not args.no_pushes,
-                               truth=args.truth_detections, control_hz=args.control_hz)
+                               truth=args.truth_detections, control_hz=args.control_hz,
+                               captures=args.captures, start_altitude_m=args.start_altitude)
     from services.fuzzy_servo.controller import ServoConfig
 
     servo_config = ServoConfig(**{name: value for name, value in
@@ -155,10 +169,11 @@ def _eval(args: argparse.Namespace) -> int:
         summaries[name] = summarise(rows)
     detections = "ground-truth boxes (--truth-detections)" if args.truth_detections else \
         f"the {'chosen' if args.detector_model else 'shipped'} detector ({detector_name}) on rendered frames"
-    print(format_table(summaries, detections))
+    print(format_table(summaries, detections, args.max_time, args.captures))
     if args.json:
         payload = {"detections": "truth" if args.truth_detections else detector_name, "seeds": seeds,
-                   "max_time_s": args.max_time, "currents": not args.no_currents, "pushes": not args.no_pushes,
+                   "max_time_s": args.max_time, "captures": args.captures,
+                   "start_altitude_m": args.start_altitude, "currents": not args.no_currents, "pushes": not args.no_pushes,
                    "summary": summaries, "episodes": {k: [r.as_dict() for r in v] for k, v in results.items()}}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(payload, indent=2))

@@ -143,6 +143,12 @@ class ServoConfig:
     search_surge: float = 0.35
     search_yaw: float = 0.4
     search_leg_s: float = 3.0
+    # Expanding search: each leg is search_leg_growth_s longer than the one before, up to
+    # search_leg_max_s (legs of 3 s and 75 deg turns alone close into a loop ~1 m across, and
+    # in CI the demo circled it for 135 s with the third organism out of view). The pattern
+    # starts small again on each new search: a lost target is most likely near.
+    search_leg_growth_s: float = 1.5
+    search_leg_max_s: float = 12.0
     search_turn_deg: float = 75.0
     search_descend_after_s: float = 4.0
     search_descend: float = 0.5       # heave while searching with no seabed estimate yet
@@ -153,7 +159,11 @@ class ServoConfig:
     # touches down and measures the floor.
     approach_descend_after_s: float = 3.0
     approach_descend: float = 0.3
-    rise_m: float = 0.8               # climb after a capture attempt (towards the cruise depth)
+    # After a capture attempt the search holds rise_m above the capture depth (the seabed
+    # estimate), not the cruise depth: from the 2 m cruise depth, 3.5 m above the sand, the
+    # organisms are too small and faint to be detected (in CI the demo searched 135 s there).
+    rise_m: float = 0.8
+    search_sink: float = 0.3          # heave down towards the search depth when above it
     # Head current: the rules' surge near the target (~0.3, 0.15 m/s in still water) is no more
     # than the simulated current (up to 0.25 m/s). A target that has come no nearer in the image
     # (|e_y| down by less than stall_progress) for stall_s while surging adds stall_step of surge,
@@ -329,6 +339,7 @@ class CaptureController:
         self.cruise_depth: float | None = None
         self.leg_start_s: float | None = None
         self.turn_start_heading: float | None = None
+        self.search_legs = 0                 # legs finished in this search (they grow)
         self.capture_pending = False
         self.align_since: float | None = None
         self.absorb_run_s = 0.0
@@ -363,6 +374,7 @@ class CaptureController:
                 self.last_errors = None
                 self.leg_start_s = now_s
                 self.turn_start_heading = None
+                self.search_legs = 0
                 self._last_axes = NEUTRAL
                 self.surge_boost, self._stall_ref = 0.0, None
                 self.policy.reset_episode()
@@ -671,29 +683,45 @@ class CaptureController:
             return self._search(now_s, vehicle)
         return self._out(NEUTRAL, True, seen)
 
+    def search_depth(self) -> float | None:
+        """The depth the search holds: ``rise_m`` above the capture depth once the seabed is
+        estimated (the altitude at which organisms are detectable), the cruise depth before."""
+        cfg = self.config
+        floor = self.seabed.estimate(cfg.seabed_min_samples)
+        if floor is None:
+            return self.cruise_depth
+        return floor - cfg.mouth_clearance_m - cfg.mouth_below_center_m - cfg.rise_m
+
+    def search_leg_s(self) -> float:
+        cfg = self.config
+        return min(cfg.search_leg_max_s, cfg.search_leg_s + cfg.search_leg_growth_s * self.search_legs)
+
     def _search(self, now_s: float, vehicle: VehicleView) -> ServoOutput:
-        """Climb back up to ``rise_m`` above the capture depth, then forward legs and
-        turns of ``search_turn_deg`` measured on the heading from telemetry."""
+        """Hold the search depth (:meth:`search_depth`), then an expanding pattern: forward
+        legs that grow by ``search_leg_growth_s`` and turns of ``search_turn_deg`` measured on
+        the heading from telemetry."""
         cfg = self.config
         heave = 0.0
-        if vehicle.depth_m is not None and self.cruise_depth is not None:
-            floor = self.seabed.estimate(cfg.seabed_min_samples)
-            search_depth = self.cruise_depth
-            if floor is not None:
-                search_depth = min(self.cruise_depth, floor - cfg.mouth_below_center_m - cfg.rise_m)
+        search_depth = self.search_depth()
+        seabed_known = self.seabed.estimate(cfg.seabed_min_samples) is not None
+        if vehicle.depth_m is not None and search_depth is not None:
             err = vehicle.depth_m - search_depth
-            heave = float(np.clip(cfg.depth_p * err, 0.0, 0.6)) if err > 0.15 else 0.0
-            if floor is None and now_s - self.phase_since > cfg.search_descend_after_s:
+            if err > 0.15:
+                heave = float(np.clip(cfg.depth_p * err, 0.0, 0.6))
+            elif err < -0.3 and seabed_known:
+                heave = -cfg.search_sink
+            if not seabed_known and now_s - self.phase_since > cfg.search_descend_after_s:
                 # Nothing seen yet: the seabed may be beyond the camera's range. Sink slowly
                 # until organisms come into view (the vehicle rests on sand if it gets there).
                 heave = -cfg.search_descend
         if self.leg_start_s is None:
             self.leg_start_s = now_s
-        if now_s - self.leg_start_s < cfg.search_leg_s:
+        leg_s = self.search_leg_s()
+        if now_s - self.leg_start_s < leg_s:
             axes = np.array([cfg.search_surge if heave <= 0.2 else 0.0, 0.0, heave, 0.0])
         else:
             if vehicle.heading_deg is None:
-                turned = (now_s - self.leg_start_s - cfg.search_leg_s) * 45.0  # ~45 deg/s at search_yaw
+                turned = (now_s - self.leg_start_s - leg_s) * 45.0  # ~45 deg/s at search_yaw
             else:
                 if self.turn_start_heading is None:
                     self.turn_start_heading = vehicle.heading_deg
@@ -701,6 +729,7 @@ class CaptureController:
             if turned >= cfg.search_turn_deg:
                 self.leg_start_s = now_s
                 self.turn_start_heading = None
+                self.search_legs += 1
             axes = np.array([0.0, 0.0, heave, cfg.search_yaw])
         return self._out(axes, False)
 

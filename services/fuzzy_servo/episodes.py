@@ -41,6 +41,10 @@ class EpisodeSettings:
     pushes: bool = True
     truth: bool = True
     start_altitude_m: float = 1.5
+    # Captures that end the episode. More than one measures the search between captures
+    # (climb, pattern, re-acquisition), which the first capture of an episode started near an
+    # organism does not: the stack demo captures 3 in a whole net cage.
+    captures: int = 1
 
 
 @dataclass
@@ -60,6 +64,7 @@ class EpisodeResult:
     wall_s: float = 0.0
     phases: dict = field(default_factory=dict)   # seconds spent per phase
     touchdowns: int = 0          # times the hull rested on the seabed (the floor measured)
+    capture_times_s: list = field(default_factory=list)   # simulated time of each capture
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -103,7 +108,7 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
     rolls: list[float] = []
     phase_time: dict[str, float] = {}
     prev_err: np.ndarray | None = None
-    captured_at = None
+    capture_times: list[float] = []
     seq = 0
     while world.time_s < s.max_time_s:
         if s.truth:
@@ -127,18 +132,21 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
         world.set_pilot_input(*(float(a) for a in out.axes))
         world.set_pump(out.pump)
         world.step(dt)
-        if world.pop_captures():
+        caught = world.pop_captures()
+        if caught:
             controller.notify_capture()
-            if captured_at is None:
-                captured_at = world.time_s
-            break
+            capture_times.extend([world.time_s] * len(caught))
+            if len(capture_times) >= s.captures:
+                break
+    success = len(capture_times) >= s.captures
+    captured_at = capture_times[s.captures - 1] if success else None
     return EpisodeResult(
         seed=seed, policy=policy.name, detections="truth" if s.truth else detector_name,
-        success=captured_at is not None, time_to_capture_s=captured_at, sim_time_s=world.time_s,
+        success=success, time_to_capture_s=captured_at, sim_time_s=world.time_s,
         rms_px=math.sqrt(float(np.mean(errors_sq))) if errors_sq else None,
         roll_std_deg=math.degrees(float(np.std(rolls))) if rolls else 0.0,
         fitness_eq18=float(np.mean(fitness)) if fitness else 0.0,
-        captures=1 if captured_at is not None else 0, attempts=controller.attempts,
+        captures=len(capture_times), attempts=controller.attempts, capture_times_s=capture_times,
         rejected=dict(controller.rejected), wall_s=time.perf_counter() - t_wall,
         phases={k: round(v, 2) for k, v in phase_time.items()}, touchdowns=controller.touchdowns)
 

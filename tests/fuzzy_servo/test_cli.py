@@ -31,6 +31,13 @@ def test_eval_with_a_missing_rule_set_is_a_clear_error(tmp_path):
     assert run.returncode == 2 and "does not exist" in run.stderr
 
 
+def test_eval_refuses_impossible_captures_and_altitudes():
+    run = trepang("servo", "eval", "--episodes", "1", "--truth-detections", "--captures", "0")
+    assert run.returncode == 2 and "--captures must be at least 1" in run.stderr
+    run = trepang("servo", "eval", "--episodes", "1", "--truth-detections", "--start-altitude", "-2")
+    assert run.returncode == 2 and "--start-altitude" in run.stderr
+
+
 def test_help_explains_the_commands():
     run = trepang("servo", "tune", "--help", timeout=60)
     assert run.returncode == 0 and "PSO" in run.stdout and "--population" in run.stdout

@@ -17,6 +17,17 @@ def test_fixed_rules_capture_an_organism_with_currents_and_pushes():
     assert episode_fitness(result) > 2.0
 
 
+def test_an_episode_of_three_captures_searches_between_them():
+    """--captures 3: after each capture the servo climbs, searches and acquires the next one;
+    success and the time refer to the third."""
+    result = run_episode(0, FuzzyPolicy(fixed_rules()), EpisodeSettings(max_time_s=120.0, captures=3,
+                                                                        start_altitude_m=3.5))
+    assert result.success and result.captures == 3 and len(result.capture_times_s) == 3
+    assert result.time_to_capture_s == result.capture_times_s[-1]
+    assert result.capture_times_s == sorted(result.capture_times_s)
+    assert result.phases.get("search", 0) > 0
+
+
 def test_same_seed_same_episode():
     a = run_episode(1, FuzzyPolicy(fixed_rules()), EpisodeSettings(max_time_s=15.0))
     b = run_episode(1, FuzzyPolicy(fixed_rules()), EpisodeSettings(max_time_s=15.0))
