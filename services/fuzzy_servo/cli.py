@@ -114,7 +114,7 @@ def _policies(names: list[str], rules_path: Path | None):
     return makers
 
 
-def format_table(summaries: dict[str, dict], detections: str, max_time_s: float = 60.0, captures: int = 1) -> str:
+def format_table(summaries: dict[str, dict], detections: str, max_time_s: float, captures: int) -> str:
     def f(v, fmt):
         return "-" if v is None else format(v, fmt)
 

@@ -178,6 +178,11 @@ class ServoConfig:
     class_size_m: dict = field(default_factory=lambda: dict(CLASS_SIZE_M))
     focal_px: float | None = None
 
+    def capture_depth(self, floor_m: float) -> float:
+        """The depth sensor's reading with the pipe mouth ``mouth_clearance_m`` above a seabed at
+        ``floor_m`` (eq. 8's ``z_d``)."""
+        return floor_m - self.mouth_clearance_m - self.mouth_below_center_m
+
     def focal(self) -> float:
         return self.focal_px or (self.grid.width / 2.0) / math.tan(math.radians(40.0))
 
@@ -469,8 +474,7 @@ class CaptureController:
         floor = self.seabed.estimate(self.config.seabed_min_samples)
         if floor is None or vehicle.depth_m is None:
             return None
-        cfg = self.config
-        return (floor - cfg.mouth_clearance_m - cfg.mouth_below_center_m) - vehicle.depth_m
+        return self.config.capture_depth(floor) - vehicle.depth_m
 
     def _select(self, boxes: list[Box]) -> Box | None:
         grid = self.config.grid
@@ -683,27 +687,27 @@ class CaptureController:
             return self._search(now_s, vehicle)
         return self._out(NEUTRAL, True, seen)
 
-    def search_depth(self) -> float | None:
-        """The depth the search holds: ``rise_m`` above the capture depth once the seabed is
-        estimated (the altitude at which organisms are detectable), the cruise depth before."""
-        cfg = self.config
-        floor = self.seabed.estimate(cfg.seabed_min_samples)
-        if floor is None:
+    def search_depth(self, floor_m: float | None) -> float | None:
+        """The depth the search holds over the seabed estimate ``floor_m``: ``rise_m`` above the
+        capture depth (the altitude at which organisms are detectable), the cruise depth while
+        the seabed is unknown (``None``)."""
+        if floor_m is None:
             return self.cruise_depth
-        return floor - cfg.mouth_clearance_m - cfg.mouth_below_center_m - cfg.rise_m
+        return self.config.capture_depth(floor_m) - self.config.rise_m
 
     def search_leg_s(self) -> float:
         cfg = self.config
         return min(cfg.search_leg_max_s, cfg.search_leg_s + cfg.search_leg_growth_s * self.search_legs)
 
     def _search(self, now_s: float, vehicle: VehicleView) -> ServoOutput:
-        """Hold the search depth (:meth:`search_depth`), then an expanding pattern: forward
+        """Hold the search depth (:meth:`search_depth`) and fly an expanding pattern: forward
         legs that grow by ``search_leg_growth_s`` and turns of ``search_turn_deg`` measured on
         the heading from telemetry."""
         cfg = self.config
         heave = 0.0
-        search_depth = self.search_depth()
-        seabed_known = self.seabed.estimate(cfg.seabed_min_samples) is not None
+        floor = self.seabed.estimate(cfg.seabed_min_samples)
+        search_depth = self.search_depth(floor)
+        seabed_known = floor is not None
         if vehicle.depth_m is not None and search_depth is not None:
             err = vehicle.depth_m - search_depth
             if err > 0.15:

@@ -220,11 +220,11 @@ def test_after_a_capture_the_search_holds_rise_m_above_the_capture_depth_not_the
     the search climbs only rise_m above the capture depth, and sinks back there if above it."""
     c = CaptureController(FuzzyPolicy(fixed_rules()), ServoConfig())
     c.enable(0.0, VehicleView(2.0, 90.0, 0.0))
-    assert c.search_depth() == pytest.approx(2.0)                  # no seabed yet: the cruise depth
+    assert c.search_depth(c.seabed.estimate(8)) == pytest.approx(2.0)     # no seabed yet: the cruise depth
     c.seabed.touch(5.5)
     cfg = c.config
     capture_depth = 5.5 - cfg.mouth_clearance_m - cfg.mouth_below_center_m
-    assert c.search_depth() == pytest.approx(capture_depth - cfg.rise_m)
+    assert c.search_depth(c.seabed.estimate(8)) == pytest.approx(capture_depth - cfg.rise_m)
     clock = Clock(c)
     assert clock.frame([], vehicle=VehicleView(capture_depth, 90.0, 0.0)).axes[2] > 0.3     # climbs
     assert clock.frame([], vehicle=VehicleView(capture_depth - cfg.rise_m, 90.0, 0.0)).axes[2] == 0.0  # holds
