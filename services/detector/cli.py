@@ -36,7 +36,12 @@ def _eval(args: argparse.Namespace) -> int:
         print(f"detector eval: {exc}", file=sys.stderr)
         return 2
     print(markdown_tables(result, result["arch"]))
-    print(f"counting error (eq. 24): {result['counting']['error']:.4f}; report in {out}/report.md")
+    print(f"counting error (eq. 24, boxes per frame): {result['counting']['error']:.4f}")
+    online = result.get("counting_online")
+    if online:
+        print(f"online counting error (eq. 24, distinct organisms tracked over the video): {online['error']:.4f} "
+              f"(counted {[int(x) for x in online['detected']]}, labelled {[int(x) for x in online['labelled']]})")
+    print(f"report in {out}/report.md")
     return 0
 
 
@@ -69,6 +74,8 @@ def _dataset(args: argparse.Namespace) -> int:
         argv += ["--min-contrast", str(args.min_contrast)]
     if args.close_fraction:
         argv += ["--close-fraction", str(args.close_fraction)]
+    if args.sequence:
+        argv += ["--sequence", "--fps", str(args.fps), "--speed", str(args.speed)]
     if args.overwrite:
         argv.append("--overwrite")
     return trepang(argv)
@@ -123,5 +130,10 @@ def register(sub) -> None:
                     help="objects rendered with less contrast (8-bit grey levels) are difficult (simulator default 10)")
     ds.add_argument("--close-fraction", type=float, default=0.0, metavar="F",
                     help="fraction of forward views close up, as the servo sees its target (default 0)")
+    ds.add_argument("--sequence", action="store_true",
+                    help="a video instead: consecutive frames of a survey cruise, all in the test split; `detector "
+                         "eval` on it adds the online counting error of distinct organisms (paper 002 eq. 24)")
+    ds.add_argument("--fps", type=float, default=10.0, help="with --sequence: frames per second (default 10)")
+    ds.add_argument("--speed", type=float, default=0.3, metavar="M_S", help="with --sequence: cruise speed (m/s)")
     ds.add_argument("--overwrite", action="store_true")
     ds.set_defaults(func=_dataset)

@@ -48,6 +48,9 @@ class Annotation:
     boxes: np.ndarray            # float32 [N, 4], x_min y_min x_max y_max, 0-based end-exclusive
     labels: np.ndarray           # int64 [N], index into the class list
     difficult: np.ndarray        # bool [N]
+    # int64 [N]: the organism's identity where the annotation has one (the simulator writes
+    # <object_id>; the same organism keeps it from frame to frame of a sequence), else -1
+    object_ids: np.ndarray | None = None
 
 
 def parse_voc_xml(path: Path, classes: tuple[str, ...] | list[str],
@@ -64,7 +67,7 @@ def parse_voc_xml(path: Path, classes: tuple[str, ...] | list[str],
         height = int(float(size.findtext("height"))) if size is not None else 0
     except (TypeError, ValueError) as exc:
         raise DatasetError(f"{path}: bad <size>: {exc}") from exc
-    boxes, labels, difficult = [], [], []
+    boxes, labels, difficult, object_ids = [], [], [], []
     for obj in root.iter("object"):
         name = obj.findtext("name") or ""
         label = map_name(name, classes)
@@ -83,9 +86,13 @@ def parse_voc_xml(path: Path, classes: tuple[str, ...] | list[str],
         boxes.append([xmin - 1.0, ymin - 1.0, xmax, ymax])
         labels.append(list(classes).index(label))
         difficult.append((obj.findtext("difficult") or "0").strip() == "1")
+        try:
+            object_ids.append(int(obj.findtext("object_id") or -1))
+        except ValueError:
+            object_ids.append(-1)      # an identity we cannot read is no identity, not an error
     return Annotation(image_id, width, height,
                       np.asarray(boxes, np.float32).reshape(-1, 4),
-                      np.asarray(labels, np.int64), np.asarray(difficult, bool))
+                      np.asarray(labels, np.int64), np.asarray(difficult, bool), np.asarray(object_ids, np.int64))
 
 
 def write_voc_xml(path: Path, image_id: str, width: int, height: int,

@@ -3,8 +3,8 @@
 The report (a folder) holds:
 
 * ``report.md`` — Table 1 (mAP and AP per class at IoU 0.5 / 0.7), Table 2
-  (mAP by object size), the URPC counting error (eq. 24) over the split taken
-  as a video sequence in file order, and the speed measured while evaluating;
+  (mAP by object size), the URPC counting error (eq. 24) and the speed measured
+  while evaluating;
 * ``pr_curve.png`` — precision-recall curves per class at IoU 0.5 and 0.7;
 * ``examples.png`` — a page of example frames, ground truth green, detections
   coloured by class;
@@ -22,9 +22,21 @@ from typing import Sequence
 import numpy as np
 
 from services.detector.data import VOCDataset
-from services.detector.metrics import ImageDet, ImageGT, counting_error, evaluate, sequence_counts
+from services.detector.metrics import (ImageDet, ImageGT, count_tracks, counting_error, distinct_organisms, evaluate,
+                                       sequence_counts)
 
 COUNT_SCORE_THRESHOLD = 0.5
+
+
+def is_sequence(data: Path) -> bool:
+    """Whether a VOC folder is a video (``trepang detector dataset --sequence`` marks it in
+    dataset.json): then its frames are in time order and its boxes carry organism identities,
+    and eq. 24 counts organisms, not boxes."""
+    meta = Path(data) / "dataset.json"
+    try:
+        return "sequence" in json.loads(meta.read_text())
+    except (OSError, ValueError, TypeError):
+        return False
 
 
 def detect_dataset(predict_batch, dataset: VOCDataset, batch_size: int = 1, progress: bool = True
@@ -39,8 +51,8 @@ def detect_dataset(predict_batch, dataset: VOCDataset, batch_size: int = 1, prog
         chunk = indices[start:start + batch_size]
         samples = [dataset[i] for i in chunk]
         preds = predict_batch([s.image for s in samples])
-        for s, p in zip(samples, preds):
-            gts.append(ImageGT(s.boxes, s.labels, s.difficult))
+        for i, s, p in zip(chunk, samples, preds):
+            gts.append(ImageGT(s.boxes, s.labels, s.difficult, dataset.annotations[i].object_ids))
             dets.append(ImageDet(p.boxes, p.scores, p.labels))
             latencies.append(p.latency_ms / len(chunk))
         bar.update(len(chunk))
@@ -49,9 +61,22 @@ def detect_dataset(predict_batch, dataset: VOCDataset, batch_size: int = 1, prog
 
 
 def summarize(gts: Sequence[ImageGT], dets: Sequence[ImageDet], classes: Sequence[str],
-              latencies: Sequence[float] = (), count_threshold: float = COUNT_SCORE_THRESHOLD) -> dict:
+              latencies: Sequence[float] = (), count_threshold: float = COUNT_SCORE_THRESHOLD,
+              sequence: bool = False) -> dict:
+    """The metrics. Eq. 24 two ways: ``counting`` sums boxes per frame (any split; on
+    independent stills it is the only reading there is), and for a video (``sequence``)
+    ``counting_online`` counts distinct organisms: g_i from the labels' identities
+    (:func:`distinct_organisms`), t_i by tracking the detections (:func:`count_tracks`), which
+    is what the paper's online contest (Table 3: 9 urchins found of 14) counted."""
     result = evaluate(gts, dets, classes)
     n = len(classes)
+    if sequence:
+        g_online = distinct_organisms(gts, n)
+        t_online = count_tracks([(d.boxes[d.scores >= count_threshold], d.labels[d.scores >= count_threshold])
+                                 for d in dets], n)
+        result["counting_online"] = {"detected": t_online.tolist(), "labelled": g_online.tolist(),
+                                     "score_threshold": count_threshold,
+                                     "error": counting_error(t_online, g_online) if g_online.sum() > 0 else float("nan")}
     t = sequence_counts([d.labels[d.scores >= count_threshold] for d in dets], n)
     g = sequence_counts([np.asarray(gt.labels)[~np.asarray(gt.difficult, bool)] if gt.difficult is not None
                          else gt.labels for gt in gts], n)
@@ -147,8 +172,14 @@ def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | N
             "Object sizes: small area < 28^2 px, medium 28^2-49^2, large >= 49^2 (original frame pixels); "
             f"ground-truth objects per bin at IoU 0.5: {result['iou']['0.5']['size_n_gt']}.", "",
             f"URPC counting error (eq. 24, equal weights, detections with score >= {count['score_threshold']}, "
-            f"counted per frame over the split in order): **{count['error']:.4f}** "
+            f"boxes counted per frame over the split): **{count['error']:.4f}** "
             f"(detected {count['detected']}, labelled {count['labelled']}).", ""]
+    online = result.get("counting_online")
+    if online:
+        text += [f"On this video sequence, organisms counted online (eq. 24 as the paper's contest, Table 3: each "
+                 f"organism once, detections tracked from frame to frame, a track counted at its third detection): "
+                 f"**{online['error']:.4f}** (counted {online['detected']}, distinct organisms labelled "
+                 f"{online['labelled']}; classes {', '.join(result['classes'])}).", ""]
     if lat:
         text.append(f"Inference latency while evaluating: mean {lat['mean']:.1f} ms, p50 {lat['p50']:.1f} ms, "
                     f"p99 {lat['p99']:.1f} ms per image.")
@@ -172,7 +203,7 @@ def run_eval(model_path: Path, data: Path, split: str = "test", device: str = "a
         dataset.ids, dataset.annotations = dataset.ids[:limit], dataset.annotations[:limit]
     start = time.perf_counter()
     gts, dets, latencies = detect_dataset(detector.predict_batch, dataset, batch_size, progress)
-    result = summarize(gts, dets, detector.classes, latencies)
+    result = summarize(gts, dets, detector.classes, latencies, sequence=is_sequence(data))
     result["model"] = str(model_path)
     result["arch"] = detector.cfg.arch
     result["data"] = str(data)

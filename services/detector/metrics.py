@@ -63,6 +63,7 @@ class ImageGT:
     boxes: np.ndarray
     labels: np.ndarray
     difficult: np.ndarray | None = None
+    object_ids: np.ndarray | None = None    # identities in a video sequence (-1: none)
 
 
 @dataclass
@@ -206,4 +207,107 @@ def sequence_counts(per_frame_labels: Sequence[Sequence[int]], n_classes: int) -
     for labels in per_frame_labels:
         for label in labels:
             counts[int(label)] += 1
+    return counts
+
+
+def distinct_organisms(gts: Sequence[ImageGT], n_classes: int) -> np.ndarray:
+    """Eq. 24's g_i on a video sequence: how many distinct organisms of each class were seen,
+    each counted once however many frames it is in. An organism counts if it is labelled and
+    not ``difficult`` in at least one frame (what a person watching the video could count);
+    boxes without an identity (-1) cannot be counted this way and are left out."""
+    first_label: dict[int, int] = {}
+    for gt in gts:
+        if gt.object_ids is None:
+            continue
+        hard = np.zeros(len(gt.labels), bool) if gt.difficult is None else np.asarray(gt.difficult, bool)
+        for oid, label, h in zip(np.asarray(gt.object_ids), np.asarray(gt.labels), hard):
+            if oid >= 0 and not h:
+                first_label.setdefault(int(oid), int(label))
+    counts = np.zeros(n_classes)
+    for label in first_label.values():
+        counts[label] += 1
+    return counts
+
+
+@dataclass
+class _Track:
+    label: int
+    box: np.ndarray                      # last box (or its prediction while coasting)
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    hits: int = 1
+    missed: int = 0
+    counted: bool = False
+
+
+def track_affinity(predicted: np.ndarray, boxes: np.ndarray, iou_threshold: float = 0.3,
+                   gate: float = 1.5) -> np.ndarray:
+    """How well each detection continues each track [tracks, detections], 0 = not at all.
+    Overlap with the track's predicted box first (IoU >= ``iou_threshold``: affinity 0.3-1).
+    A small organism moves further than its own size between frames while the vehicle turns
+    (11 px a frame for a 13x7 px urchin in the simulator's cruise), so a track without a
+    velocity yet would never overlap it: a detection whose centre lies within ``gate`` x the
+    track box's mean side of the prediction, at 1/4 to 4x its area, still continues it, with a
+    lower affinity (0-0.3, nearer is higher) so overlap always wins."""
+    predicted = np.asarray(predicted, np.float64).reshape(-1, 4)
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    iou = box_iou(predicted, boxes)
+    pc = (predicted[:, :2] + predicted[:, 2:]) / 2
+    dc = (boxes[:, :2] + boxes[:, 2:]) / 2
+    dist = np.linalg.norm(pc[:, None, :] - dc[None, :, :], axis=2)
+    side = np.sqrt(np.maximum(box_area(predicted), 1.0))[:, None]
+    ratio = box_area(boxes)[None, :] / np.maximum(box_area(predicted), 1.0)[:, None]
+    near = (dist <= gate * side) & (ratio >= 0.25) & (ratio <= 4.0)
+    close = np.where(near, 0.3 * (1.0 - dist / (gate * side)), 0.0)
+    return np.where(iou >= iou_threshold, iou, np.minimum(close, iou_threshold - 1e-6))
+
+
+def count_tracks(frames: Sequence[tuple[np.ndarray, np.ndarray]], n_classes: int, iou_threshold: float = 0.3,
+                 min_hits: int = 3, max_missed: int = 5) -> np.ndarray:
+    """Eq. 24's t_i on a video sequence: distinct organisms counted online by tracking the
+    detections from frame to frame, as a counting system on the vehicle must (it sees each
+    organism in tens of frames and has to count it once).
+
+    ``frames``: per frame, the detections' boxes [N, 4] and labels [N] (already thresholded by
+    score), in time order. Each track predicts its next box from its last one plus its
+    smoothed image velocity (the camera cruises, so organisms drift across the image); a
+    detection joins the track of the same class it continues best (greedy on
+    :func:`track_affinity`: overlap with the prediction, else a nearby centre), else it starts
+    a track. A track is counted once, when it has
+    ``min_hits`` detections (a single-frame false positive is not an organism); it is dropped
+    after ``max_missed`` frames without one, so an organism lost for longer and found again is
+    counted twice, as it would be online."""
+    tracks: list[_Track] = []
+    counts = np.zeros(n_classes)
+    for boxes, labels in frames:
+        boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+        labels = np.asarray(labels, np.int64).reshape(-1)
+        for t in tracks:
+            t.box = t.box + np.tile(t.velocity, 2)
+        taken = np.zeros(len(boxes), bool)
+        matched: set[int] = set()
+        if tracks and len(boxes):
+            affinity = track_affinity(np.stack([t.box for t in tracks]), boxes, iou_threshold)
+            same = np.array([t.label for t in tracks])[:, None] == labels[None, :]
+            affinity = np.where(same, affinity, 0.0)
+            for flat in np.argsort(-affinity, axis=None):
+                ti, di = np.unravel_index(flat, affinity.shape)
+                if affinity[ti, di] <= 0.0:
+                    break
+                if ti in matched or taken[di]:
+                    continue
+                t = tracks[ti]
+                shift = (boxes[di, :2] + boxes[di, 2:]) / 2 - (t.box[:2] + t.box[2:]) / 2
+                t.velocity = 0.5 * t.velocity + 0.5 * (t.velocity + shift)
+                t.box, t.hits, t.missed = boxes[di].copy(), t.hits + 1, 0
+                matched.add(ti)
+                taken[di] = True
+        for i, t in enumerate(tracks):
+            if i not in matched:
+                t.missed += 1
+        tracks = [t for t in tracks if t.missed <= max_missed]
+        tracks += [_Track(int(labels[i]), boxes[i].copy()) for i in np.flatnonzero(~taken)]
+        for t in tracks:
+            if not t.counted and t.hits >= min_hits:
+                t.counted = True
+                counts[t.label] += 1
     return counts

@@ -60,6 +60,10 @@ class TrainConfig:
     # before the features mean anything (the improved R-FCN reached 0.15 val mAP where the same
     # model without deformable convolution had 0.75). The CenterNet's "offset" head is not touched.
     offset_lr_scale: float = 1.0
+    # Exponential moving average of the weights (0 = off). With it on, validation, best.pt and
+    # the checkpoints' `state_dict` (what eval, export and the service load) are the average; the
+    # raw weights ride along as `train_state_dict` for --resume. See `WeightAverage`.
+    ema_decay: float = 0.0
     seed: int = 0
     eval_every: int = 5                # epochs
     eval_limit: int = 200              # validation images per periodic evaluation
@@ -249,6 +253,41 @@ def run_time_fraction(t0: float, max_minutes: float, world: int, device: torch.d
     return fraction
 
 
+class WeightAverage:
+    """Exponential moving average of a model's weights (Polyak averaging, as YOLOv5's ModelEMA
+    and the Mean Teacher use it): after each optimiser step, every float parameter and buffer
+    (batch-norm statistics included) becomes ``a = d a + (1 - d) w``, integer buffers (batch
+    norm's step counter) are copied. The decay ramps up as ``d_t = min(decay, (1 + t) / (10 + t))``
+    so that early updates are not dominated by the starting weights; ``decay`` 0.999 averages
+    over about the last thousand steps. Why: a small model trained on a few thousand images ends
+    its run with weights that still jump from step to step; the average sits between those
+    jumps and generalises better, at no cost at inference (the same network, other weights)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float, updates: int = 0) -> None:
+        import copy
+
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"ema_decay must lie in (0, 1), got {decay}")
+        self.decay, self.updates = decay, updates
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    def current_decay(self) -> float:
+        return min(self.decay, (1 + self.updates) / (10 + self.updates))
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        self.updates += 1
+        d = self.current_decay()
+        live = model.state_dict()
+        for name, avg in self.model.state_dict().items():
+            if avg.dtype.is_floating_point:
+                avg.mul_(d).add_(live[name].detach(), alpha=1.0 - d)
+            else:
+                avg.copy_(live[name])
+
+
 def parameter_groups(model: torch.nn.Module, arch: str, offset_lr_scale: float) -> list[dict]:
     """Optimiser groups: the R-FCN's deformable offset layers at ``offset_lr_scale`` x the rate."""
     trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
@@ -336,6 +375,7 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     use_amp = cfg.amp and device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     start_epoch, step, best, history = 0, 0, -1.0, []
+    average: WeightAverage | None = None
     out = Path(cfg.out)
     if init is not None and resume is not None:
         raise ValueError("give --resume (continue a run) or --init (new run from its weights), not both")
@@ -346,7 +386,12 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                   file=sys.stderr)
     if resume is not None:
         ckpt = load_checkpoint(resume, model_cfg.classes)
-        model.load_state_dict(float_state(ckpt))
+        raw = ckpt.get("train_state_dict")
+        # a checkpoint written with the average on holds the average as `state_dict`
+        model.load_state_dict(float_state({"state_dict": raw}) if raw is not None else float_state(ckpt))
+        if cfg.ema_decay and raw is not None:
+            average = WeightAverage(model, cfg.ema_decay, int(ckpt.get("ema_updates", 0)))
+            average.model.load_state_dict(float_state(ckpt))
         if "optimizer" in ckpt:
             optimizer.load_state_dict(ckpt["optimizer"])
         start_epoch, step = int(ckpt.get("epoch", 0)), int(ckpt.get("step", 0))
@@ -363,6 +408,10 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                 print(f"train: the validation set differs from the resumed run's ({', '.join(changed)}); "
                       "best.pt starts afresh", file=sys.stderr)
             best = -1.0
+    if cfg.ema_decay and average is None:
+        average = WeightAverage(model, cfg.ema_decay)
+    # what is validated and written as the checkpoint's detector
+    deployed = average.model if average is not None else model
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(
@@ -384,9 +433,11 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     last_eval: dict | None = None
 
     def checkpoint(path: Path, epoch_done: int, metrics: dict | None) -> None:
-        save_checkpoint(path, model, model_cfg, {
-            "epoch": epoch_done, "step": step, "best": best, "history": history, "train": asdict(cfg),
-            "optimizer": optimizer.state_dict(), "metrics": metrics or {}, "recipe": recipe})
+        extra = {"epoch": epoch_done, "step": step, "best": best, "history": history, "train": asdict(cfg),
+                 "optimizer": optimizer.state_dict(), "metrics": metrics or {}, "recipe": recipe}
+        if average is not None:
+            extra.update(train_state_dict=model.state_dict(), ema_updates=average.updates)
+        save_checkpoint(path, deployed, model_cfg, extra)
 
     for epoch in range(start_epoch, cfg.epochs):
         if sampler is not None:
@@ -412,6 +463,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             scaler.step(optimizer)
             scaler.update()
+            if average is not None:
+                average.update(model)
             step += 1
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
@@ -428,7 +481,7 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                   **{f"loss_{k}": v / n_batches for k, v in sums.items()}}
         final = stopped_early or epoch + 1 == cfg.epochs
         if rank == 0 and ((epoch + 1) % max(1, cfg.eval_every) == 0 or final):
-            last_eval = evaluate_model(model, model_cfg, val_voc, device)
+            last_eval = evaluate_model(deployed, model_cfg, val_voc, device)
             record["val_mAP50"] = last_eval["iou"]["0.5"]["mAP"]
             record["val_mAP70"] = last_eval["iou"]["0.7"]["mAP"]
             record["val_small50"] = last_eval["iou"]["0.5"]["size"]["small"]

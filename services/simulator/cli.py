@@ -67,4 +67,10 @@ def register(sub) -> None:
     ds.add_argument("--close-fraction", type=float, default=0.0, metavar="F",
                     help="fraction of forward views taken close up, as the servo sees its target in a "
                          "capture's last metre (camera 0.25-0.7 m above the sand; default 0)")
+    ds.add_argument("--sequence", action="store_true",
+                    help="render a video instead: --images consecutive frames of one scene as the vehicle cruises a "
+                         "lawnmower survey, all in the test split, for the online counting error (paper 002 eq. 24)")
+    ds.add_argument("--fps", type=float, default=10.0, help="with --sequence: frames per second (default 10)")
+    ds.add_argument("--speed", type=float, default=0.3, metavar="M_S",
+                    help="with --sequence: cruise speed in m/s (default 0.3)")
     ds.set_defaults(func=_run_dataset)

@@ -52,6 +52,11 @@ from services.simulator.vehicle import euler_to_quat, quat_to_rot
 # marked ``difficult`` (VOC: not trained on, ignored by the metric), as is one under 10 px.
 MIN_CONTRAST_LEVELS = 10.0
 MIN_EASY_SIDE_PX = 10
+# The cruise's survey legs (export_sequence): the forward camera sees ~3 m of seabed across at
+# 2 m, so legs 2.5 m apart showed organisms again on the next leg, which an online counter
+# without positions cannot tell from new ones (5 of 26 sea cucumbers counted twice when the
+# tracker ran on the labels themselves).
+SURVEY_LEG_SPACING_M = 4.0
 
 
 def difficult_flags(boxes: list[BoundingBox], contrast: list[float] | None = None,
@@ -125,13 +130,7 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
         raise ValueError("--images-per-scene must be at least 1")
     if not 0.0 <= close_fraction <= 1.0:
         raise ValueError(f"--close-fraction must be in [0, 1], got {close_fraction}")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"{out} exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise ValueError(f"{out} is not empty; choose another folder or pass --overwrite")
-    for sub in ("JPEGImages", "Annotations", "ImageSets/Main"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
+    out = _prepare_folder(Path(out), overwrite)
     root = np.random.SeedSequence([int(seed), 0x40A6F2F0])
     master = np.random.default_rng(root)
     counts = {label: 0 for label in LABELS}
@@ -196,16 +195,9 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
                 break
         cam, r_wc, centre, boxes, altitude, tilt, down = best
         time_s = float(view_rng.uniform(0, 100))
-        image = renderer.render(cam, r_wc, centre, time_s, float(centre[2]), style)
-        boxes = renderer.visible(boxes, min_gain=0.15)
-        contrast = renderer.box_contrast(boxes, cam, r_wc, centre, time_s, float(centre[2]), style)
-        difficult = difficult_flags(boxes, contrast, min_contrast)
         image_id = f"sim{seed}_{index:06d}"
-        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-        if not ok:
-            raise RuntimeError("JPEG encoding failed")
-        (out / "JPEGImages" / f"{image_id}.jpg").write_bytes(jpeg.tobytes())
-        (out / "Annotations" / f"{image_id}.xml").write_text(voc_xml(image_id, width, height, boxes, difficult))
+        boxes, contrast, difficult = _write_view(out, image_id, renderer, cam, r_wc, centre, boxes, time_s, style,
+                                                 min_contrast, jpeg_quality)
         for b in boxes:
             counts[b.label] += 1
         records.append({"id": image_id, "objects": len(boxes), "difficult": int(sum(difficult)),
@@ -222,9 +214,7 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
     parts = {"train": [ids[i] for i in order[:n_train]],
              "val": [ids[i] for i in order[n_train:n_train + n_val]],
              "test": [ids[i] for i in order[n_train + n_val:]]}
-    parts["trainval"] = parts["train"] + parts["val"]
-    for name, members in parts.items():
-        (out / "ImageSets" / "Main" / f"{name}.txt").write_text("".join(f"{m}\n" for m in sorted(members)))
+    _write_splits(out, parts)
     summary = {"format": "PASCAL VOC", "source": "Trepang simulator", "seed": seed, "images": len(ids),
                "min_contrast_levels": min_contrast,
                "classes": list(LABELS), "objects": counts, "split": {k: len(v) for k, v in parts.items()},
@@ -233,15 +223,175 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
     return summary
 
 
+def _prepare_folder(out: Path, overwrite: bool) -> Path:
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise ValueError(f"{out} is not empty; choose another folder or pass --overwrite")
+    for sub in ("JPEGImages", "Annotations", "ImageSets/Main"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _write_view(out: Path, image_id: str, renderer: Renderer, cam: Camera, r_wc: np.ndarray, centre: np.ndarray,
+                boxes: list[BoundingBox], time_s: float, style, min_contrast: float, jpeg_quality: int):
+    """Render one view, label it (visible boxes, contrast, ``difficult``) and write its JPEG and XML."""
+    width, height = cam.config.width, cam.config.height
+    image = renderer.render(cam, r_wc, centre, time_s, float(centre[2]), style)
+    boxes = renderer.visible(boxes, min_gain=0.15)
+    contrast = renderer.box_contrast(boxes, cam, r_wc, centre, time_s, float(centre[2]), style)
+    difficult = difficult_flags(boxes, contrast, min_contrast)
+    ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    (out / "JPEGImages" / f"{image_id}.jpg").write_bytes(jpeg.tobytes())
+    (out / "Annotations" / f"{image_id}.xml").write_text(voc_xml(image_id, width, height, boxes, difficult))
+    return boxes, contrast, difficult
+
+
+def _write_splits(out: Path, parts: dict[str, list[str]]) -> None:
+    parts = {**parts, "trainval": parts["train"] + parts["val"]}
+    for name, members in parts.items():
+        (out / "ImageSets" / "Main" / f"{name}.txt").write_text("".join(f"{m}\n" for m in sorted(members)))
+
+
+def lawnmower_path(distance_m: np.ndarray, half_extent_m: float, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """North/east positions and headings at the given distances along a survey pattern inside
+    the square ``[-half_extent, half_extent]^2``: legs along north, ``spacing`` apart in east,
+    joined by half-circle turns (radius spacing / 2) that reach the square's edge, as an ROV
+    pilot flies a transect survey. Past the last leg that fits, it flies back the way it came."""
+    reach = half_extent_m - spacing_m / 2.0              # where a leg ends and its turn begins
+    if reach <= 0:
+        raise ValueError(f"a survey {2 * half_extent_m} m across cannot have legs {spacing_m} m apart")
+    leg = 2.0 * reach
+    turn = math.pi * spacing_m / 2.0
+    n_legs = max(1, int((2.0 * half_extent_m) // spacing_m) + 1)
+    period = n_legs * leg + (n_legs - 1) * turn          # one pass, first leg to last
+    points = np.empty((len(distance_m), 2))
+    heading = np.empty(len(distance_m))
+    for i, d in enumerate(np.asarray(distance_m, float)):
+        d = d % (2.0 * period)
+        reverse = d >= period
+        d = 2.0 * period - d if reverse else d
+        k = min(int(d // (leg + turn)), n_legs - 1)
+        r = d - k * (leg + turn)
+        east0 = -half_extent_m + k * spacing_m
+        sign = 1.0 if k % 2 == 0 else -1.0               # even legs fly north, odd ones south
+        if r <= leg:
+            n, e, h = sign * (-reach + r), east0, 0.0 if sign > 0 else math.pi
+        else:                                            # the turn towards the next leg
+            a = (r - leg) / (spacing_m / 2.0)            # 0..pi
+            cn, ce = sign * reach, east0 + spacing_m / 2.0
+            n = cn + sign * (spacing_m / 2.0) * math.sin(a)
+            e = ce - (spacing_m / 2.0) * math.cos(a)
+            h = (0.0 if sign > 0 else math.pi) + a
+        if reverse:
+            h += math.pi
+        points[i] = (n, e)
+        heading[i] = math.atan2(math.sin(h), math.cos(h))
+    return points, heading
+
+
+def export_sequence(out: Path, frames: int, seed: int, fps: float = 10.0, speed_m_s: float = 0.3,
+                    jpeg_quality: int = 90, width: int = 640, height: int = 480, overwrite: bool = False,
+                    progress: bool = True, min_contrast: float = MIN_CONTRAST_LEVELS) -> dict:
+    """A video sequence for the URPC online counting error (paper 002 eq. 24, section V.B: "the
+    realization of recognition during vehicle cruising ... more robust during the vehicle moving
+    and shaking"): ``frames`` consecutive forward-camera frames at ``fps`` of one scene, the
+    vehicle cruising a lawnmower survey (:func:`lawnmower_path`, legs ``SURVEY_LEG_SPACING_M`` apart) at
+    ``speed_m_s``, at one altitude (1.0-1.6 m) and camera tilt (35-50 deg), with a slow sway in
+    roll, pitch and heave. One water style for the whole sequence; the marine snow and caustics
+    move with time. Every frame is in the test split, in time order; each box carries its
+    organism's ``object_id``, so the number of distinct organisms seen (eq. 24's g_i) is known.
+    ``dataset.json`` marks the folder as a sequence, which is how ``trepang detector eval``
+    knows to count organisms rather than boxes."""
+    from tqdm import tqdm
+
+    if frames < 1:
+        raise ValueError("--images must be at least 1")
+    if not (fps > 0 and math.isfinite(fps)):
+        raise ValueError(f"--fps must be positive, got {fps}")
+    if not (speed_m_s > 0 and math.isfinite(speed_m_s)):
+        raise ValueError(f"--speed must be positive, got {speed_m_s}")
+    out = _prepare_folder(Path(out), overwrite)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5E0_0E4CE]))
+    weights = rng.dirichlet((2.0, 2.0, 2.0)) * 0.6 + 0.4 / 3
+    # a 14 m cage, and turns 1.5 m short of its net (legs 2.75 m short): the camera looks ~2 m
+    # ahead, and an 8 m cage (the stills') had it staring at the net for a third of the cruise
+    config = SceneConfig(cage_size_m=14.0, floor_depth_m=float(rng.uniform(4.0, 8.0)),
+                         organism_density_per_m2=float(rng.uniform(0.5, 1.2)),
+                         class_weights=tuple(float(w) for w in weights), size_scale=float(rng.uniform(0.9, 1.2)),
+                         rock_density_per_m2=float(rng.uniform(0.3, 1.5)),
+                         shell_density_per_m2=float(rng.uniform(0.5, 3.0)),
+                         grass_density_per_m2=float(rng.uniform(0.0, 1.2)), patches=6)
+    scene = generate_scene(int(rng.integers(0, 2**31)), config, rng)
+    renderer = Renderer(scene, np.random.default_rng(rng.integers(0, 2**63)), np.random.default_rng(rng.integers(0, 2**63)))
+    # A survey is flown when it can be: the water style is drawn like the stills' but redrawn
+    # until the day is bright and the lamps strong (a dark-water seed gave a cruise in which a
+    # person could make out 18 organisms in 60 s, most boxes `difficult`).
+    style = random_style(rng)
+    while style.daylight[1] < 0.9 * 0.8 or style.lamp < 1.2:
+        style = random_style(rng)
+    visibility = min(6.0, 1.6 / max(style.beta[1], 1e-3))
+    altitude = float(rng.uniform(1.0, 1.6))
+    tilt = float(rng.uniform(35.0, 50.0))
+    cam = Camera(CameraConfig(width=width, height=height, tilt_deg=tilt, max_range_m=visibility))
+    sway_phase = rng.uniform(0, 2 * math.pi, 3)
+    times = np.arange(frames) / fps
+    points, headings = lawnmower_path(times * speed_m_s, scene.half_size - 1.5, SURVEY_LEG_SPACING_M)
+    counts = {label: 0 for label in LABELS}
+    records, ids = [], []
+    seen: dict[int, str] = {}
+    bar = tqdm(total=frames, desc="rendering the cruise", unit="frame", disable=not progress, file=sys.stderr)
+    for index, (t, (n, e), heading) in enumerate(zip(times, points, headings)):
+        # the hull rocks gently (a 4-6 s swell), as a cruising ROV's camera does
+        roll = 0.03 * math.sin(2 * math.pi * t / 5.0 + sway_phase[0])
+        pitch = 0.03 * math.sin(2 * math.pi * t / 4.0 + sway_phase[1])
+        heave = 0.05 * math.sin(2 * math.pi * t / 6.0 + sway_phase[2])
+        rot = quat_to_rot(euler_to_quat(roll, pitch, float(heading)))
+        position = np.array([n, e, scene.floor_depth_m - altitude + heave])
+        r_wc, centre = cam.pose(position, rot)
+        image_id = f"seq{seed}_{index:06d}"
+        boxes, contrast, difficult = _write_view(out, image_id, renderer, cam, r_wc, centre,
+                                                 cam.truth_boxes(scene, r_wc, centre), float(t), style,
+                                                 min_contrast, jpeg_quality)
+        for b, hard in zip(boxes, difficult):
+            counts[b.label] += 1
+            if not hard and b.object_id is not None:
+                seen[int(b.object_id)] = b.label
+        records.append({"id": image_id, "time_s": round(float(t), 3), "objects": len(boxes),
+                        "difficult": int(sum(difficult)), "contrast": [round(c, 1) for c in contrast],
+                        "north_m": round(float(n), 3), "east_m": round(float(e), 3),
+                        "heading_deg": round(math.degrees(heading), 1)})
+        ids.append(image_id)
+        bar.update(1)
+    bar.close()
+    parts = {"train": [], "val": [], "test": ids}
+    _write_splits(out, parts)
+    organisms = {label: sum(1 for v in seen.values() if v == label) for label in LABELS}
+    summary = {"format": "PASCAL VOC", "source": "Trepang simulator", "seed": seed, "images": len(ids),
+               "min_contrast_levels": min_contrast, "classes": list(LABELS), "objects": counts,
+               "split": {k: len(v) for k, v in parts.items()}, "width": width, "height": height,
+               "sequence": {"fps": fps, "speed_m_s": speed_m_s, "altitude_m": round(altitude, 3),
+                            "tilt_deg": round(tilt, 1), "floor_depth_m": round(scene.floor_depth_m, 2),
+                            "organisms_seen": organisms},
+               "records": records}
+    (out / "dataset.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
 def main(args: argparse.Namespace) -> int:
     import logging
 
     try:
-        split = _parse_split(args.split)
-        summary = export(Path(args.out), args.images, args.seed, split, args.images_per_scene, args.min_objects,
-                         args.jpeg_quality, overwrite=args.overwrite,
-                         min_contrast=MIN_CONTRAST_LEVELS if args.min_contrast is None else args.min_contrast,
-                         close_fraction=args.close_fraction)
+        min_contrast = MIN_CONTRAST_LEVELS if args.min_contrast is None else args.min_contrast
+        if getattr(args, "sequence", False):
+            summary = export_sequence(Path(args.out), args.images, args.seed, args.fps, args.speed,
+                                      args.jpeg_quality, overwrite=args.overwrite, min_contrast=min_contrast)
+        else:
+            summary = export(Path(args.out), args.images, args.seed, _parse_split(args.split), args.images_per_scene,
+                             args.min_objects, args.jpeg_quality, overwrite=args.overwrite,
+                             min_contrast=min_contrast, close_fraction=args.close_fraction)
     except (ValueError, OSError) as exc:
         print(f"trepang sim dataset: {exc}", file=sys.stderr)
         return 2
@@ -249,4 +399,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"wrote {summary['images']} images to {args.out}: " +
           ", ".join(f"{k} {v}" for k, v in summary["objects"].items()) +
           f"; split {summary['split']['train']}/{summary['split']['val']}/{summary['split']['test']}")
+    if "sequence" in summary:
+        seen = summary["sequence"]["organisms_seen"]
+        print(f"a {summary['images'] / summary['sequence']['fps']:.0f} s cruise (every frame in the test split, "
+              f"in time order); distinct organisms seen: " + ", ".join(f"{k} {v}" for k, v in seen.items()))
     return 0

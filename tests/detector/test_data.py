@@ -12,9 +12,9 @@ from tests.detector.voc_maker import make_voc
 URPC_XML = """<annotation><filename>000001.jpg</filename>
 <size><width>640</width><height>480</height><depth>3</depth></size>
 <object><name>holothurian</name><difficult>0</difficult><bndbox><xmin>11</xmin><ymin>21</ymin><xmax>40</xmax><ymax>60</ymax></bndbox></object>
-<object><name>echinus</name><difficult>1</difficult><bndbox><xmin>100</xmin><ymin>100</ymin><xmax>130</xmax><ymax>130</ymax></bndbox></object>
+<object><name>echinus</name><difficult>1</difficult><object_id>17</object_id><bndbox><xmin>100</xmin><ymin>100</ymin><xmax>130</xmax><ymax>130</ymax></bndbox></object>
 <object><name>starfish</name><bndbox><xmin>1</xmin><ymin>1</ymin><xmax>5</xmax><ymax>5</ymax></bndbox></object>
-<object><name>scallop</name><bndbox><xmin>200</xmin><ymin>200</ymin><xmax>249</xmax><ymax>249</ymax></bndbox></object>
+<object><name>scallop</name><object_id>not-a-number</object_id><bndbox><xmin>200</xmin><ymin>200</ymin><xmax>249</xmax><ymax>249</ymax></bndbox></object>
 </annotation>"""
 
 
@@ -25,6 +25,8 @@ def test_urpc_names_and_voc_coordinates(tmp_path):
     ann = parse_voc_xml(path, ("sea_cucumber", "sea_urchin", "scallop"), skipped)
     assert ann.labels.tolist() == [0, 1, 2]
     assert ann.difficult.tolist() == [False, True, False]
+    # the simulator's organism identity where there is one (URPC's files have none: -1)
+    assert ann.object_ids.tolist() == [-1, 17, -1]
     # 1-based inclusive xmin=11..xmax=40 is 30 pixels wide: 0-based [10, 40)
     assert ann.boxes[0].tolist() == [10.0, 20.0, 40.0, 60.0]
     assert ann.boxes[2, 2] - ann.boxes[2, 0] == 50.0

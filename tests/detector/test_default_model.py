@@ -76,3 +76,29 @@ def test_the_served_model_detects_exactly_what_the_trained_one_does(tmp_path):
     low = det.predict(corner)
     assert len(usual.scores) < 100, len(usual.scores)
     assert len(low.scores) > len(usual.scores) and low.scores.min() < cfg.score_threshold
+
+
+def test_eval_on_a_cruise_video_counts_each_organism_once(tmp_path, capsys):
+    """eq. 24 as the paper's online contest: on a `--sequence` video, organisms are counted
+    once each (tracked), not once per frame."""
+    import json
+
+    from shared.cli import main as trepang
+
+    root = tmp_path / "cruise"
+    assert trepang(["detector", "dataset", "--out", str(root), "--images", "60", "--seed", "7", "--sequence"]) == 0
+    capsys.readouterr()
+    assert trepang(["detector", "eval", "--model", str(DEFAULT_MODEL), "--data", str(root), "--report",
+                    str(tmp_path / "report"), "--json", str(tmp_path / "m.json"), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "online counting error" in printed
+    metrics = json.loads((tmp_path / "m.json").read_text())
+    seen = json.loads((root / "dataset.json").read_text())["sequence"]["organisms_seen"]
+    online = metrics["counting_online"]
+    assert online["labelled"] == [seen[c] for c in metrics["classes"]]
+    assert sum(online["labelled"]) >= 5
+    # organisms are in view for tens of frames: counted once each, the totals are far below the
+    # per-frame box counts, and a working detector finds some of them
+    assert 0 < sum(online["detected"]) < sum(metrics["counting"]["detected"]) / 5
+    assert online["error"] >= 0
+    assert "counted online" in (tmp_path / "report" / "report.md").read_text()

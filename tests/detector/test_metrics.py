@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from services.detector.metrics import (SIZE_BINS, ImageDet, ImageGT, average_precision, box_iou, counting_error,
-                                       evaluate, sequence_counts, voc_ap)
+from services.detector.metrics import (SIZE_BINS, ImageDet, ImageGT, average_precision, box_iou, count_tracks,
+                                       counting_error, distinct_organisms, evaluate, sequence_counts, voc_ap)
 
 
 def test_iou_of_half_overlapping_boxes():
@@ -75,3 +75,37 @@ def test_counting_error_eq24():
     with pytest.raises(ValueError):
         counting_error([1, 2, 3], [1, 2, 3], [0.5, 0.5, 0.5])
     assert sequence_counts([[0, 0, 2], [1], []], 3).tolist() == [2, 1, 1]
+
+
+def _box(x, y, size=10):
+    return [x, y, x + size, y + size]
+
+
+def test_online_counting_counts_each_tracked_organism_once():
+    frames = []
+    for f in range(12):
+        boxes, labels = [], []
+        boxes.append(_box(10 + 4 * f, 20)); labels.append(0)            # drifts right, seen throughout
+        if f not in (5, 6):                                               # lost for 2 frames: the same track
+            boxes.append(_box(10 + 3 * f, 80)); labels.append(1)
+        if f < 3 or f >= 9:                                               # lost for 6 frames: a new track
+            boxes.append(_box(200, 50 + 2 * f)); labels.append(2)
+        if f in (4, 5):                                                   # a two-frame false positive
+            boxes.append(_box(300, 300)); labels.append(0)
+        boxes.append(_box(400 + 11 * f, 200)); labels.append(1)          # 11 px a frame: faster than its size
+        frames.append((np.array(boxes, float), np.array(labels)))
+    # one cucumber (the false positive never reaches 3 detections), two urchins, and the scallop
+    # twice: lost for longer than max_missed, online it is another organism
+    assert count_tracks(frames, 3, min_hits=3, max_missed=5).tolist() == [1, 2, 2]
+    assert count_tracks(frames, 3, min_hits=3, max_missed=6).tolist() == [1, 2, 1]
+    # another class at the same place is another organism
+    relabelled = [(np.array([_box(50, 50)], float), np.array([0 if f < 3 else 1])) for f in range(6)]
+    assert count_tracks(relabelled, 3).tolist() == [1, 1, 0]
+
+
+def test_distinct_organisms_come_from_identities_seen_at_least_once_clearly():
+    gts = [ImageGT(np.zeros((3, 4)), np.array([0, 1, 2]), np.array([False, True, False]), np.array([7, 8, -1])),
+           ImageGT(np.zeros((2, 4)), np.array([0, 1]), np.array([False, True]), np.array([7, 8])),
+           ImageGT(np.zeros((2, 4)), np.array([1, 2]), np.array([False, False]), np.array([9, 10]))]
+    # 7 counted once; 8 only ever difficult; -1 has no identity; 9 and 10 once each
+    assert distinct_organisms(gts, 3).tolist() == [1, 1, 1]

@@ -22,6 +22,7 @@ def test_small_model_overfits_ten_images(tiny_run, tiny_voc, tmp_path):
     saved = json.loads((tmp_path / "m.json").read_text())
     assert saved["iou"]["0.5"]["mAP"] == result["iou"]["0.5"]["mAP"]
     assert saved["counting"]["error"] >= 0
+    assert "counting_online" not in saved          # stills are no video: boxes per frame only
 
 
 def test_checkpoint_carries_config_classes_and_normalisation(tiny_model):
@@ -184,3 +185,49 @@ def test_init_grows_a_box_branch_and_a_residual_block_that_start_as_the_same_det
         init_weights(build_model(shallower), tiny_model, shallower.classes)
     with pytest.raises(ValueError, match="not both"):
         train(grown_cfg, cfg, resume=tiny_model, progress=False, init=tiny_model)
+
+
+def test_weight_average_follows_the_decay_and_copies_integer_buffers():
+    from services.detector.train import WeightAverage
+
+    model = torch.nn.Sequential(torch.nn.Linear(2, 1, bias=False), torch.nn.BatchNorm1d(1))
+    with torch.no_grad():
+        model[0].weight.fill_(1.0)
+    average = WeightAverage(model, decay=0.5)
+    with torch.no_grad():
+        model[0].weight.fill_(3.0)
+        model[1].num_batches_tracked.fill_(7)
+    average.update(model)            # first update: d = min(0.5, 2 / 11) = 2/11
+    d = 2 / 11
+    assert torch.allclose(average.model[0].weight, torch.full((1, 2), d * 1.0 + (1 - d) * 3.0))
+    assert int(average.model[1].num_batches_tracked) == 7
+    for _ in range(50):
+        average.update(model)
+    assert average.current_decay() == 0.5
+    assert torch.allclose(average.model[0].weight, torch.full((1, 2), 3.0), atol=1e-6)
+    assert not any(p.requires_grad for p in average.model.parameters())
+    try:
+        WeightAverage(model, decay=1.0)
+    except ValueError as exc:
+        assert "ema_decay" in str(exc)
+    else:
+        raise AssertionError("a decay of 1 (weights that never move) was accepted")
+
+
+def test_training_with_a_weight_average_ships_the_average_and_resumes_both(tiny_voc, tmp_path):
+    torch.manual_seed(0)
+    model = ModelConfig(arch="centernet", input_scale=0.5, widths=[8, 8, 16, 16], blocks=[0, 0, 0],
+                        head_channels=8)
+    cfg = TrainConfig(data=str(tiny_voc), out=str(tmp_path), epochs=2, batch_size=5, eval_every=1,
+                      ema_decay=0.9, lr=1e-2)
+    train(model, cfg, progress=False)
+    ckpt = load_checkpoint(tmp_path / "last.pt")
+    assert ckpt["ema_updates"] == 4
+    average, raw = ckpt["state_dict"], ckpt["train_state_dict"]
+    assert set(average) == set(raw)
+    # the average lags the raw weights: it is another set of weights, and it is what loads
+    assert any(not torch.equal(average[k], raw[k]) for k in average if average[k].is_floating_point())
+    assert Detector(tmp_path / "last.pt", "cpu").classes == model.classes
+    cfg.epochs = 3
+    train(model, cfg, resume=tmp_path / "last.pt", progress=False)
+    assert load_checkpoint(tmp_path / "last.pt")["ema_updates"] == 6

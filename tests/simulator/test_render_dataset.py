@@ -242,3 +242,59 @@ def test_an_organism_under_the_lamp_at_30_cm_is_not_lost_in_a_white_spot():
     blown = (image.min(axis=2) >= 250).mean()
     assert blown < 0.02, f"{blown:.1%} of the image is white"              # 31 % without the knee
     assert object_id in [b.object_id for b in boxes]
+
+
+def test_lawnmower_path_is_continuous_and_turns_between_legs():
+    from services.simulator.dataset import lawnmower_path
+
+    distance = np.arange(0.0, 30.0, 0.03)      # one pass (37.8 m) without the turn back
+    points, heading = lawnmower_path(distance, 4.5, 2.5)
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    assert steps.max() < 0.031 and steps.min() > 0.02          # no jumps, no stops
+    assert np.all(np.abs(points) <= 4.5 + 1e-9)                # inside the surveyed square
+    # the first leg flies north along the west edge, the second south 2.5 m east of it
+    assert np.allclose(points[0], [-3.25, -4.5]) and abs(heading[0]) < 1e-9
+    assert points[:, 0].max() == pytest.approx(4.5, abs=1e-3)  # the turn reaches the edge
+    second_leg = distance > 6.5 + np.pi * 1.25 + 0.1
+    first_of_second = np.flatnonzero(second_leg)[0]
+    assert points[first_of_second, 1] == pytest.approx(-2.0) and abs(abs(heading[first_of_second]) - np.pi) < 1e-6
+
+
+def test_a_cruise_sequence_is_a_video_with_organism_identities(tmp_path):
+    """--sequence: consecutive frames in time order, all in the test split, the same organism
+    keeping its id as it drifts across the image, and the distinct organisms in dataset.json."""
+    out = tmp_path / "cruise"
+    result = subprocess.run([sys.executable, "-m", "shared.cli", "sim", "dataset", "--out", str(out), "--images", "40",
+                             "--seed", "4", "--sequence", "--fps", "10"], cwd=REPO, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "distinct organisms seen" in result.stdout
+    test_ids = (out / "ImageSets" / "Main" / "test.txt").read_text().split()
+    assert test_ids == [f"seq4_{i:06d}" for i in range(40)]
+    assert (out / "ImageSets" / "Main" / "train.txt").read_text() == ""
+    summary = json.loads((out / "dataset.json").read_text())
+    assert summary["sequence"]["fps"] == 10.0
+    times = [r["time_s"] for r in summary["records"]]
+    assert times == pytest.approx([i / 10 for i in range(40)])
+    moved = [np.hypot(b["north_m"] - a["north_m"], b["east_m"] - a["east_m"])
+             for a, b in zip(summary["records"], summary["records"][1:])]
+    assert max(moved) == pytest.approx(0.03, abs=0.002)       # 0.3 m/s at 10 fps
+    tracks: dict[int, list[tuple[int, list[int]]]] = {}
+    easy: dict[int, str] = {}
+    for i, image_id in enumerate(test_ids):
+        for obj in ET.parse(out / "Annotations" / f"{image_id}.xml").getroot().findall("object"):
+            oid = int(obj.findtext("object_id"))
+            tracks.setdefault(oid, []).append((i, [int(obj.find("bndbox").findtext(k)) for k in ("xmin", "ymin")]))
+            if obj.findtext("difficult") == "0":
+                easy[oid] = obj.findtext("name")
+    assert len(tracks) >= 3
+    longest = max(tracks.values(), key=len)
+    assert len(longest) >= 10                                  # seen in many frames, under one id
+    jumps = [np.hypot(b[1][0] - a[1][0], b[1][1] - a[1][1]) for a, b in zip(longest, longest[1:]) if b[0] == a[0] + 1]
+    assert max(jumps) < 25                                     # it drifts, it does not teleport
+    seen = summary["sequence"]["organisms_seen"]
+    assert sum(seen.values()) == len(easy)
+    bad = subprocess.run([sys.executable, "-m", "shared.cli", "sim", "dataset", "--out", str(tmp_path / "bad"),
+                          "--images", "5", "--sequence", "--fps", "0"], cwd=REPO, capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and "--fps" in bad.stderr
