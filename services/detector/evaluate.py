@@ -22,10 +22,18 @@ from typing import Sequence
 import numpy as np
 
 from services.detector.data import VOCDataset
-from services.detector.metrics import (ImageDet, ImageGT, count_tracks, counting_error, distinct_organisms, evaluate,
-                                       sequence_counts)
+from services.detector.metrics import (ImageDet, ImageGT, count_tracks_history, counting_error,
+                                       distinct_organisms_history, evaluate, sequence_counts)
 
 COUNT_SCORE_THRESHOLD = 0.5
+
+
+def _sequence_fps(dataset: VOCDataset | None) -> float:
+    """The video's frame rate from its dataset.json (1.0, i.e. frames, if unknown)."""
+    try:
+        return float(json.loads((Path(dataset.root) / "dataset.json").read_text())["sequence"]["fps"])
+    except (AttributeError, OSError, ValueError, TypeError, KeyError):
+        return 1.0
 
 
 def is_sequence(data: Path) -> bool:
@@ -70,13 +78,17 @@ def summarize(gts: Sequence[ImageGT], dets: Sequence[ImageDet], classes: Sequenc
     is what the paper's online contest (Table 3: 9 urchins found of 14) counted."""
     result = evaluate(gts, dets, classes)
     n = len(classes)
-    if sequence:
-        g_online = distinct_organisms(gts, n)
-        t_online = count_tracks([(d.boxes[d.scores >= count_threshold], d.labels[d.scores >= count_threshold])
-                                 for d in dets], n)
+    if sequence and len(gts):
+        g_run = distinct_organisms_history(gts, n)
+        t_run = count_tracks_history([(d.boxes[d.scores >= count_threshold], d.labels[d.scores >= count_threshold])
+                                      for d in dets], n)
+        g_online, t_online = g_run[-1], t_run[-1]
         result["counting_online"] = {"detected": t_online.tolist(), "labelled": g_online.tolist(),
                                      "score_threshold": count_threshold,
-                                     "error": counting_error(t_online, g_online) if g_online.sum() > 0 else float("nan")}
+                                     "error": counting_error(t_online, g_online) if g_online.sum() > 0 else float("nan"),
+                                     # running counts after each frame, for the report's plot
+                                     "detected_by_frame": t_run.astype(int).tolist(),
+                                     "labelled_by_frame": g_run.astype(int).tolist()}
     t = sequence_counts([d.labels[d.scores >= count_threshold] for d in dets], n)
     g = sequence_counts([np.asarray(gt.labels)[~np.asarray(gt.difficult, bool)] if gt.difficult is not None
                          else gt.labels for gt in gts], n)
@@ -164,6 +176,23 @@ def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | N
         fig.tight_layout()
         fig.savefig(out_dir / "examples.png", dpi=80)
         plt.close(fig)
+    online = result.get("counting_online")
+    if online and online.get("detected_by_frame"):
+        fps = _sequence_fps(dataset)
+        t_run, g_run = np.asarray(online["detected_by_frame"]), np.asarray(online["labelled_by_frame"])
+        time_axis = np.arange(len(t_run)) / fps
+        fig, ax = plt.subplots(figsize=(8, 4))
+        for c, cls in enumerate(result["classes"]):
+            line, = ax.plot(time_axis, g_run[:, c], ls="--", lw=1.2, label=f"{cls}: labelled")
+            ax.plot(time_axis, t_run[:, c], color=line.get_color(), lw=1.8, label=f"{cls}: counted online")
+        ax.set_xlabel("time in the video (s)" if fps != 1.0 else "frame")
+        ax.set_ylabel("organisms so far")
+        ax.set_title(f"online count (eq. 24 error {online['error']:.3f}): distinct organisms, tracked")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, ncol=2)
+        fig.tight_layout()
+        fig.savefig(out_dir / "counting.png", dpi=90)
+        plt.close(fig)
     count = result["counting"]
     lat = result.get("latency_ms", {})
     text = [f"# Detector evaluation: {name}", "",
@@ -179,7 +208,8 @@ def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | N
         text += [f"On this video sequence, organisms counted online (eq. 24 as the paper's contest, Table 3: each "
                  f"organism once, detections tracked from frame to frame, a track counted at its third detection): "
                  f"**{online['error']:.4f}** (counted {online['detected']}, distinct organisms labelled "
-                 f"{online['labelled']}; classes {', '.join(result['classes'])}).", ""]
+                 f"{online['labelled']}; classes {', '.join(result['classes'])}).", "",
+                 "![online count over the video](counting.png)", ""]
     if lat:
         text.append(f"Inference latency while evaluating: mean {lat['mean']:.1f} ms, p50 {lat['p50']:.1f} ms, "
                     f"p99 {lat['p99']:.1f} ms per image.")

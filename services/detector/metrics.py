@@ -215,18 +215,23 @@ def distinct_organisms(gts: Sequence[ImageGT], n_classes: int) -> np.ndarray:
     each counted once however many frames it is in. An organism counts if it is labelled and
     not ``difficult`` in at least one frame (what a person watching the video could count);
     boxes without an identity (-1) cannot be counted this way and are left out."""
+    return distinct_organisms_history(gts, n_classes)[-1] if len(gts) else np.zeros(n_classes)
+
+
+def distinct_organisms_history(gts: Sequence[ImageGT], n_classes: int) -> np.ndarray:
+    """:func:`distinct_organisms` after each frame: [frames, classes], non-decreasing."""
     first_label: dict[int, int] = {}
-    for gt in gts:
-        if gt.object_ids is None:
-            continue
-        hard = np.zeros(len(gt.labels), bool) if gt.difficult is None else np.asarray(gt.difficult, bool)
-        for oid, label, h in zip(np.asarray(gt.object_ids), np.asarray(gt.labels), hard):
-            if oid >= 0 and not h:
-                first_label.setdefault(int(oid), int(label))
     counts = np.zeros(n_classes)
-    for label in first_label.values():
-        counts[label] += 1
-    return counts
+    history = np.zeros((len(gts), n_classes))
+    for f, gt in enumerate(gts):
+        if gt.object_ids is not None:
+            hard = np.zeros(len(gt.labels), bool) if gt.difficult is None else np.asarray(gt.difficult, bool)
+            for oid, label, h in zip(np.asarray(gt.object_ids), np.asarray(gt.labels), hard):
+                if oid >= 0 and not h and int(oid) not in first_label:
+                    first_label[int(oid)] = int(label)
+                    counts[int(label)] += 1
+        history[f] = counts
+    return history
 
 
 @dataclass
@@ -263,7 +268,14 @@ def track_affinity(predicted: np.ndarray, boxes: np.ndarray, iou_threshold: floa
 
 def count_tracks(frames: Sequence[tuple[np.ndarray, np.ndarray]], n_classes: int, iou_threshold: float = 0.3,
                  min_hits: int = 3, max_missed: int = 5) -> np.ndarray:
-    """Eq. 24's t_i on a video sequence: distinct organisms counted online by tracking the
+    """Eq. 24's t_i on a video: the organisms counted online (:func:`count_tracks_history`)."""
+    history = count_tracks_history(frames, n_classes, iou_threshold, min_hits, max_missed)
+    return history[-1] if len(history) else np.zeros(n_classes)
+
+
+def count_tracks_history(frames: Sequence[tuple[np.ndarray, np.ndarray]], n_classes: int,
+                         iou_threshold: float = 0.3, min_hits: int = 3, max_missed: int = 5) -> np.ndarray:
+    """Eq. 24's t_i on a video sequence, frame by frame: distinct organisms counted online by tracking the
     detections from frame to frame, as a counting system on the vehicle must (it sees each
     organism in tens of frames and has to count it once).
 
@@ -275,10 +287,12 @@ def count_tracks(frames: Sequence[tuple[np.ndarray, np.ndarray]], n_classes: int
     a track. A track is counted once, when it has
     ``min_hits`` detections (a single-frame false positive is not an organism); it is dropped
     after ``max_missed`` frames without one, so an organism lost for longer and found again is
-    counted twice, as it would be online."""
+    counted twice, as it would be online. Returns the running counts after each frame
+    [frames, classes]."""
     tracks: list[_Track] = []
     counts = np.zeros(n_classes)
-    for boxes, labels in frames:
+    history = np.zeros((len(frames), n_classes))
+    for f, (boxes, labels) in enumerate(frames):
         boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
         labels = np.asarray(labels, np.int64).reshape(-1)
         for t in tracks:
@@ -310,4 +324,5 @@ def count_tracks(frames: Sequence[tuple[np.ndarray, np.ndarray]], n_classes: int
             if not t.counted and t.hits >= min_hits:
                 t.counted = True
                 counts[t.label] += 1
-    return counts
+        history[f] = counts
+    return history

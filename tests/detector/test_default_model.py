@@ -102,3 +102,8 @@ def test_eval_on_a_cruise_video_counts_each_organism_once(tmp_path, capsys):
     assert 0 < sum(online["detected"]) < sum(metrics["counting"]["detected"]) / 5
     assert online["error"] >= 0
     assert "counted online" in (tmp_path / "report" / "report.md").read_text()
+    # the running counts behind the report's plot: one row per frame, never falling, ending at the totals
+    by_frame = np.asarray(online["detected_by_frame"])
+    assert by_frame.shape == (60, 3) and np.all(np.diff(by_frame, axis=0) >= 0)
+    assert by_frame[-1].tolist() == online["detected"] and online["labelled_by_frame"][-1] == online["labelled"]
+    assert (tmp_path / "report" / "counting.png").stat().st_size > 5000

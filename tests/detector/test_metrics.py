@@ -98,6 +98,12 @@ def test_online_counting_counts_each_tracked_organism_once():
     # twice: lost for longer than max_missed, online it is another organism
     assert count_tracks(frames, 3, min_hits=3, max_missed=5).tolist() == [1, 2, 2]
     assert count_tracks(frames, 3, min_hits=3, max_missed=6).tolist() == [1, 2, 1]
+    # the running count behind the report's plot
+    from services.detector.metrics import count_tracks_history
+
+    history = count_tracks_history(frames, 3, min_hits=3, max_missed=5)
+    assert history.shape == (12, 3) and history[-1].tolist() == [1, 2, 2]
+    assert history[1].tolist() == [0, 0, 0] and history[2].tolist() == [1, 2, 1]   # counted at the third sighting
     # another class at the same place is another organism
     relabelled = [(np.array([_box(50, 50)], float), np.array([0 if f < 3 else 1])) for f in range(6)]
     assert count_tracks(relabelled, 3).tolist() == [1, 1, 0]
