@@ -386,6 +386,13 @@ def main(args: argparse.Namespace) -> int:
     try:
         min_contrast = MIN_CONTRAST_LEVELS if args.min_contrast is None else args.min_contrast
         if getattr(args, "sequence", False):
+            stills_only = [flag for flag, used in (("--close-fraction", args.close_fraction),
+                                                   ("--split", args.split != "0.8,0.1,0.1"),
+                                                   ("--images-per-scene", args.images_per_scene != 25),
+                                                   ("--min-objects", args.min_objects != 1)) if used]
+            if stills_only:
+                raise ValueError(f"{', '.join(stills_only)} shape the independent stills, not a --sequence "
+                                 "(one scene, every frame in the test split): leave them out")
             summary = export_sequence(Path(args.out), args.images, args.seed, args.fps, args.speed,
                                       args.jpeg_quality, overwrite=args.overwrite, min_contrast=min_contrast)
         else:

@@ -298,3 +298,7 @@ def test_a_cruise_sequence_is_a_video_with_organism_identities(tmp_path):
                           "--images", "5", "--sequence", "--fps", "0"], cwd=REPO, capture_output=True, text=True,
                          timeout=60)
     assert bad.returncode == 2 and "--fps" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "shared.cli", "sim", "dataset", "--out", str(tmp_path / "bad2"),
+                          "--images", "5", "--sequence", "--close-fraction", "0.5"], cwd=REPO, capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "--close-fraction" in bad.stderr and "leave them out" in bad.stderr
