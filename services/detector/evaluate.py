@@ -28,23 +28,14 @@ from services.detector.metrics import (ImageDet, ImageGT, count_tracks_history, 
 COUNT_SCORE_THRESHOLD = 0.5
 
 
-def _sequence_fps(dataset: VOCDataset | None) -> float:
-    """The video's frame rate from its dataset.json (1.0, i.e. frames, if unknown)."""
+def sequence_fps(data: Path) -> float | None:
+    """A video's frame rate, or None if the VOC folder is not a video. ``trepang detector dataset
+    --sequence`` marks a video in dataset.json: its frames are in time order and its boxes carry
+    organism identities, so eq. 24 counts organisms, not boxes."""
     try:
-        return float(json.loads((Path(dataset.root) / "dataset.json").read_text())["sequence"]["fps"])
-    except (AttributeError, OSError, ValueError, TypeError, KeyError):
-        return 1.0
-
-
-def is_sequence(data: Path) -> bool:
-    """Whether a VOC folder is a video (``trepang detector dataset --sequence`` marks it in
-    dataset.json): then its frames are in time order and its boxes carry organism identities,
-    and eq. 24 counts organisms, not boxes."""
-    meta = Path(data) / "dataset.json"
-    try:
-        return "sequence" in json.loads(meta.read_text())
-    except (OSError, ValueError, TypeError):
-        return False
+        return float(json.loads((Path(data) / "dataset.json").read_text())["sequence"]["fps"])
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
 
 
 def detect_dataset(predict_batch, dataset: VOCDataset, batch_size: int = 1, progress: bool = True
@@ -70,21 +61,21 @@ def detect_dataset(predict_batch, dataset: VOCDataset, batch_size: int = 1, prog
 
 def summarize(gts: Sequence[ImageGT], dets: Sequence[ImageDet], classes: Sequence[str],
               latencies: Sequence[float] = (), count_threshold: float = COUNT_SCORE_THRESHOLD,
-              sequence: bool = False) -> dict:
+              sequence_fps: float | None = None) -> dict:
     """The metrics. Eq. 24 two ways: ``counting`` sums boxes per frame (any split; on
-    independent stills it is the only reading there is), and for a video (``sequence``)
+    independent stills it is the only reading there is), and for a video (``sequence_fps``)
     ``counting_online`` counts distinct organisms: g_i from the labels' identities
     (:func:`distinct_organisms`), t_i by tracking the detections (:func:`count_tracks`), which
     is what the paper's online contest (Table 3: 9 urchins found of 14) counted."""
     result = evaluate(gts, dets, classes)
     n = len(classes)
-    if sequence and len(gts):
+    if sequence_fps is not None and len(gts):
         g_run = distinct_organisms_history(gts, n)
         t_run = count_tracks_history([(d.boxes[d.scores >= count_threshold], d.labels[d.scores >= count_threshold])
                                       for d in dets], n)
         g_online, t_online = g_run[-1], t_run[-1]
         result["counting_online"] = {"detected": t_online.tolist(), "labelled": g_online.tolist(),
-                                     "score_threshold": count_threshold,
+                                     "score_threshold": count_threshold, "fps": sequence_fps,
                                      "error": counting_error(t_online, g_online) if g_online.sum() > 0 else float("nan"),
                                      # running counts after each frame, for the report's plot
                                      "detected_by_frame": t_run.astype(int).tolist(),
@@ -178,14 +169,14 @@ def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | N
         plt.close(fig)
     online = result.get("counting_online")
     if online and online.get("detected_by_frame"):
-        fps = _sequence_fps(dataset)
+        fps = online["fps"]
         t_run, g_run = np.asarray(online["detected_by_frame"]), np.asarray(online["labelled_by_frame"])
         time_axis = np.arange(len(t_run)) / fps
         fig, ax = plt.subplots(figsize=(8, 4))
         for c, cls in enumerate(result["classes"]):
             line, = ax.plot(time_axis, g_run[:, c], ls="--", lw=1.2, label=f"{cls}: labelled")
             ax.plot(time_axis, t_run[:, c], color=line.get_color(), lw=1.8, label=f"{cls}: counted online")
-        ax.set_xlabel("time in the video (s)" if fps != 1.0 else "frame")
+        ax.set_xlabel("time in the video (s)")
         ax.set_ylabel("organisms so far")
         ax.set_title(f"online count (eq. 24 error {online['error']:.3f}): distinct organisms, tracked")
         ax.grid(alpha=0.3)
@@ -203,7 +194,6 @@ def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | N
             f"URPC counting error (eq. 24, equal weights, detections with score >= {count['score_threshold']}, "
             f"boxes counted per frame over the split): **{count['error']:.4f}** "
             f"(detected {count['detected']}, labelled {count['labelled']}).", ""]
-    online = result.get("counting_online")
     if online:
         text += [f"On this video sequence, organisms counted online (eq. 24 as the paper's contest, Table 3: each "
                  f"organism once, detections tracked from frame to frame, a track counted at its third detection): "
@@ -233,7 +223,7 @@ def run_eval(model_path: Path, data: Path, split: str = "test", device: str = "a
         dataset.ids, dataset.annotations = dataset.ids[:limit], dataset.annotations[:limit]
     start = time.perf_counter()
     gts, dets, latencies = detect_dataset(detector.predict_batch, dataset, batch_size, progress)
-    result = summarize(gts, dets, detector.classes, latencies, sequence=is_sequence(data))
+    result = summarize(gts, dets, detector.classes, latencies, sequence_fps=sequence_fps(data))
     result["model"] = str(model_path)
     result["arch"] = detector.cfg.arch
     result["data"] = str(data)

@@ -69,9 +69,10 @@ def load_checkpoint(path: Path, expected_classes: Sequence[str] | None = None,
     return ckpt
 
 
-def float_state(ckpt: dict) -> dict[str, torch.Tensor]:
-    """A checkpoint's weights as float32 (exported checkpoints store them as float16)."""
-    return {k: (v.float() if v.is_floating_point() else v) for k, v in ckpt["state_dict"].items()}
+def float_state(ckpt: dict, key: str = "state_dict") -> dict[str, torch.Tensor]:
+    """A checkpoint's weights as float32 (exported checkpoints store them as float16). ``key``:
+    which weights (a run with a weight average also holds its raw ones, ``train_state_dict``)."""
+    return {k: (v.float() if v.is_floating_point() else v) for k, v in ckpt[key].items()}
 
 
 def model_from_checkpoint(ckpt: dict, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, ModelConfig]:

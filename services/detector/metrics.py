@@ -311,7 +311,8 @@ def count_tracks_history(frames: Sequence[tuple[np.ndarray, np.ndarray]], n_clas
                     continue
                 t = tracks[ti]
                 shift = (boxes[di, :2] + boxes[di, 2:]) / 2 - (t.box[:2] + t.box[2:]) / 2
-                t.velocity = 0.5 * t.velocity + 0.5 * (t.velocity + shift)
+                # the measured motion is velocity + shift (shift: off the prediction); keep half of it
+                t.velocity = t.velocity + 0.5 * shift
                 t.box, t.hits, t.missed = boxes[di].copy(), t.hits + 1, 0
                 matched.add(ti)
                 taken[di] = True

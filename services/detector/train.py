@@ -386,10 +386,10 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
                   file=sys.stderr)
     if resume is not None:
         ckpt = load_checkpoint(resume, model_cfg.classes)
-        raw = ckpt.get("train_state_dict")
         # a checkpoint written with the average on holds the average as `state_dict`
-        model.load_state_dict(float_state({"state_dict": raw}) if raw is not None else float_state(ckpt))
-        if cfg.ema_decay and raw is not None:
+        averaged = "train_state_dict" in ckpt
+        model.load_state_dict(float_state(ckpt, "train_state_dict" if averaged else "state_dict"))
+        if cfg.ema_decay and averaged:
             average = WeightAverage(model, cfg.ema_decay, int(ckpt.get("ema_updates", 0)))
             average.model.load_state_dict(float_state(ckpt))
         if "optimizer" in ckpt:

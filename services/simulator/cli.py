@@ -56,15 +56,15 @@ def register(sub) -> None:
     ds.add_argument("--out", required=True, help="output folder (created; must be empty or absent)")
     ds.add_argument("--images", type=int, default=1000, help="number of images (default 1000)")
     ds.add_argument("--seed", type=int, default=0, help="seed: the same seed gives the same dataset")
-    ds.add_argument("--split", default="0.8,0.1,0.1", help="train,val,test fractions (default 0.8,0.1,0.1)")
-    ds.add_argument("--images-per-scene", type=int, default=25, help="views rendered per generated scene")
-    ds.add_argument("--min-objects", type=int, default=1, help="re-draw a view with fewer labelled objects")
+    ds.add_argument("--split", help="train,val,test fractions (default 0.8,0.1,0.1)")
+    ds.add_argument("--images-per-scene", type=int, help="views rendered per generated scene (default 25)")
+    ds.add_argument("--min-objects", type=int, help="re-draw a view with fewer labelled objects (default 1)")
     ds.add_argument("--jpeg-quality", type=int, default=90)
     ds.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
     ds.add_argument("--min-contrast", type=float, default=None, metavar="LEVELS",
                     help="mark objects rendered with less contrast than this (8-bit grey levels) difficult "
                          "(default 10: below it most organisms cannot be seen, docs/detector.md)")
-    ds.add_argument("--close-fraction", type=float, default=0.0, metavar="F",
+    ds.add_argument("--close-fraction", type=float, metavar="F",
                     help="fraction of forward views taken close up, as the servo sees its target in a "
                          "capture's last metre (camera 0.25-0.7 m above the sand; default 0)")
     ds.add_argument("--sequence", action="store_true",

@@ -140,18 +140,8 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
     bar = tqdm(total=images, desc="rendering VOC images", unit="img", disable=not progress, file=sys.stderr)
     for index in range(images):
         if index % images_per_scene == 0:
-            scene_rng = np.random.default_rng(master.integers(0, 2**63))
-            weights = scene_rng.dirichlet((2.0, 2.0, 2.0)) * 0.6 + 0.4 / 3
-            config = SceneConfig(cage_size_m=8.0, floor_depth_m=float(scene_rng.uniform(4.0, 8.0)),
-                                 organism_density_per_m2=float(scene_rng.uniform(0.3, 1.5)),
-                                 class_weights=tuple(float(w) for w in weights),
-                                 size_scale=float(scene_rng.uniform(0.8, 1.25)),
-                                 rock_density_per_m2=float(scene_rng.uniform(0.3, 1.5)),
-                                 shell_density_per_m2=float(scene_rng.uniform(0.5, 3.0)),
-                                 grass_density_per_m2=float(scene_rng.uniform(0.0, 1.2)), patches=6)
-            scene = generate_scene(int(scene_rng.integers(0, 2**31)), config, scene_rng)
-            renderer = Renderer(scene, np.random.default_rng(scene_rng.integers(0, 2**63)),
-                                np.random.default_rng(scene_rng.integers(0, 2**63)))
+            scene, renderer = _random_scene(np.random.default_rng(master.integers(0, 2**63)), cage_size_m=8.0,
+                                            density=(0.3, 1.5), size_scale=(0.8, 1.25))
         view_rng = np.random.default_rng(master.integers(0, 2**63))
         style = random_style(view_rng)
         visibility = min(6.0, 1.6 / max(style.beta[1], 1e-3))  # green transmission ~0.2
@@ -221,6 +211,25 @@ def export(out: Path, images: int, seed: int, split: tuple[float, float, float] 
                "width": width, "height": height, "records": records}
     (out / "dataset.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _random_scene(rng: np.random.Generator, cage_size_m: float, density: tuple[float, float],
+                  size_scale: tuple[float, float]) -> tuple:
+    """A randomised scene and its renderer (per scene: seabed depth, organism density, size and
+    class mix, rocks, shells, grass), drawn from ``rng`` in a fixed order: the same draws give
+    the same scene, so a seed's images never change."""
+    weights = rng.dirichlet((2.0, 2.0, 2.0)) * 0.6 + 0.4 / 3
+    config = SceneConfig(cage_size_m=cage_size_m, floor_depth_m=float(rng.uniform(4.0, 8.0)),
+                         organism_density_per_m2=float(rng.uniform(*density)),
+                         class_weights=tuple(float(w) for w in weights),
+                         size_scale=float(rng.uniform(*size_scale)),
+                         rock_density_per_m2=float(rng.uniform(0.3, 1.5)),
+                         shell_density_per_m2=float(rng.uniform(0.5, 3.0)),
+                         grass_density_per_m2=float(rng.uniform(0.0, 1.2)), patches=6)
+    scene = generate_scene(int(rng.integers(0, 2**31)), config, rng)
+    renderer = Renderer(scene, np.random.default_rng(rng.integers(0, 2**63)),
+                        np.random.default_rng(rng.integers(0, 2**63)))
+    return scene, renderer
 
 
 def _prepare_folder(out: Path, overwrite: bool) -> Path:
@@ -315,17 +324,9 @@ def export_sequence(out: Path, frames: int, seed: int, fps: float = 10.0, speed_
         raise ValueError(f"--speed must be positive, got {speed_m_s}")
     out = _prepare_folder(Path(out), overwrite)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5E0_0E4CE]))
-    weights = rng.dirichlet((2.0, 2.0, 2.0)) * 0.6 + 0.4 / 3
     # a 14 m cage, and turns 1.5 m short of its net (legs 2.75 m short): the camera looks ~2 m
     # ahead, and an 8 m cage (the stills') had it staring at the net for a third of the cruise
-    config = SceneConfig(cage_size_m=14.0, floor_depth_m=float(rng.uniform(4.0, 8.0)),
-                         organism_density_per_m2=float(rng.uniform(0.5, 1.2)),
-                         class_weights=tuple(float(w) for w in weights), size_scale=float(rng.uniform(0.9, 1.2)),
-                         rock_density_per_m2=float(rng.uniform(0.3, 1.5)),
-                         shell_density_per_m2=float(rng.uniform(0.5, 3.0)),
-                         grass_density_per_m2=float(rng.uniform(0.0, 1.2)), patches=6)
-    scene = generate_scene(int(rng.integers(0, 2**31)), config, rng)
-    renderer = Renderer(scene, np.random.default_rng(rng.integers(0, 2**63)), np.random.default_rng(rng.integers(0, 2**63)))
+    scene, renderer = _random_scene(rng, cage_size_m=14.0, density=(0.5, 1.2), size_scale=(0.9, 1.2))
     # A survey is flown when it can be: the water style is drawn like the stills' but redrawn
     # until the day is bright and the lamps strong (a dark-water seed gave a cruise in which a
     # person could make out 18 organisms in 60 s, most boxes `difficult`).
@@ -385,20 +386,22 @@ def main(args: argparse.Namespace) -> int:
 
     try:
         min_contrast = MIN_CONTRAST_LEVELS if args.min_contrast is None else args.min_contrast
+        # the stills' own options, as given (None: export()'s default)
+        stills = {"--split": args.split, "--images-per-scene": args.images_per_scene,
+                  "--min-objects": args.min_objects, "--close-fraction": args.close_fraction}
+        given = {flag: value for flag, value in stills.items() if value is not None}
         if getattr(args, "sequence", False):
-            stills_only = [flag for flag, used in (("--close-fraction", args.close_fraction),
-                                                   ("--split", args.split != "0.8,0.1,0.1"),
-                                                   ("--images-per-scene", args.images_per_scene != 25),
-                                                   ("--min-objects", args.min_objects != 1)) if used]
-            if stills_only:
-                raise ValueError(f"{', '.join(stills_only)} shape the independent stills, not a --sequence "
+            if given:
+                raise ValueError(f"{', '.join(given)} shape the independent stills, not a --sequence "
                                  "(one scene, every frame in the test split): leave them out")
             summary = export_sequence(Path(args.out), args.images, args.seed, args.fps, args.speed,
                                       args.jpeg_quality, overwrite=args.overwrite, min_contrast=min_contrast)
         else:
-            summary = export(Path(args.out), args.images, args.seed, _parse_split(args.split), args.images_per_scene,
-                             args.min_objects, args.jpeg_quality, overwrite=args.overwrite,
-                             min_contrast=min_contrast, close_fraction=args.close_fraction)
+            options = {flag.lstrip("-").replace("-", "_"): value for flag, value in given.items()}
+            if "split" in options:
+                options["split"] = _parse_split(options["split"])
+            summary = export(Path(args.out), args.images, args.seed, jpeg_quality=args.jpeg_quality,
+                             overwrite=args.overwrite, min_contrast=min_contrast, **options)
     except (ValueError, OSError) as exc:
         print(f"trepang sim dataset: {exc}", file=sys.stderr)
         return 2

@@ -2,12 +2,18 @@
 
 import json
 
+import pytest
 import torch
 
 from services.detector.evaluate import run_eval
 from services.detector.inference import CheckpointError, Detector, load_checkpoint
 from services.detector.models import ModelConfig
 from services.detector.train import TrainConfig, train
+
+
+def micro_model() -> ModelConfig:
+    """The smallest CenterNet: for tests of the training loop's bookkeeping, not of learning."""
+    return ModelConfig(arch="centernet", input_scale=0.5, widths=[8, 8, 16, 16], blocks=[0, 0, 0], head_channels=8)
 
 
 def test_small_model_overfits_ten_images(tiny_run, tiny_voc, tmp_path):
@@ -40,8 +46,7 @@ def test_checkpoint_carries_config_classes_and_normalisation(tiny_model):
 
 def test_resume_continues_from_the_saved_epoch(tiny_voc, tmp_path):
     torch.manual_seed(0)
-    model = ModelConfig(arch="centernet", input_scale=0.5, widths=[8, 8, 16, 16], blocks=[0, 0, 0],
-                        head_channels=8)
+    model = micro_model()
     cfg = TrainConfig(data=str(tiny_voc), out=str(tmp_path), epochs=1, batch_size=5, eval_every=1)
     first = train(model, cfg, progress=False)
     cfg.epochs = 2
@@ -57,8 +62,7 @@ def test_resuming_onto_other_validation_images_starts_best_afresh(tiny_voc, tmp_
     import shutil
 
     torch.manual_seed(0)
-    model = ModelConfig(arch="centernet", input_scale=0.5, widths=[8, 8, 16, 16], blocks=[0, 0, 0],
-                        head_channels=8)
+    model = micro_model()
     cfg = TrainConfig(data=str(tiny_voc), out=str(tmp_path / "a"), epochs=1, batch_size=5, eval_every=1)
     train(model, cfg, progress=False)
     ckpt = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
@@ -206,18 +210,13 @@ def test_weight_average_follows_the_decay_and_copies_integer_buffers():
     assert average.current_decay() == 0.5
     assert torch.allclose(average.model[0].weight, torch.full((1, 2), 3.0), atol=1e-6)
     assert not any(p.requires_grad for p in average.model.parameters())
-    try:
+    with pytest.raises(ValueError, match="ema_decay"):    # a decay of 1: weights that never move
         WeightAverage(model, decay=1.0)
-    except ValueError as exc:
-        assert "ema_decay" in str(exc)
-    else:
-        raise AssertionError("a decay of 1 (weights that never move) was accepted")
 
 
 def test_training_with_a_weight_average_ships_the_average_and_resumes_both(tiny_voc, tmp_path):
     torch.manual_seed(0)
-    model = ModelConfig(arch="centernet", input_scale=0.5, widths=[8, 8, 16, 16], blocks=[0, 0, 0],
-                        head_channels=8)
+    model = micro_model()
     cfg = TrainConfig(data=str(tiny_voc), out=str(tmp_path), epochs=2, batch_size=5, eval_every=1,
                       ema_decay=0.9, lr=1e-2)
     train(model, cfg, progress=False)
