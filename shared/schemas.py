@@ -45,7 +45,7 @@ __all__ = [
     "CommandSource", "Command", "LinkState", "Telemetry",
     "OperatingMode", "Controller", "ModeState", "ModeRequest", "ModeEvent",
     "VehicleRequest", "VehicleReply", "CaptureEvent", "LogLevel", "LogRecord",
-    "ServiceStats", "SimTruth", "ServoState", "RecordingStatus", "OperatorWarning",
+    "ServiceStats", "PositionEstimate", "SimContact", "SimTruth", "ServoState", "RecordingStatus", "OperatorWarning",
     "json_schema", "ALL_MODELS",
 ]
 
@@ -220,9 +220,33 @@ class LinkState(str, Enum):
     lost = "lost"
 
 
-class Telemetry(Message):
-    """Vehicle state as the gateway reads it from MAVLink."""
+class PositionEstimate(BaseModel):
+    """The vehicle's own position estimate, as its autopilot reports it (LOCAL_POSITION_NED).
 
+    North/east/down in metres from the estimator's origin, velocity over ground in m/s. A DVL
+    dead-reckons: the estimate drifts with distance travelled, so ``valid`` says only that the
+    autopilot currently trusts it (recent, from a working sensor), not that it is exact."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    north_m: float = Field(ge=-1e6, le=1e6)
+    east_m: float = Field(ge=-1e6, le=1e6)
+    down_m: float = Field(ge=-1e4, le=1e4)
+    vn_mps: float | None = Field(default=None, ge=-50.0, le=50.0)
+    ve_mps: float | None = Field(default=None, ge=-50.0, le=50.0)
+    vd_mps: float | None = Field(default=None, ge=-50.0, le=50.0)
+    source: Literal["dvl", "gps", "external", "unknown"] = "unknown"
+    valid: bool = True
+    age_s: float = Field(default=0.0, ge=0.0, description="time since the autopilot last reported it")
+
+
+class Telemetry(Message):
+    """Vehicle state as the gateway reads it from MAVLink.
+
+    Version 2 adds the position estimate and the altitude above the seabed, both absent
+    (None) when the vehicle reports none (paper 002's DVL-less ROV)."""
+
+    schema_version: int = Field(default=2, ge=1, le=2)
     link: LinkState = LinkState.never
     armed: bool = False
     ardusub_mode: str = Field(default="UNKNOWN", description="ArduSub flight mode name")
@@ -243,6 +267,11 @@ class Telemetry(Message):
     failsafe: str = Field(default="", description="active failsafe, empty if none")
     depth_setpoint_m: float | None = Field(default=None, description="depth the gateway holds (hybrid), m")
     heading_setpoint_deg: float | None = Field(default=None, description="heading the gateway holds (hybrid)")
+    position: PositionEstimate | None = Field(default=None, description="the autopilot's position estimate, if any")
+    altitude_m: float | None = Field(default=None, ge=0.0, le=1000.0,
+                                     description="height above the seabed (DVL / rangefinder), if measured")
+    vehicle_time_s: float | None = Field(default=None, ge=0.0,
+                                         description="the autopilot's boot clock (time_boot_ms), s")
 
 
 class OperatingMode(str, Enum):
@@ -310,15 +339,26 @@ class CaptureEvent(Message):
     vehicle_depth_m: float | None = None
 
 
+class SimContact(Message):
+    """The simulated vehicle touched something solid (a net wall or the seabed) and was stopped."""
+
+    surface: Literal["net_north", "net_south", "net_east", "net_west", "seabed"]
+    position_m: tuple[float, float, float]
+    normal_speed_mps: float = Field(ge=0.0, description="speed into the surface when it hit")
+    count: int = Field(default=0, ge=0, description="contacts since the simulator started")
+
+
 class SimTruth(Message):
     """Simulator ground truth. For evaluation only: no service may use it for control."""
 
+    schema_version: int = Field(default=2, ge=1, le=2)
     position_m: tuple[float, float, float]
     velocity_mps: tuple[float, float, float]
     rpy_rad: tuple[float, float, float]
     image_seq: int | None = None
     boxes: list[BoundingBox] = Field(default_factory=list)
     remaining: int = 0
+    contacts: int = Field(default=0, ge=0, description="contacts with the net or seabed so far")
 
 
 class ServoState(Message):
@@ -413,7 +453,7 @@ class ServiceStats(Message):
 ALL_MODELS: tuple[type[Message], ...] = (
     ImageHeader, Detections, DetectRequest, GazeSample, Fixation, GazeFeatures, SelectedTarget,
     Command, Telemetry, ModeState, ModeEvent, VehicleRequest, VehicleReply, CaptureEvent,
-    SimTruth, ServoState, RecordingStatus, OperatorWarning, LogRecord, ServiceStats,
+    SimContact, SimTruth, ServoState, RecordingStatus, OperatorWarning, LogRecord, ServiceStats,
 )
 
 

@@ -91,6 +91,7 @@ VEHICLE_WARNING = Topic("vehicle", "warning", s.OperatorWarning, description="wa
 MODE = Topic("control", "mode", s.ModeState, description="operating mode state machine")
 CAPTURE = Topic("capture", "event", s.CaptureEvent, description="organism captured")
 SIM_TRUTH = Topic("sim", "truth", s.SimTruth, description="simulator ground truth: evaluation only")
+SIM_CONTACT = Topic("sim", "contact", s.SimContact, description="simulator: the vehicle hit the net or the seabed")
 SERVO_STATE = Topic("servo", "state", s.ServoState, description="fuzzy servo phase, target, errors")
 RECORDING = Topic("recorder", "status", s.RecordingStatus, description="recording state")
 LOG = Topic("log", "", s.LogRecord, per_service=True, description="logs as foxglove.Log, one stream per service")
@@ -99,7 +100,7 @@ STATS = Topic("stats", "", s.ServiceStats, per_service=True, description="per-in
 ALL_TOPICS: tuple[Topic, ...] = (
     CAMERA_FORWARD, CAMERA_DOWN, DETECTIONS, DETECT_CROP, GAZE_SAMPLE, GAZE_FIXATION, GAZE_FEATURES,
     GAZE_TARGET, CMD_PILOT, CMD_SERVO, CMD_POLICY, TELEMETRY, VEHICLE_REQUEST, VEHICLE_EVENT,
-    VEHICLE_WARNING, MODE, CAPTURE, SIM_TRUTH, SERVO_STATE, RECORDING, LOG, STATS,
+    VEHICLE_WARNING, MODE, CAPTURE, SIM_TRUTH, SIM_CONTACT, SERVO_STATE, RECORDING, LOG, STATS,
 )
 
 

@@ -99,6 +99,11 @@ class VehicleView:
     heading_deg: float | None = None
     roll_rad: float | None = None
     pitch_rad: float | None = None
+    # The autopilot's position estimate (DVL dead reckoning), metres north/east of its origin;
+    # None on a vehicle without one. ``altitude_m`` is the measured height above the seabed.
+    north_m: float | None = None
+    east_m: float | None = None
+    altitude_m: float | None = None
 
 
 @dataclass

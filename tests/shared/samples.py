@@ -61,6 +61,9 @@ def sample(topic: t.Topic):
     if m is s.SimTruth:
         return s.SimTruth(stamp_ns=stamp, position_m=(1.0, 2.0, 5.0), velocity_mps=(0.1, 0.0, 0.0),
                           rpy_rad=(0.0, 0.0, 1.0), image_seq=9, boxes=[BOX], remaining=11)
+    if m is s.SimContact:
+        return s.SimContact(stamp_ns=stamp, surface="net_east", position_m=(1.0, 7.4, 5.0),
+                            normal_speed_mps=0.4, count=2)
     if m is s.ServoState:
         return s.ServoState(stamp_ns=stamp, phase="approach", target=BOX, error_x_px=-12.0, error_y_px=30.0,
                             area="approaching", captured=1)
