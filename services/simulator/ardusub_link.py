@@ -12,8 +12,16 @@ Matches ArduSub 4.x as a ground station sees it (system 1, component 1, MAVLink 
 * Depth: VFR_HUD.alt = -depth (m), GLOBAL_POSITION_INT.relative_alt = -depth (mm) and
   alt = -depth (mm, the surface as datum); SCALED_PRESSURE2 (the Bar30) press_abs in hPa,
   press_diff = the water (gauge) pressure in hPa. Sea water, 1025 kg/m^3, 1013.25 hPa at
-  the surface. No horizontal position estimate: lat/lon/vx/vy are 0 (as ArduSub without
-  a positioning system).
+  the surface.
+* Position (with the DVL, :mod:`.dvl`): LOCAL_POSITION_NED (3 Hz, the POSITION group as in
+  ArduPilot's GCS_Common) carries the dead-reckoned estimate from the origin once the origin is
+  set and while the estimate is valid; GLOBAL_POSITION_INT lat/lon = the origin moved by the
+  estimate (flat earth, ArduPilot's ``LOCATION_SCALING_FACTOR``), vx/vy its velocity. The DVL's
+  altitude is forwarded as ArduSub forwards a down-facing rangefinder: DISTANCE_SENSOR
+  (orientation 25, MAV_SENSOR_ROTATION_PITCH_270) and RANGEFINDER, 3 Hz (the EXTRA3 group),
+  only while the DVL has bottom lock. Without a DVL: no LOCAL_POSITION_NED, no rangefinder,
+  lat/lon the origin's and vx/vy 0 (ArduSub without a positioning system); position modes
+  (POSHOLD, GUIDED, AUTO, CIRCLE) are refused either way.
 * COMMAND_LONG / COMMAND_INT, each answered by one COMMAND_ACK:
   COMPONENT_ARM_DISARM (400), DO_SET_MODE (176), DO_SET_SERVO (183), SET_MESSAGE_INTERVAL
   (511), REQUEST_MESSAGE (512), REQUEST_AUTOPILOT_CAPABILITIES (520); any other command
@@ -81,16 +89,22 @@ DEFAULT_RATES_HZ: dict[str, float] = {
     "RAW_IMU": 2.0,
     "SERVO_OUTPUT_RAW": 2.0,
     "RC_CHANNELS": 2.0,
+    "LOCAL_POSITION_NED": 3.0,     # only with a position estimate (the DVL)
+    "DISTANCE_SENSOR": 3.0,        # only while the DVL has bottom lock
+    "RANGEFINDER": 3.0,
 }
 # REQUEST_DATA_STREAM groups (MAV_DATA_STREAM_*) as ArduPilot maps them
 STREAM_GROUPS: dict[int, tuple[str, ...]] = {
     mavlink.MAV_DATA_STREAM_RAW_SENSORS: ("RAW_IMU", "SCALED_PRESSURE", "SCALED_PRESSURE2"),
     mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS",),
     mavlink.MAV_DATA_STREAM_RC_CHANNELS: ("SERVO_OUTPUT_RAW", "RC_CHANNELS"),
-    mavlink.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT",),
+    mavlink.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
     mavlink.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
     mavlink.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
+    mavlink.MAV_DATA_STREAM_EXTRA3: ("DISTANCE_SENSOR", "RANGEFINDER"),
 }
+# ArduPilot's AP_Common/Location.cpp: metres per 1e-7 degree of latitude (flat earth)
+LOCATION_SCALING_FACTOR = 0.011131884502145034
 MESSAGE_IDS: dict[str, int] = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in DEFAULT_RATES_HZ}
 MESSAGE_NAMES: dict[int, str] = {v: k for k, v in MESSAGE_IDS.items()}
 MESSAGE_NAMES[mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION] = "AUTOPILOT_VERSION"
@@ -339,6 +353,8 @@ class ArduSubLink:
                 result = mavlink.MAV_RESULT_UNSUPPORTED
             elif name in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION") and not self.origin_known:
                 result = mavlink.MAV_RESULT_FAILED   # nothing to send yet: the estimator has no origin
+            elif not self._available(name):
+                result = mavlink.MAV_RESULT_FAILED   # no position estimate / no bottom lock now
             else:
                 result = mavlink.MAV_RESULT_ACCEPTED
         elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
@@ -401,7 +417,7 @@ class ArduSubLink:
                 continue
             # keep the schedule on its grid so the rate is exact on average
             self.next_due[name] = max(self.next_due[name] + interval, now - interval)
-            if conns:
+            if conns and self._available(name):
                 msg = self._build(name)
                 for conn in conns:
                     conn.send(msg)
@@ -411,6 +427,25 @@ class ArduSubLink:
         # T200 at 16 V draws up to ~24 A at full command, roughly quadratic; electronics ~20 W
         power_w = 20.0 + float((thrust ** 2).sum()) * 350.0
         self.energy_used_wh += power_w * dt / 3600.0
+
+    def _available(self, name: str) -> bool:
+        """False for the messages that have nothing to say now (no DVL, no lock, no origin)."""
+        if name == "LOCAL_POSITION_NED":
+            estimate = self.world.position_estimate
+            return self.origin_known and estimate is not None and estimate.valid
+        if name in ("DISTANCE_SENSOR", "RANGEFINDER"):
+            return self.world.dvl_altitude_m is not None
+        return True
+
+    def _lat_lon_e7(self) -> tuple[int, int]:
+        """The origin moved by the position estimate (flat earth, as ArduPilot's Location::offset)."""
+        lat0, lon0 = self.config.origin_lat_lon
+        lat, lon = lat0 * 1e7, lon0 * 1e7
+        estimate = self.world.position_estimate
+        if estimate is not None:
+            lat += estimate.north_m / LOCATION_SCALING_FACTOR
+            lon += estimate.east_m / (LOCATION_SCALING_FACTOR * math.cos(math.radians(lat0)))
+        return int(round(lat)), int(round(lon))
 
     def _build(self, name: str):
         w = self.world
@@ -439,10 +474,25 @@ class ArduSubLink:
                                                    alt, readings.climb_mps)
         if name == "GLOBAL_POSITION_INT":
             depth_mm = int(round(readings.depth_m * 1000)) if self.origin_known else 0
-            lat, lon = (int(round(v * 1e7)) for v in self.config.origin_lat_lon) if self.origin_known else (0, 0)
+            lat, lon = self._lat_lon_e7() if self.origin_known else (0, 0)
             vz = int(round(-readings.climb_mps * 100))
-            return mavlink.MAVLink_global_position_int_message(t_ms, lat, lon, -depth_mm, -depth_mm, 0, 0, vz,
+            estimate = w.position_estimate
+            vx = int(round((estimate.vn_mps or 0.0) * 100)) if estimate is not None and self.origin_known else 0
+            vy = int(round((estimate.ve_mps or 0.0) * 100)) if estimate is not None and self.origin_known else 0
+            return mavlink.MAVLink_global_position_int_message(t_ms, lat, lon, -depth_mm, -depth_mm, vx, vy, vz,
                                                                int(round(readings.heading_deg * 100)) % 36000)
+        if name == "LOCAL_POSITION_NED":
+            e = w.position_estimate
+            return mavlink.MAVLink_local_position_ned_message(t_ms, e.north_m, e.east_m, e.down_m, e.vn_mps or 0.0,
+                                                              e.ve_mps or 0.0, e.vd_mps or 0.0)
+        if name == "DISTANCE_SENSOR":
+            c = w.dvl.config
+            return mavlink.MAVLink_distance_sensor_message(
+                t_ms, int(c.min_altitude_m * 100), int(c.max_altitude_m * 100),
+                int(round(w.dvl_altitude_m * 100)), mavlink.MAV_DISTANCE_SENSOR_ULTRASOUND, 0,
+                mavlink.MAV_SENSOR_ROTATION_PITCH_270, 255)
+        if name == "RANGEFINDER":
+            return mavlink.MAVLink_rangefinder_message(w.dvl_altitude_m, 0.0)
         if name in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
             lat, lon = (int(round(v * 1e7)) for v in self.config.origin_lat_lon)
             usec = int(w.time_s * 1e6)

@@ -24,7 +24,7 @@ def _run_sim(args: argparse.Namespace) -> int:
         argv += ["--refuse-mode", mode]
     for flag, on in (("--no-camera", args.no_camera), ("--down-camera", args.down_camera),
                      ("--no-currents", args.no_currents), ("--pushes", args.pushes), ("--no-bus", args.no_bus),
-                     ("--no-boot-banner", args.no_boot_banner)):
+                     ("--no-boot-banner", args.no_boot_banner), ("--no-dvl", args.no_dvl)):
         if on:
             argv.append(flag)
     return service.main(argv)

@@ -57,6 +57,7 @@ class RunnerOptions:
     camera_tilt_deg: float = 35.0
     start_near: str | None = None    # "facing" | "over" an organism, else random near the centre
     start_altitude_m: float = 1.5
+    dvl: bool = True                 # a DVL: the autopilot has a position estimate (LOCAL_POSITION_NED)
     # ArduSub 4.7 boot and refusal behaviours (see ardusub_link.py)
     boot_banner: str = ARDUSUB_BOOT_BANNER   # to the first client of each TCP port; "" for none
     boot_critical_s: float = 3.0             # HEARTBEAT MAV_STATE_CRITICAL for this long after boot
@@ -95,6 +96,7 @@ class SimulatorRunner:
         config = WorldConfig(seed=o.seed, currents=o.currents, pushes=o.pushes, camera=o.camera,
                              down_camera=o.down_camera and o.camera, frame=o.frame, failsafes=True,
                              epoch_ns=epoch, start_near=o.start_near, start_altitude_m=o.start_altitude_m)
+        config.dvl = o.dvl
         config.push.rate_per_min = o.push_rate_per_min
         config.camera_config = CameraConfig(width=o.camera_width, height=o.camera_height, hfov_deg=o.camera_hfov_deg,
                                             tilt_deg=o.camera_tilt_deg)

@@ -50,6 +50,9 @@ class SimulatorSettings(ServiceSettings):
     start_near: str | None = Field(None, pattern="^(facing|over)$",
                                    description="start facing (camera on it) or over (pipe above) an organism")
     start_altitude_m: float = Field(1.5, gt=0.1, le=3.5, description="start height above the seabed")
+    dvl: bool = Field(True, description=(
+        "a Water Linked A50-like DVL: the autopilot dead-reckons a position (LOCAL_POSITION_NED, "
+        "GLOBAL_POSITION_INT lat/lon) and reports the altitude (DISTANCE_SENSOR); false for paper 002's vehicle"))
     camera_width: int = Field(640, ge=64, le=4096, description="image width, px")
     camera_height: int = Field(480, ge=48, le=4096, description="image height, px")
     camera_hfov_deg: float = Field(80.0, gt=10.0, lt=170.0, description="horizontal field of view in water")
@@ -114,7 +117,7 @@ def options_from_settings(s: SimulatorSettings) -> RunnerOptions:
                          start_near=s.start_near, start_altitude_m=s.start_altitude_m,
                          boot_banner=s.boot_banner, boot_critical_s=s.boot_critical_s,
                          origin_delay_s=s.origin_delay_s, prearm_failure=s.prearm_failure,
-                         refuse_modes=list(s.refuse_modes))
+                         refuse_modes=list(s.refuse_modes), dvl=s.dvl)
 
 
 class SimulatorService(Service):
@@ -155,6 +158,8 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--start-near", choices=["facing", "over"],
                    help="start with the camera on an organism (facing) or the suction pipe above one (over)")
     g.add_argument("--start-altitude", type=float, metavar="M", help="start height above the seabed (default 1.5)")
+    g.add_argument("--no-dvl", action="store_true",
+                   help="no DVL: no position estimate, no altitude (paper 002's vehicle)")
     g.add_argument("--no-boot-banner", action="store_true",
                    help="no plain-text boot banner to the first TCP client (SITL sends one)")
     g.add_argument("--boot-critical", type=float, metavar="S",
@@ -197,6 +202,8 @@ def env_from_args(args: argparse.Namespace) -> dict[str, str]:
         env[prefix + "START_ALTITUDE_M"] = str(args.start_altitude)
     if args.push_rate is not None:
         env[prefix + "PUSH_RATE_PER_MIN"] = str(args.push_rate)
+    if args.no_dvl:
+        env[prefix + "DVL"] = "false"
     if args.no_boot_banner:
         env[prefix + "BOOT_BANNER"] = ""
     if args.boot_critical is not None:

@@ -36,9 +36,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-from shared.schemas import BoundingBox, CaptureEvent
+from shared.schemas import BoundingBox, CaptureEvent, PositionEstimate
 from services.simulator.autopilot import Autopilot, AutopilotConfig, PilotInput
 from services.simulator.camera import Camera, CameraConfig, down_camera_config
+from services.simulator.dvl import DVL, DeadReckoner, DVLConfig
 from services.simulator.environment import Current, CurrentConfig, PushConfig, Pushes
 from services.simulator.scene import LABELS, Scene, SceneConfig, generate_scene
 from services.simulator.sensors import SensorConfig, Sensors
@@ -67,6 +68,8 @@ class WorldConfig:
     current: CurrentConfig = field(default_factory=CurrentConfig)
     push: PushConfig = field(default_factory=PushConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
+    dvl: bool = True                         # a Water Linked A50-like DVL and the autopilot's position estimate
+    dvl_config: DVLConfig = field(default_factory=DVLConfig)
     vehicle: BlueROV2Params = field(default_factory=BlueROV2Params)
     autopilot: AutopilotConfig | None = None
     capture_mouth_body: tuple[float, float, float] = (0.20, 0.0, 0.14)
@@ -132,6 +135,7 @@ class World:
         st.position = np.array([start[0], start[1], self.scene.floor_depth_m - c.start_altitude_m])
         st.quaternion = euler_to_quat(0.0, 0.0, math.radians(heading))
         self.sensors.update(self.vehicle, c.physics_dt)
+        self.dvl, self._dead_reckoner = self._build_dvl() if c.dvl else (None, None)
         if c.camera:
             self._build_renderer()
 
@@ -204,6 +208,8 @@ class World:
         self.time_s += h
         self._steps += 1
         self.sensors.update(self.vehicle, h)
+        if self.dvl is not None:
+            self._dvl_step(h)
         if self.pump_on:
             self._check_capture()
 
@@ -227,6 +233,22 @@ class World:
                 vehicle_depth_m=float(self.vehicle.state.position[2]), stamp_ns=self.stamp_ns))
             if self._renderer is not None:
                 self._renderer.remove_organism(int(i))
+
+    def _build_dvl(self) -> tuple[DVL, DeadReckoner]:
+        # a seed sequence of its own: the DVL never shifts the other streams' draws
+        dvl_seed, estimator_seed = np.random.SeedSequence([int(self.config.seed), 0x7EE48E44, 0xD71]).spawn(2)
+        p = self.vehicle.state.position
+        return (DVL(self.config.dvl_config, np.random.default_rng(dvl_seed)),
+                DeadReckoner(self.config.dvl_config, np.random.default_rng(estimator_seed), float(p[0]), float(p[1]),
+                             self.sensors.readings.depth_m))
+
+    def _dvl_step(self, h: float) -> None:
+        readings = self.sensors.readings
+        if self.dvl.due(self.time_s):
+            ping = self.dvl.update(self.time_s, self.vehicle.state.velocity[:3], self.vehicle.rotation(),
+                                   float(self.vehicle.state.position[2]), self.scene.floor_depth_m)
+            self._dead_reckoner.fuse(ping, readings.roll, readings.pitch, readings.yaw)
+        self._dead_reckoner.predict(h, self.time_s, readings.depth_m, readings.climb_mps)
 
     def pop_captures(self) -> list[CaptureEvent]:
         events, self._captures = self._captures, []
@@ -258,6 +280,23 @@ class World:
         p = self.vehicle.state.position
         roll, pitch, yaw = self.vehicle.euler()
         return Pose(float(p[0]), float(p[1]), float(p[2]), roll, pitch, yaw)
+
+    @property
+    def position_estimate(self) -> PositionEstimate | None:
+        """The autopilot's dead-reckoned position (NED from the cage centre at the surface), as ArduSub
+        reports it in LOCAL_POSITION_NED; None without a DVL. ``valid`` is False while the DVL has
+        not locked for ``DVLConfig.invalid_after_s`` (2 s). See :mod:`.dvl`."""
+        if self._dead_reckoner is None:
+            return None
+        e = self._dead_reckoner.estimate()
+        return PositionEstimate(north_m=e.north_m, east_m=e.east_m, down_m=e.down_m, vn_mps=e.vn_mps,
+                                ve_mps=e.ve_mps, vd_mps=e.vd_mps, source="dvl", valid=e.valid, age_s=e.age_s)
+
+    @property
+    def dvl_altitude_m(self) -> float | None:
+        """The DVL's last altitude (transducer to seabed, m); None without a DVL or while it has no lock."""
+        last = self.dvl.last if self.dvl is not None else None
+        return last.altitude_m if last is not None and last.locked else None
 
     @property
     def velocity_ned(self) -> np.ndarray:

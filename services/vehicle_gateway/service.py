@@ -94,7 +94,8 @@ class GatewaySettings(ServiceSettings):
     command_retries: int = Field(3, ge=1, le=10, description="COMMAND_LONG attempts before TIMEOUT")
     stream_rates_hz: dict[str, float] = Field(
         default_factory=lambda: {"ATTITUDE": 10.0, "VFR_HUD": 4.0, "GLOBAL_POSITION_INT": 5.0,
-                                 "SCALED_PRESSURE2": 5.0, "SYS_STATUS": 1.0},
+                                 "SCALED_PRESSURE2": 5.0, "SYS_STATUS": 1.0, "LOCAL_POSITION_NED": 10.0,
+                                 "DISTANCE_SENSOR": 5.0},
         description=("telemetry the gateway asks the vehicle for (MAV_CMD_SET_MESSAGE_INTERVAL, per link, each "
                      "time the link comes up): ArduSub's stream rates on a fresh port may be 0; {} asks nothing"))
     telemetry_max_hz: float = Field(50.0, gt=0, description="telemetry publish rate cap")
@@ -164,7 +165,7 @@ class VehicleGatewayService(Service):
         if warning:
             self._warn("second_control_source", warning)
         with self._lock:
-            changed = self.vehicle.update(msg)
+            changed = self.vehicle.update(msg, now)
         if changed and now - self._last_telemetry >= 1.0 / self.settings.telemetry_max_hz:
             self._publish_telemetry(now)
 
@@ -223,7 +224,9 @@ class VehicleGatewayService(Service):
                 mode=self.arbiter.mode.value, command_source=decision.source if decision else "none",
                 last_command=self._last_sent, failsafe=decision.failsafe if decision else "",
                 depth_setpoint_m=decision.depth_setpoint_m if decision else None,
-                heading_setpoint_deg=decision.heading_setpoint_deg if decision else None)
+                heading_setpoint_deg=decision.heading_setpoint_deg if decision else None,
+                # aged on the host clock the link reader stamps messages with (VehicleState.update)
+                position=v.position_estimate(time.monotonic()), altitude_m=v.altitude_m(time.monotonic()))
             self._last_telemetry = now
         try:
             self._telemetry_pub.put(telemetry)

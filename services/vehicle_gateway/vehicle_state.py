@@ -9,19 +9,34 @@ Depth source, in order (ArduSub 4.7 behaviour, see :mod:`.ardusub`):
 2. the external pressure sensor (SCALED_PRESSURE2.press_abs, hPa) as hydrostatic
    depth with the configured water density and surface pressure.
 
+Position (the autopilot's estimate, LOCAL_POSITION_NED: ArduSub sends it only while its EKF
+has a horizontal position, e.g. from a DVL) and altitude above the seabed (DISTANCE_SENSOR with
+orientation 25 = MAV_SENSOR_ROTATION_PITCH_270, or RANGEFINDER: the down-facing rangefinder
+ArduSub forwards, which a DVL feeds). Their age is vehicle time (the newest ``time_boot_ms``
+on the link minus the message's own) plus the host time since that newest message, so that
+a silent link ages them too: older than :data:`POSITION_STALE_S` (1 s) the position is
+reported ``valid=False`` and the altitude dropped, older than :data:`POSITION_DROP_S` (5 s)
+the position is dropped (None). ArduSub does not say which sensor its EKF uses: the source is
+"dvl" once a down-facing rangefinder has been seen on the link (a DVL is both), else
+"unknown". NaN, infinite or out-of-range fields are dropped and counted (``bad_values``).
+
 Also: a second MANUAL_CONTROL / RC_CHANNELS_OVERRIDE source seen on the link
 (:class:`SecondSourceDetector`).
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
 from services.vehicle_gateway.ardusub import depth_from_pressure, heading_from_yaw, mode_name
-from shared.schemas import finite_or_none
+from shared.schemas import PositionEstimate, finite_or_none
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_SENSOR_ROTATION_PITCH_270 = 25   # DISTANCE_SENSOR.orientation of a down-facing sensor
+POSITION_STALE_S = 1.0               # older: position valid=False, altitude None
+POSITION_DROP_S = 5.0                # older: position None
 MAV_STATE = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL",
              6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}
 
@@ -48,6 +63,14 @@ class VehicleState:
     heartbeats: int = 0
     bad_values: int = 0
     updates: int = 0
+    # position and altitude with the vehicle clock they were stamped with (see the module docstring)
+    local_position: tuple[float, ...] | None = None   # x, y, z, vx, vy, vz (NED, m and m/s)
+    local_position_boot_ms: int = 0
+    rangefinder_m: float | None = None
+    rangefinder_boot_ms: int = 0
+    rangefinder_down_seen: bool = False
+    clock_boot_ms: int = 0               # the newest time_boot_ms on the link
+    clock_rx: float = 0.0                # host time it arrived
 
     @property
     def ardusub_mode(self) -> str:
@@ -62,9 +85,13 @@ class VehicleState:
             return self.pressure_depth_m, "pressure"
         return None, "none"
 
-    def update(self, msg: Any) -> bool:
-        """Fold one message in; True if a Telemetry field changed kind of message (publish)."""
+    def update(self, msg: Any, now: float | None = None) -> bool:
+        """Fold one message in (``now``: host monotonic time of arrival); True if a Telemetry
+        field changed kind of message (publish)."""
         kind = msg.get_type()
+        now = time.monotonic() if now is None else now
+        if kind != "HEARTBEAT" and (not self.vehicle_system or msg.get_srcSystem() == self.vehicle_system):
+            self._note_vehicle_clock(msg, now)
         if kind == "HEARTBEAT":
             if self.vehicle_system and msg.get_srcSystem() != self.vehicle_system:
                 return False
@@ -109,10 +136,72 @@ class VehicleState:
         elif kind == "BATTERY_STATUS":
             if 0 <= msg.battery_remaining <= 100:
                 self.battery_pct = float(msg.battery_remaining)
+        elif kind == "LOCAL_POSITION_NED":
+            return self._local_position(msg)
+        elif kind == "DISTANCE_SENSOR":
+            if msg.orientation != MAV_SENSOR_ROTATION_PITCH_270:
+                return False   # a forward or upward sensor says nothing about the seabed
+            valid = 0 < msg.current_distance and msg.min_distance <= msg.current_distance <= msg.max_distance
+            return self._rangefinder(msg.current_distance / 100.0 if valid else None, msg.time_boot_ms)
+        elif kind == "RANGEFINDER":
+            # ArduSub sends it for its ROTATION_PITCH_270 rangefinder only; it carries no clock
+            return self._rangefinder(finite_or_none(msg.distance), self.clock_boot_ms)
         else:
             return False
         self.updates += 1
         return True
+
+    def _note_vehicle_clock(self, msg: Any, now: float) -> None:
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if not isinstance(boot_ms, int):
+            return
+        if boot_ms + 1000 < self.clock_boot_ms:
+            # the autopilot rebooted: what it reported before is not its estimate any more
+            self.local_position = None
+            self.rangefinder_m = None
+        self.clock_boot_ms, self.clock_rx = boot_ms, now
+
+    def _age_s(self, boot_ms: int, now: float) -> float:
+        return max(0.0, (self.clock_boot_ms - boot_ms) / 1000.0) + max(0.0, now - self.clock_rx)
+
+    def _local_position(self, msg: Any) -> bool:
+        values = [finite_or_none(getattr(msg, f)) for f in ("x", "y", "z", "vx", "vy", "vz")]
+        limits = (1e6, 1e6, 1e4, 50.0, 50.0, 50.0)   # the PositionEstimate schema's ranges
+        if any(v is None or abs(v) > limit for v, limit in zip(values, limits)):
+            self.bad_values += 1
+            return False
+        self.local_position = tuple(values)   # type: ignore[arg-type]
+        self.local_position_boot_ms = int(msg.time_boot_ms)
+        self.updates += 1
+        return True
+
+    def _rangefinder(self, distance_m: float | None, boot_ms: int) -> bool:
+        self.rangefinder_down_seen = True
+        if distance_m is None or not 0.0 <= distance_m <= 1000.0:
+            self.bad_values += 1
+            self.rangefinder_m = None
+            return False
+        self.rangefinder_m, self.rangefinder_boot_ms = distance_m, int(boot_ms)
+        self.updates += 1
+        return True
+
+    def position_estimate(self, now: float) -> PositionEstimate | None:
+        """The autopilot's position as :class:`~shared.schemas.PositionEstimate`, aged by ``now``."""
+        if self.local_position is None:
+            return None
+        age = self._age_s(self.local_position_boot_ms, now)
+        if age > POSITION_DROP_S:
+            return None
+        x, y, z, vx, vy, vz = self.local_position
+        return PositionEstimate(north_m=x, east_m=y, down_m=z, vn_mps=vx, ve_mps=vy, vd_mps=vz,
+                                source="dvl" if self.rangefinder_down_seen else "unknown",
+                                valid=age <= POSITION_STALE_S, age_s=age)
+
+    def altitude_m(self, now: float) -> float | None:
+        """Height above the seabed from the down-facing rangefinder, None when unknown or stale."""
+        if self.rangefinder_m is None or self._age_s(self.rangefinder_boot_ms, now) > POSITION_STALE_S:
+            return None
+        return self.rangefinder_m
 
     def _altitude(self, altitude_m: float | None) -> None:
         if altitude_m is None:
