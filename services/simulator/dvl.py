@@ -24,10 +24,13 @@ where it gives them, and our stated choices where it does not:
 sends VISION_POSITION_DELTA / velocity to EK3 with ``EK3_SRC1_VELXY`` = 6, ExternalNav):
 every locked ping's body velocity is rotated into NED with the autopilot's attitude
 estimate and integrated; depth comes from the pressure sensor, not the DVL. The heading
-estimate carries a per-dive bias, N(0, 1 deg) (compass calibration and thruster fields; a
-well calibrated BlueROV2 is within a few degrees), besides the compass's white noise: with
-the scale error it makes the estimate drift with the distance travelled, as a
-dead-reckoned DVL does. Between pings the last NED velocity is held; when no ping has
+estimate's error, besides the compass's white noise, is what a calibrated compass near
+thrusters and a battery leaves (our choices; a calibrated BlueROV2 is within a few degrees):
+a per-dive bias N(0, 1 deg), a one-cycle deviation with heading (residual hard iron:
+amplitude N(0, 1.5 deg), random phase: it does not cancel on the opposite legs of a
+lawn-mower) and a slow random walk (0.05 deg/sqrt(s), the EKF's yaw wander between compass
+corrections). With the DVL's scale error they make the estimate drift with the distance
+travelled, as a dead-reckoned DVL does. Between pings the last NED velocity is held; when no ping has
 locked for ``hold_s`` = 0.5 s the estimate stops moving (no velocity source), and after
 ``invalid_after_s`` = 2 s it is reported invalid (ArduSub then stops sending
 LOCAL_POSITION_NED). The origin is the world's NED origin; the estimate starts at the
@@ -52,6 +55,8 @@ class DVLConfig:
     velocity_noise_fraction: float = 0.001
     scale_error_sigma: float = 0.005
     heading_bias_sigma_deg: float = 1.0
+    heading_deviation_sigma_deg: float = 1.5
+    heading_walk_deg_per_sqrt_s: float = 0.05
     altitude_noise_m: float = 0.01
     altitude_noise_fraction: float = 0.005
     mount_body: tuple[float, float, float] = (0.0, 0.0, 0.127)
@@ -158,7 +163,10 @@ class DeadReckoner:
     def __init__(self, config: DVLConfig, rng: np.random.Generator, start_north_m: float,
                  start_east_m: float, start_down_m: float) -> None:
         self.config = config
+        self.rng = rng
         self.heading_bias_rad = math.radians(float(rng.standard_normal()) * config.heading_bias_sigma_deg)
+        self.deviation_rad = math.radians(float(rng.standard_normal()) * config.heading_deviation_sigma_deg)
+        self.deviation_phase = float(rng.uniform(0.0, 2.0 * math.pi))
         self.north_m = float(start_north_m)
         self.east_m = float(start_east_m)
         self.down_m = float(start_down_m)
@@ -167,15 +175,25 @@ class DeadReckoner:
         # the start position is known (the origin was set from the launch point): a fix at t = 0
         self.last_fix_s = 0.0
         self.time_s = 0.0
+        self._walked_to_s = 0.0
 
     def fuse(self, ping: DVLPing, roll: float, pitch: float, yaw: float) -> None:
-        """A locked ping: its velocity in NED with the estimated attitude (heading biased)."""
+        """A ping: the heading error walks; a locked one gives the NED velocity with the estimated
+        attitude (its heading in error)."""
+        elapsed = max(0.0, ping.time_s - self._walked_to_s)
+        self._walked_to_s = ping.time_s
+        walk = math.radians(self.config.heading_walk_deg_per_sqrt_s) * math.sqrt(elapsed)
+        self.heading_bias_rad += float(self.rng.standard_normal()) * walk
         if not ping.locked or ping.velocity_body is None:
             return
-        rot = attitude_rotation(roll, pitch, yaw + self.heading_bias_rad)
+        rot = attitude_rotation(roll, pitch, yaw + self.heading_error_rad(yaw))
         v_ned = rot @ np.asarray(ping.velocity_body)
         self.velocity_ne = (float(v_ned[0]), float(v_ned[1]))
         self.last_fix_s = ping.time_s
+
+    def heading_error_rad(self, yaw: float) -> float:
+        """The heading estimate's error at heading ``yaw``: bias + walk + one-cycle deviation."""
+        return self.heading_bias_rad + self.deviation_rad * math.sin(yaw + self.deviation_phase)
 
     def predict(self, h: float, time_s: float, depth_m: float, climb_mps: float) -> None:
         """Advance by ``h``: hold the last velocity for ``hold_s`` after the last fix, then stop."""
