@@ -238,7 +238,8 @@ def test_without_a_delay_the_origin_waits_for_the_ground_station(tmp_path):
         origin = wait_for(conn, "GPS_GLOBAL_ORIGIN")
         assert origin.latitude == int(38.91 * 1e7)
         pos = wait_for(conn, "GLOBAL_POSITION_INT")
-        assert pos.relative_alt < -500 and pos.lat == int(38.91 * 1e7)
+        # lat/lon: the new origin moved by the DVL's estimate (the vehicle starts within 1.5 m of it)
+        assert pos.relative_alt < -500 and abs(pos.lat - int(38.91 * 1e7)) * 0.0111 < 3.0
         assert command(conn, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION).result == \
             mav.MAV_RESULT_ACCEPTED
         wait_for(conn, "HOME_POSITION")
