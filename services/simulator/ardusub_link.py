@@ -135,8 +135,11 @@ class ArduSubLink:
             "FS_PILOT_TIMEOUT": world.autopilot.config.pilot_timeout_s,
             "FS_GCS_ENABLE": 1.0,
             "JS_GAIN_DEFAULT": world.autopilot.config.joystick_gain,
-            "PILOT_SPEED_UP": world.autopilot.config.pilot_speed_mps * 100.0,
-            "PILOT_SPEED_DN": world.autopilot.config.pilot_speed_mps * 100.0,
+            "PILOT_SPEED_UP": world.autopilot.config.pilot_speed_up_cms,
+            "PILOT_SPEED_DN": world.autopilot.config.pilot_speed_dn_cms,
+            "PILOT_ACCEL_Z": world.autopilot.config.pilot_accel_z_cmss,
+            "THR_DZ": world.autopilot.config.throttle_deadzone,
+            "ACRO_YAW_P": world.autopilot.config.acro_yaw_p,
             "FRAME_CONFIG": 2.0 if world.vehicle.frame == "heavy" else 1.0,
             "SERVO9_FUNCTION": 1.0,  # RCPassThru-like: driven by DO_SET_SERVO
             "ARMING_CHECK": 1.0 if world.autopilot.config.arming_check else 0.0,
@@ -270,8 +273,16 @@ class ArduSubLink:
             ap.pilot_timeout_s = value
         elif name == "JS_GAIN_DEFAULT" and 0.1 <= value <= 1.0:
             ap.joystick_gain = value
-        elif name in ("PILOT_SPEED_UP", "PILOT_SPEED_DN") and 10 <= value <= 500:
-            ap.pilot_speed_mps = value / 100.0
+        elif name == "PILOT_SPEED_UP" and 20 <= value <= 500:     # ranges as ArduSub/Parameters.cpp
+            ap.pilot_speed_up_cms = value
+        elif name == "PILOT_SPEED_DN" and 0 <= value <= 500:      # 0: the same as PILOT_SPEED_UP
+            ap.pilot_speed_dn_cms = value
+        elif name == "PILOT_ACCEL_Z" and 50 <= value <= 500:
+            ap.pilot_accel_z_cmss = value
+        elif name == "THR_DZ" and 0 <= value <= 300:
+            ap.throttle_deadzone = value
+        elif name == "ACRO_YAW_P" and 1 <= value <= 10:
+            ap.acro_yaw_p = value
         elif name == "FS_PILOT_INPUT" and value in (0.0, 1.0):
             ap.pilot_failsafe = value == 1.0
         elif name == "FS_GCS_ENABLE" and value in (0.0, 1.0):

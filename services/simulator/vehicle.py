@@ -23,8 +23,8 @@ Flinders University, 2018:
 * quadratic damping X_u|u| 141, Y_v|v| 217, Z_w|w| 190, K_p|p| 1.19, M_q|q| 0.47, N_r|r| 1.5;
 * thruster placement of the Heavy (vectored 8-thruster) frame: horizontal T1-T4 at
   (±0.156, ±0.111, 0.085) m pointing at ±45°, vertical T5-T8 at (±0.12, ±0.218, 0) m;
-* the T200 thrust curve as their 9th-order odd polynomial of the normalised input u in
-  [-1, 1]: F(u) = -140.3 u^9 + 389.9 u^7 - 404.1 u^5 + 176.0 u^3 + 8.9 u  [N].
+* (their T200 curve, a 9th-order polynomial with 30.4 N at full command, is replaced: see
+  the thrusters below).
 
 Our choices where the sources leave it open (stated, not hidden):
 
@@ -35,6 +35,15 @@ Our choices where the sources leave it open (stated, not hidden):
   neutral throttle.
 * The six-thruster (standard BlueROV2) frame keeps T1-T4 and puts two vertical thrusters at
   (0, ±0.111, 0) m (Wu 2018's layout); it has no pitch authority.
+* **Thrusters as ArduSub drives them.** A motor output u in [-1, 1] of ArduSub's mixer is the
+  ESC pulse 1500 + 400 u us (``AP_Motors6DOF::calc_thrust_to_pwm`` with MOT_PWM_MIN/MAX
+  1100/1900), and the thrust is the Blue Robotics T200 at 16 V (a BlueROV2's 4S battery):
+  no thrust within the ESC's dead band (|pulse - 1500| <= 28 us), 1.82 kgf at 1700 us,
+  5.25 kgf (51.5 N) at 1900 us. That peak is the one ArduSub SITL gives its thrusters
+  (``SIM_Submarine.h``, ``frame_property.thrust`` = 51.48 N). We use the T200's forward
+  curve in both directions, as SITL does (its reverse thrust, about 4.1 kgf at 1100 us, is
+  weaker); von Benzon et al.'s polynomial (30.4 N at full command, the T200 at about 12 V)
+  left the vehicle 20-30 % short of the climb and descent rates ArduSub commands in ALT_HOLD.
 * Each thruster follows its command through a first-order lag (``thruster_tau_s`` = 0.05 s,
   the T200's spin-up time seen in Blue Robotics' step tests; 0 disables it).
 * **Centre of pressure.** The paper applies all damping at the CG while its horizontal
@@ -69,15 +78,28 @@ SEA_WATER_DENSITY = 1025.0
 FrameName = Literal["heavy", "standard"]
 
 
+# ESC pulse offset from 1500 us per unit of motor output: AP_Motors6DOF::calc_thrust_to_pwm,
+# 1500 + u * (MOT_PWM_MAX - 1500) with MOT_PWM_MIN/MAX = 1100/1900 (ArduSub defaults).
+PULSE_US_PER_OUTPUT = 400.0
+# Blue Robotics T200 at 16 V, forward thrust (kgf) against |pulse - 1500| (us): the
+# manufacturer's performance data (2019), sampled where its slope changes; the ESC's dead band
+# ends between 28 and 32 us.
+T200_16V_PULSE_OFFSET_US = (0.0, 28.0, 32.0, 50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0)
+T200_16V_THRUST_KGF = (0.0, 0.0, 0.041, 0.141, 0.603, 1.163, 1.823, 2.615, 3.420, 4.446, 5.245)
+
+
 def t200_thrust(u: np.ndarray) -> np.ndarray:
-    """T200 thrust [N] for the normalised command ``u`` in [-1, 1] (von Benzon et al. 2022, eq. 9)."""
+    """T200 thrust [N] for ArduSub's motor output ``u`` in [-1, 1] (pulse 1500 + 400 u us), at 16 V.
+
+    Piecewise linear in the pulse between the points of the T200's 16 V data; the forward
+    curve serves both directions (see the module docstring).
+    """
     u = np.clip(u, -1.0, 1.0)
-    u2 = u * u
-    # Horner form of -140.3 u^9 + 389.9 u^7 - 404.1 u^5 + 176.0 u^3 + 8.9 u
-    return u * (8.9 + u2 * (176.0 + u2 * (-404.1 + u2 * (389.9 + u2 * -140.3))))
+    kgf = np.interp(np.abs(u) * PULSE_US_PER_OUTPUT, T200_16V_PULSE_OFFSET_US, T200_16V_THRUST_KGF)
+    return np.sign(u) * kgf * GRAVITY
 
 
-T200_MAX_N = float(t200_thrust(np.array(1.0)))  # 30.4 N
+T200_MAX_N = float(t200_thrust(np.array(1.0)))  # 51.5 N
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -258,6 +280,8 @@ class BlueROV2:
         self.n_thrusters = len(self.thrusters)
         self.tcm = configuration_matrix(self.thrusters)
         self.factors = mixing_factors(self.tcm)
+        vertical = np.abs(self.tcm[2]) > 1e-9
+        self._groups = (np.flatnonzero(vertical), np.flatnonzero(~vertical))
         self.m_rb = np.diag([p.mass, p.mass, p.mass, *p.inertia])
         if any(p.r_g):
             m_rg = p.mass * skew(np.array(p.r_g))
@@ -279,16 +303,23 @@ class BlueROV2:
 
     # ------------------------------------------------------------------ mixing
     def mix(self, axes: np.ndarray) -> np.ndarray:
-        """Motor commands in [-1, 1] for normalised axis inputs (surge, sway, heave up, roll, pitch, yaw).
+        """Motor outputs in [-1, 1] for normalised axis inputs (surge, sway, heave up, roll, pitch, yaw).
 
-        Like ArduSub's ``output_armed_stabilizing``: a linear mix, then if any motor would
-        exceed full scale all motors are scaled down together so the direction of the
-        wrench is kept.
+        A linear mix, then ArduSub's thrust limiting (libraries/AP_Motors/AP_Motors6DOF.cpp):
+        on the Heavy (FRAME_CONFIG 2, ``output_armed_stabilizing_vectored_6dof``) each group
+        of thrusters — the verticals carrying throttle, roll and pitch, the horizontals
+        carrying yaw, forward and lateral — is scaled down on its own when one of its motors
+        would exceed full scale, so a saturated surge does not weaken the depth hold; on the
+        standard frame (FRAME_CONFIG 1, ``output_armed_stabilizing_vectored``) each motor is
+        clipped to full scale.
         """
         out = self.factors @ np.clip(axes, -1.0, 1.0)
-        peak = float(np.max(np.abs(out))) if out.size else 0.0
-        if peak > 1.0:
-            out = out / peak
+        if self.frame != "heavy":
+            return np.clip(out, -1.0, 1.0)
+        for group in self._groups:
+            peak = float(np.max(np.abs(out[group])))
+            if peak > 1.0:
+                out[group] = out[group] / peak
         return out
 
     # ------------------------------------------------------------------ dynamics
