@@ -43,7 +43,7 @@ Our choices where the sources leave it open (stated, not hidden):
   (``SIM_Submarine.h``, ``frame_property.thrust`` = 51.48 N). We use the T200's forward
   curve in both directions, as SITL does (its reverse thrust, about 4.1 kgf at 1100 us, is
   weaker); von Benzon et al.'s polynomial (30.4 N at full command, the T200 at about 12 V)
-  left the vehicle 20-30 % short of the climb and descent rates ArduSub commands in ALT_HOLD.
+  capped the climb and descent at 0.72 m/s, 19-27 % short of what ArduSub commands in ALT_HOLD.
 * Each thruster follows its command through a first-order lag (``thruster_tau_s`` = 0.05 s,
   the T200's spin-up time seen in Blue Robotics' step tests; 0 disables it).
 * **Centre of pressure.** The paper applies all damping at the CG while its horizontal
