@@ -12,6 +12,7 @@ MAVLink service (``runner.py``) drives the same object. Usage::
     image_bgr, truth_boxes = world.render()         # 480x640x3 uint8, list[BoundingBox] (label, object_id)
     world.depth_m, world.heading_deg, world.time_s, world.pose, world.remaining
     world.pop_captures()                            # list[CaptureEvent] since the last call
+    world.position_estimate, world.dvl_altitude_m   # the autopilot's DVL dead reckoning (None with dvl=False)
 
 Determinism: every random draw comes from generators spawned from ``seed`` with one
 stream per purpose (scene, texture, sensors, current, pushes, rendering noise), so
