@@ -187,7 +187,7 @@ def test_drift_grows_with_the_distance_travelled():
 
 
 def test_drift_after_a_60_s_lawnmower():
-    """The figure docs/simulator.md gives (seeds 0-9: median 0.16 m, max 0.39 m over ~28 m)."""
+    """The figure docs/simulator.md gives (seeds 0-9: median 0.14 m, max 0.39 m over ~27.5 m)."""
     errors = []
     for seed in (1, 7):
         world = World(WorldConfig(seed=seed, camera=False, currents=True))
