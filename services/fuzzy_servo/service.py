@@ -5,8 +5,18 @@ Inputs (explicit policies): the latest ``detector/detections``, the latest
 host's clock (a silent source ages even if its stamps lie); ``capture/event``
 as a callback (the capture confirmation).
 
-Outputs: ``cmd/servo`` (Command, source ``servo``) at ``rate_hz`` (20 Hz by
-default) — the controller's command only while the mode is autonomous with the
+Clock (DESIGN.md "Clocks"): the controller runs on the vehicle clock, the newest
+stamp of the telemetry (the gateway stamps it with the autopilot's clock) and of the
+images the detections come from (:class:`shared.clock.VehicleClock`). Its ``now_s``,
+its dt and the staleness of the detections are differences of stamps, never of this
+host's clock, so a loaded machine or ``--speedup`` changes how fast a run goes, not
+what it does. The controller steps once per advance of that clock. Host-clock
+backstop: if the vehicle clock has not advanced for ``clock_stale_s`` of host time
+(link lost, gateway or bus silent) the command is neutral.
+
+Outputs: ``cmd/servo`` (Command, source ``servo``, stamped on the vehicle clock) at
+``rate_hz`` per vehicle second (20 Hz by default; ``TREPANG_SPEEDUP`` times that on
+the host) — the controller's command only while the mode is autonomous with the
 fuzzy controller and fresh, neutral otherwise; ``servo/state`` (ServoState:
 phase, target, pixel errors, grid area, captures) at the same rate.
 
@@ -18,6 +28,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -28,6 +39,7 @@ from services.fuzzy_servo.controller import CaptureController, Frame, FuzzyPolic
 from services.fuzzy_servo.image_grid import ImageGrid
 from services.fuzzy_servo.rules import RuleSet
 from shared import topics
+from shared.clock import FixedRateLoop, VehicleClock
 from shared.runtime import Service, run_service
 from shared.schemas import BoundingBox, Command, CommandSource, Controller, OperatingMode, ServoState, finite_or_none
 from shared.settings import ServiceSettings, write_atomic
@@ -47,11 +59,23 @@ class FuzzyServoSettings(ServiceSettings):
     telemetry_stale_s: float = Field(1.0, gt=0.0, description="telemetry older than this is not used")
     detections_stale_s: float = Field(0.6, gt=0.0, description="detections older than this are no detections")
     lost_timeout_s: float = Field(1.2, gt=0.0, description="target unseen this long: back to search")
+    clock_stale_s: float = Field(1.0, gt=0.0, description=(
+        "host-clock backstop: the vehicle clock (telemetry and image stamps) not advancing for this long "
+        "of host time means neutral"))
     min_score: float = Field(ServoConfig.min_score, ge=0.0, le=1.0,
                              description="a new target needs this score (the detector must publish from track_score)")
     track_score: float = Field(ServoConfig.track_score, ge=0.0, le=1.0,
                                description="an acquired target stays tracked down to this score (hysteresis)")
     desired_v: float = Field(0.88, gt=0.0, lt=1.0, description="desired image row of the target, fraction of height")
+
+
+@dataclass
+class _Step:
+    """The last controller step: its vehicle time and what it output (repeated until the clock advances)."""
+
+    now: float
+    command: Command
+    state: ServoState
 
 
 class FuzzyServoService(Service):
@@ -78,6 +102,10 @@ class FuzzyServoService(Service):
         self.detections_key = self.bus.key(topics.DETECTIONS)
         self.commands = 0
         self.active_commands = 0
+        self.clock = VehicleClock()
+        self._last_step: _Step | None = None
+        self.steps = 0
+        self.clock_stalls = 0
         self._reported_rejects: dict[str, int] = {}
         self.log.info("rule set %r (%d rules), online learning %s", self.rules.name, self.policy.fls.n_rules,
                       "on" if s.learning else "off")
@@ -96,8 +124,43 @@ class FuzzyServoService(Service):
             return VehicleView()
         return VehicleView(tele.depth_m, tele.heading_deg, tele.roll_rad, tele.pitch_rad)
 
+    def _read_clock(self) -> float | None:
+        """Fold the newest stamps into the vehicle clock; its reading, or None when it is
+        unknown or stalled on the host clock (the backstop)."""
+        tele = self.telemetry.get()
+        if tele is not None:
+            self.clock.observe_ns(tele.stamp_ns)
+        det = self.detections.get()
+        if det is not None:
+            self.clock.observe_ns(det.image_stamp_ns)
+        now = self.clock.now()
+        if now is None or self.clock.stalled_for() > self.settings.clock_stale_s:
+            return None
+        return now
+
+    def tick(self) -> tuple[Command, ServoState]:
+        """One period of the loop: step the controller if the vehicle clock advanced, else
+        repeat the last step's output; neutral when the vehicle clock is unknown or stalled."""
+        now = self._read_clock()
+        if now is None:
+            if self._last_step is not None:
+                self.clock_stalls += 1
+            self._last_step = None
+            state = ServoState(phase="idle", captured=self.controller.captured,
+                               reason="no vehicle clock: telemetry and images stopped")
+            return Command(source=CommandSource.servo), state
+        # a mode change applies at once; a control step needs new vehicle time (its dt > 0)
+        if self._last_step is None or now > self._last_step.now or not self._active():
+            command, state = self.step(now)
+            stamp = round(now * 1e9)
+            command.stamp_ns = state.stamp_ns = stamp
+            self._last_step = _Step(now, command, state)
+            self.steps += 1
+        last = self._last_step
+        return last.command.model_copy(), last.state.model_copy()
+
     def step(self, now: float) -> tuple[Command, ServoState]:
-        """One control period: the command and the state to publish."""
+        """One control step at ``now`` on the vehicle clock (s): the command and the state to publish."""
         active = self._active()
         vehicle = self._vehicle()
         c = self.controller
@@ -110,10 +173,10 @@ class FuzzyServoService(Service):
         c.enable(now, vehicle)
         for _ in range(pending):
             c.notify_capture()
-        det, age = self.detections.get_with_age()
+        det = self.detections.get()
         frame = None
-        if det is not None:
-            frame = Frame(det.boxes, det.width, det.height, now - age, det.seq,
+        if det is not None:  # its time is the image's stamp: staleness on the vehicle clock
+            frame = Frame(det.boxes, det.width, det.height, det.image_stamp_ns / 1e9, det.seq,
                           key=(det.detector, det.seq, det.stamp_ns, det.image_seq))
         out = c.step(now, frame, vehicle)
         self._report_rejects()
@@ -145,13 +208,13 @@ class FuzzyServoService(Service):
             self._reported_rejects[reason] = count
 
     def run(self, stop: threading.Event) -> None:
-        period = 1.0 / self.settings.rate_hz
-        next_tick = time.monotonic()
+        self.loop = FixedRateLoop(self.settings.rate_hz)
         last_save = time.monotonic()
-        while not stop.is_set():
-            now = time.monotonic()
+
+        def once() -> None:
+            nonlocal last_save
             try:
-                command, state = self.step(now)
+                command, state = self.tick()
                 self.cmd_pub.put(command)
                 self.state_pub.put(state)
                 self.commands += 1
@@ -159,16 +222,14 @@ class FuzzyServoService(Service):
                     self.active_commands += 1
             except Exception:
                 self.log.exception("control step failed; publishing neutral")
+                self._last_step = None
                 self.cmd_pub.put(Command(source=CommandSource.servo))
-            if self.settings.learning and now - last_save >= self.settings.save_learned_s:
+            # saving the learned rules is housekeeping, not control: the host clock is right for it
+            if self.settings.learning and time.monotonic() - last_save >= self.settings.save_learned_s:
                 self._save_learned()
-                last_save = now
-            next_tick += period
-            delay = next_tick - time.monotonic()
-            if delay < -period:  # fell behind (CPU starved): do not burst to catch up
-                next_tick = time.monotonic()
-                delay = 0.0
-            stop.wait(max(0.0, delay))
+                last_save = time.monotonic()
+
+        self.loop.run(stop, once)
 
     def _save_learned(self) -> None:
         try:
@@ -189,7 +250,8 @@ class FuzzyServoService(Service):
         c = self.controller
         return {"phase": c.phase, "captured": c.captured, "attempts": c.attempts, "touchdowns": c.touchdowns,
                 "rules": self.rules.name,
-                "learning": self.settings.learning, "commands": self.commands,
+                "learning": self.settings.learning, "commands": self.commands, "steps": self.steps,
+                "clock_stalls": self.clock_stalls, "vehicle_time_s": self.clock.now(),
                 "active_commands": self.active_commands, "rejected": dict(c.rejected)}
 
 

@@ -81,6 +81,7 @@ DEFAULT_RATES_HZ: dict[str, float] = {
     "RAW_IMU": 2.0,
     "SERVO_OUTPUT_RAW": 2.0,
     "RC_CHANNELS": 2.0,
+    "SYSTEM_TIME": 1.0,   # ArduSub SR0_EXTRA3; time_unix_usec is the simulated clock (AP_RTC in SITL)
 }
 # REQUEST_DATA_STREAM groups (MAV_DATA_STREAM_*) as ArduPilot maps them
 STREAM_GROUPS: dict[int, tuple[str, ...]] = {
@@ -488,6 +489,8 @@ class ArduSubLink:
                      int(1500 + 400 * gain * p.surge), int(1500 + 400 * gain * p.sway), 1500, 1500]
             chans += [0] * 10
             return mavlink.MAVLink_rc_channels_message(t_ms, 8, *chans, 255)
+        if name == "SYSTEM_TIME":
+            return mavlink.MAVLink_system_time_message(w.stamp_ns // 1000, t_ms)
         if name == "AUTOPILOT_VERSION":
             caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)

@@ -33,7 +33,9 @@ The paper does not give the hold controllers. Our interpretation, stated once:
 Failsafes (DESIGN.md "Safety rules"):
 
 * a source silent for longer than its timeout (300 ms) is neutral on every axis,
-  pump off: an old command is never repeated;
+  pump off: an old command is never repeated. The timeout is measured on the
+  vehicle clock (DESIGN.md "Clocks"; :func:`command_age_s`), with a host-clock
+  bound so that a frozen vehicle clock cannot keep an old command alive;
 * the autonomous controller silent for ``autonomous_suspend_s`` (it crashed, it
   was killed) ends autonomous mode: control goes back to the pilot;
 * the vehicle link lost ends hybrid and autonomous (they need the vehicle's
@@ -70,6 +72,44 @@ class ArbiterConfig:
     heading_max_yaw: float = 0.5
     heading_tolerance_deg: float = 0.5
     heading_capture_s: float = 0.6
+
+
+@dataclass
+class Received:
+    """A command as it arrived: the vehicle clock (s) and the host's monotonic clock at receipt."""
+
+    command: Command
+    vehicle_s: float | None
+    host_s: float
+
+
+def command_age_s(received: Received | None, vehicle_now_s: float | None, host_now_s: float,
+                  host_bound_s: float, vehicle_now_ns: int | None = None, stamped: bool = False) -> float:
+    """A command's age for its source timeout, in seconds of vehicle time (DESIGN.md "Clocks").
+
+    * The vehicle time elapsed since the command arrived (vehicle clock now minus the
+      vehicle clock at receipt), whatever clock its sender stamps with: the operator's
+      console stamps with its wall clock, which is not the simulator's clock at --speedup.
+    * For a source that stamps on the vehicle clock (``stamped``: the autonomous
+      controllers stamp each command with the vehicle time of the data it was computed
+      from), also the stamp's age: a command computed from old data is old however
+      recently it arrived.
+    * The host-clock bound: a command the host received more than ``host_bound_s`` ago is
+      stale (inf) whatever the vehicle clock says — a frozen clock, a silent bus or a
+      stopped simulator can never keep the vehicle moving.
+    * Without a vehicle clock (a vehicle that sends no ``time_boot_ms``), the host age.
+    """
+    if received is None:
+        return math.inf
+    host_age = host_now_s - received.host_s
+    if host_age > host_bound_s:
+        return math.inf
+    if vehicle_now_s is None or received.vehicle_s is None:
+        return host_age
+    age = vehicle_now_s - received.vehicle_s
+    if stamped and vehicle_now_ns is not None and received.command.stamp_ns > 0:
+        age = max(age, (vehicle_now_ns - received.command.stamp_ns) / 1e9)
+    return age
 
 
 @dataclass

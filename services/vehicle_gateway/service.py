@@ -12,6 +12,14 @@ modes) to the bus:
   ``vehicle/event`` (mode changes the gateway made itself), ``vehicle/warning``;
 * to the vehicle: a GCS heartbeat at 1 Hz and MANUAL_CONTROL at a fixed 25 Hz.
 
+Clocks (DESIGN.md "Clocks", docs/vehicle_gateway.md): the vehicle clock is the
+autopilot's ``time_boot_ms`` (:class:`shared.clock.VehicleClock`). Source timeouts and
+the hold timers run on it (:func:`.arbitration.command_age_s`), bounded by the host
+clock (``host_timeout_s``); telemetry is stamped with it. The control loop runs
+``output_hz`` times per vehicle second (``TREPANG_SPEEDUP`` times faster on the host
+when the simulator runs faster). The link's heartbeat and loss detection stay on the host
+clock: they watch the wire, not the vehicle.
+
 Run alone: ``python -m services.vehicle_gateway.service`` (``--help`` lists every
 setting), or ``trepang gateway --vehicle tcp:127.0.0.1:5760``.
 """
@@ -27,10 +35,12 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field, field_validator
 
 from services.vehicle_gateway import ardusub
-from services.vehicle_gateway.arbitration import Arbiter, ArbiterConfig, Decision, Inputs, ModeChange
+from services.vehicle_gateway.arbitration import (Arbiter, ArbiterConfig, Decision, Inputs, ModeChange, Received,
+                                                  command_age_s)
 from services.vehicle_gateway.link import MavlinkLink, mavlink2
 from services.vehicle_gateway.vehicle_state import SecondSourceDetector, VehicleState
 from shared import topics
+from shared.clock import FixedRateLoop, VehicleClock
 from shared.runtime import Service, run_service
 from shared.schemas import (Command, LinkState, ModeEvent, OperatingMode, OperatorWarning, Telemetry, VehicleReply,
                             VehicleRequest)
@@ -60,6 +70,12 @@ class GatewaySettings(ServiceSettings):
     pilot_timeout_s: float = Field(0.3, gt=0, description="pilot command older than this is neutral")
     servo_timeout_s: float = Field(0.3, gt=0, description="fuzzy servo command older than this is neutral")
     policy_timeout_s: float = Field(0.3, gt=0, description="policy command older than this is neutral")
+    host_timeout_s: float = Field(1.0, gt=0, description=(
+        "host-clock bound on every source timeout (which runs on the vehicle clock): a command the host "
+        "received longer ago than this is neutral whatever the vehicle clock says (a frozen clock)"))
+    vehicle_stamped_sources: list[Literal["pilot", "servo", "policy"]] = Field(
+        default_factory=lambda: ["servo", "policy"], description=(
+            "sources that stamp commands on the vehicle clock: their stamp's age counts too"))
     override_dead_band: float = Field(0.15, ge=0, lt=1, description=(
         "pilot input beyond this (any axis) in autonomous mode hands control back to the pilot"))
     yaw_dead_band: float = Field(0.05, ge=0, lt=1, description="hybrid: yaw stick inside this is centred (hold)")
@@ -93,10 +109,12 @@ class GatewaySettings(ServiceSettings):
         "MANUAL_CONTROL / RC_CHANNELS_OVERRIDE from the pass-through GCS: block (warn) or allow (warn)"))
     command_retries: int = Field(3, ge=1, le=10, description="COMMAND_LONG attempts before TIMEOUT")
     stream_rates_hz: dict[str, float] = Field(
-        default_factory=lambda: {"ATTITUDE": 10.0, "VFR_HUD": 4.0, "GLOBAL_POSITION_INT": 5.0,
-                                 "SCALED_PRESSURE2": 5.0, "SYS_STATUS": 1.0},
+        default_factory=lambda: {"ATTITUDE": 25.0, "VFR_HUD": 4.0, "GLOBAL_POSITION_INT": 5.0,
+                                 "SCALED_PRESSURE2": 5.0, "SYS_STATUS": 1.0, "SYSTEM_TIME": 1.0},
         description=("telemetry the gateway asks the vehicle for (MAV_CMD_SET_MESSAGE_INTERVAL, per link, each "
-                     "time the link comes up): ArduSub's stream rates on a fresh port may be 0; {} asks nothing"))
+                     "time the link comes up): ArduSub's stream rates on a fresh port may be 0; {} asks nothing. "
+                     "ATTITUDE's time_boot_ms is the vehicle clock's tick: at 25 Hz a 300 ms timeout is "
+                     "resolved to 40 ms"))
     telemetry_max_hz: float = Field(50.0, gt=0, description="telemetry publish rate cap")
     telemetry_idle_s: float = Field(0.25, gt=0, description="telemetry is republished at least this often")
 
@@ -139,10 +157,13 @@ class VehicleGatewayService(Service):
         self.counters = {"mode_events": 0, "warnings": 0, "ticks": 0, "late_ticks": 0, "neutral_failsafes": 0,
                          "requests": 0}
 
+        self.clock = VehicleClock()
+        self._host_started = time.monotonic()
+        self._received: dict[str, Received | None] = {"pilot": None, "servo": None, "policy": None}
         bus = self.bus
         self._mode = bus.latest(topics.MODE)
-        self._cmd = {"pilot": bus.latest(topics.CMD_PILOT), "servo": bus.latest(topics.CMD_SERVO),
-                     "policy": bus.latest(topics.CMD_POLICY)}
+        for name, topic in (("pilot", topics.CMD_PILOT), ("servo", topics.CMD_SERVO), ("policy", topics.CMD_POLICY)):
+            bus.subscribe(topic, self._receiver(name))
         self._telemetry_pub = bus.publisher(topics.TELEMETRY)
         self._event_pub = bus.publisher(topics.VEHICLE_EVENT)
         self._warning_pub = bus.publisher(topics.VEHICLE_WARNING)
@@ -157,6 +178,31 @@ class VehicleGatewayService(Service):
                       cfg.connection, cfg.output_hz, cfg.source_system, cfg.source_component,
                       f", GCS pass-through {cfg.passthrough}" if cfg.passthrough else "")
 
+    # ------------------------------------------------------------------ clocks
+    def _receiver(self, name: str):
+        def receive(command: Command) -> None:  # on a Zenoh thread: stamp the arrival on both clocks
+            self._received[name] = Received(command, self.clock.now(), time.monotonic())
+        return receive
+
+    def _control_now(self) -> float:
+        """The arbiter's clock: the vehicle clock once the vehicle has reported one, else the host's."""
+        now = self.clock.now()
+        return now if now is not None else time.monotonic() - self._host_started
+
+    def _command_ages(self) -> dict[str, tuple[Command | None, float]]:
+        cfg: GatewaySettings = self.settings
+        host_now = time.monotonic()
+        vehicle_now = self.clock.now()
+        with self._lock:
+            vehicle_now_ns = self.vehicle.stamp_ns()
+        ages = {}
+        for name, received in self._received.items():
+            timeout = self.arbiter.config.timeouts_s.get(name, 0.3)
+            age = command_age_s(received, vehicle_now, host_now, max(timeout, cfg.host_timeout_s), vehicle_now_ns,
+                                stamped=name in cfg.vehicle_stamped_sources)
+            ages[name] = (received.command if received is not None else None, age)
+        return ages
+
     # ------------------------------------------------------------------ vehicle side (reader thread)
     def _on_message(self, msg: Any, now: float) -> None:
         kind = msg.get_type()
@@ -165,6 +211,8 @@ class VehicleGatewayService(Service):
             self._warn("second_control_source", warning)
         with self._lock:
             changed = self.vehicle.update(msg)
+            boot_s = self.vehicle.boot_time_s
+        self.clock.observe(boot_s)
         if changed and now - self._last_telemetry >= 1.0 / self.settings.telemetry_max_hz:
             self._publish_telemetry(now)
 
@@ -223,7 +271,8 @@ class VehicleGatewayService(Service):
                 mode=self.arbiter.mode.value, command_source=decision.source if decision else "none",
                 last_command=self._last_sent, failsafe=decision.failsafe if decision else "",
                 depth_setpoint_m=decision.depth_setpoint_m if decision else None,
-                heading_setpoint_deg=decision.heading_setpoint_deg if decision else None)
+                heading_setpoint_deg=decision.heading_setpoint_deg if decision else None,
+                vehicle_time_s=v.boot_time_s, stamp_ns=v.stamp_ns() or 0)
             self._last_telemetry = now
         try:
             self._telemetry_pub.put(telemetry)
@@ -320,11 +369,14 @@ class VehicleGatewayService(Service):
 
     # ------------------------------------------------------------------ the control loop
     def _tick(self, now: float) -> None:
+        """One control period. ``now`` is the host clock (the link, telemetry and request pacing);
+        the arbiter runs on the vehicle clock (:meth:`_control_now`)."""
         mode_state, mode_age = self._mode.get_with_age()
         link_up = self.link.state(now) == "up"
         previous = self.arbiter.mode
+        vnow = self._control_now()
         if mode_state is not None:
-            if self.arbiter.follow(mode_state, now, link_up):
+            if self.arbiter.follow(mode_state, vnow, link_up):
                 self.log.info("mode %s (revision %d: %s)", self.arbiter.mode.value, mode_state.revision,
                               mode_state.reason or "requested")
                 self._publish_telemetry(now)
@@ -333,13 +385,13 @@ class VehicleGatewayService(Service):
             self._mode_attempt_at = 0.0  # the new mode's ArduSub mode now, not after the retry pause
         changes: list[ModeChange] = []
         if self._mode_refused and self.arbiter.mode is not OperatingMode.pilot:
-            changes.append(self.arbiter.hand_back(self._mode_refused, now))
+            changes.append(self.arbiter.hand_back(self._mode_refused, vnow))
         self._mode_refused = None
         with self._lock:
             depth, _ = self.vehicle.depth
             heading = self.vehicle.heading_deg
-        commands = {name: reader.get_with_age() for name, reader in self._cmd.items()}
-        decision = self.arbiter.step(now, Inputs(commands, link_up, depth, heading,
+        commands = self._command_ages()
+        decision = self.arbiter.step(vnow, Inputs(commands, link_up, depth, heading,
                                                  mode_age if mode_state is not None else 0.0))
         decision.changes[:0] = changes
         if decision.failsafe == "link_lost" and self.link.state(now) == "never":
@@ -377,24 +429,17 @@ class VehicleGatewayService(Service):
             self._publish_telemetry(now)
 
     def run(self, stop: threading.Event) -> None:
-        period = 1.0 / self.settings.output_hz
-        next_tick = time.monotonic()
-        while not stop.is_set():
-            now = time.monotonic()
-            try:
-                self._tick(now)
-            except Exception:
-                self.log.exception("control tick failed; sending neutral")
-                self.link.send_manual_control(ardusub.NEUTRAL)
-            self.counters["ticks"] += 1
-            next_tick += period
-            delay = next_tick - time.monotonic()
-            if delay < -period:  # fell behind (machine overloaded): do not burst to catch up
-                self.counters["late_ticks"] += 1
-                next_tick = time.monotonic()
-                delay = 0.0
-            if delay > 0:
-                stop.wait(delay)
+        # output_hz per vehicle second: at --speedup K the host sends K times as often, so the
+        # simulator sees the same 25 Hz of its own time (its 3 s pilot-input failsafe is on sim time).
+        self.loop = FixedRateLoop(self.settings.output_hz)
+        self.log.info("control loop at %.0f Hz of vehicle time (%.0f Hz on this host)", self.settings.output_hz,
+                      1.0 / self.loop.host_period_s)
+
+        def on_error(_exc: BaseException) -> None:
+            self.log.exception("control tick failed; sending neutral")
+            self.link.send_manual_control(ardusub.NEUTRAL)
+
+        self.loop.run(stop, lambda: self._tick(time.monotonic()), on_error)
 
     def close(self) -> None:
         link = getattr(self, "link", None)
@@ -412,7 +457,11 @@ class VehicleGatewayService(Service):
                                   "bad_vehicle_values": self.vehicle.bad_values}
         detail.update(link.stats)
         detail.update(self.counters)
-        return {k: (round(v, 3) if isinstance(v, float) and math.isfinite(v) else v) for k, v in detail.items()}
+        loop = getattr(self, "loop", None)
+        detail.update(ticks=loop.ticks if loop else 0, late_ticks=loop.late if loop else 0,
+                      vehicle_time_s=self.clock.now(), vehicle_clock_stalled_s=self.clock.stalled_for() if self.clock.now() is not None else None)
+        return {k: (round(v, 3) if math.isfinite(v) else None) if isinstance(v, float) else v
+                for k, v in detail.items()}
 
 
 if __name__ == "__main__":

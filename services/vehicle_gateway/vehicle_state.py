@@ -9,12 +9,21 @@ Depth source, in order (ArduSub 4.7 behaviour, see :mod:`.ardusub`):
 2. the external pressure sensor (SCALED_PRESSURE2.press_abs, hPa) as hydrostatic
    depth with the configured water density and surface pressure.
 
+The vehicle clock: ``time_boot_ms`` of every message that carries it (ATTITUDE,
+GLOBAL_POSITION_INT, SCALED_PRESSURE2, SYSTEM_TIME ...) is the autopilot's boot clock
+(``boot_time_s``, Telemetry.vehicle_time_s). SYSTEM_TIME.time_unix_usec, when the
+autopilot knows the time (ArduPilot's AP_RTC, set from a GPS or a ground station; the
+simulator's simulated epoch), places it on the Unix epoch: :meth:`VehicleState.stamp_ns`
+is the telemetry's stamp on the vehicle clock. Without it, the host's wall clock at the
+first boot-time reading is taken as the epoch once (a vehicle runs in real time).
+
 Also: a second MANUAL_CONTROL / RC_CHANNELS_OVERRIDE source seen on the link
 (:class:`SecondSourceDetector`).
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,6 +57,29 @@ class VehicleState:
     heartbeats: int = 0
     bad_values: int = 0
     updates: int = 0
+    boot_time_s: float | None = None           # newest time_boot_ms, s
+    unix_at_boot_ns: int | None = None         # SYSTEM_TIME: the Unix time at boot
+    assumed_unix_at_boot_ns: int | None = None  # without SYSTEM_TIME: host wall clock at the first reading
+
+    def stamp_ns(self) -> int | None:
+        """Now on the vehicle clock in ns since the Unix (or simulated) epoch; None before any boot time."""
+        if self.boot_time_s is None:
+            return None
+        epoch = self.unix_at_boot_ns if self.unix_at_boot_ns is not None else self.assumed_unix_at_boot_ns
+        return None if epoch is None else epoch + round(self.boot_time_s * 1e9)
+
+    def _boot_clock(self, msg: Any, wall_ns: int) -> None:
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if not isinstance(boot_ms, int) or boot_ms <= 0:
+            return
+        boot_s = boot_ms / 1000.0
+        if self.boot_time_s is not None and boot_s < self.boot_time_s - 5.0:  # rebooted: a new epoch
+            self.unix_at_boot_ns = self.assumed_unix_at_boot_ns = self.boot_time_s = None
+        if self.assumed_unix_at_boot_ns is None:
+            self.assumed_unix_at_boot_ns = wall_ns - boot_ms * 1_000_000
+        if msg.get_type() == "SYSTEM_TIME" and msg.time_unix_usec > 0:
+            self.unix_at_boot_ns = msg.time_unix_usec * 1000 - boot_ms * 1_000_000
+        self.boot_time_s = boot_s if self.boot_time_s is None else max(self.boot_time_s, boot_s)
 
     @property
     def ardusub_mode(self) -> str:
@@ -62,9 +94,12 @@ class VehicleState:
             return self.pressure_depth_m, "pressure"
         return None, "none"
 
-    def update(self, msg: Any) -> bool:
-        """Fold one message in; True if a Telemetry field changed kind of message (publish)."""
+    def update(self, msg: Any, wall_ns: int | None = None) -> bool:
+        """Fold one message in; True if a Telemetry field changed kind of message (publish).
+        ``wall_ns``: the host's wall clock now (the epoch of a vehicle that reports none)."""
         kind = msg.get_type()
+        if kind != "HEARTBEAT" and not (self.vehicle_system and msg.get_srcSystem() != self.vehicle_system):
+            self._boot_clock(msg, time.time_ns() if wall_ns is None else wall_ns)
         if kind == "HEARTBEAT":
             if self.vehicle_system and msg.get_srcSystem() != self.vehicle_system:
                 return False
@@ -106,6 +141,8 @@ class VehicleState:
                 self.battery_v = msg.voltage_battery / 1000.0
             if 0 <= msg.battery_remaining <= 100:
                 self.battery_pct = float(msg.battery_remaining)
+        elif kind == "SYSTEM_TIME":
+            pass  # the vehicle clock only (above)
         elif kind == "BATTERY_STATUS":
             if 0 <= msg.battery_remaining <= 100:
                 self.battery_pct = float(msg.battery_remaining)

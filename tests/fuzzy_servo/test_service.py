@@ -95,9 +95,10 @@ def test_commands_only_in_autonomous_fuzzy_and_neutral_when_detections_stop(serv
     absurd = [s.BoundingBox(x_min=400, y_min=300, x_max=100, y_max=50, label="scallop", score=0.9),
               s.BoundingBox(x_min=-9000, y_min=10, x_max=-8000, y_max=60, label="scallop", score=0.9)]
     feed(1.0, lambda: absurd)
+    assert states.since(t3)[-1].phase == "search"
     for _ in range(5):
         bus.put_raw(bus.key(t.DETECTIONS), b"\x00garbage{not json")
-    time.sleep(1.5)
+    feed(1.0, lambda: None)
     assert states.since(t3)[-1].phase == "search"
     key = bus.key(t.DETECTIONS)
     wait_until(lambda: [st for st in stats.since(t3) if st.service == "fuzzy_servo" and st.dropped.get(key, 0) >= 25],
