@@ -3,6 +3,8 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+SEED ?= 0
+SPEEDUP ?= 1
 
 .PHONY: demo test bench bench-bus bench-services bench-sim bench-loop bench-recorder bench-detector bench-servo clean
 
@@ -13,7 +15,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	@$(PY) -m shared.cli demo
+	@$(PY) -m shared.cli demo --seed $(SEED) --speedup $(SPEEDUP)
 
 test: $(STAMP)
 	@$(PY) -m pytest -q

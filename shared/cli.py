@@ -60,7 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     launcher.add_parser(sub)
 
     demo = sub.add_parser("demo", help="run the demonstration mission on the simulator")
-    demo.add_argument("--timeout", type=float, default=420.0, help="give up after this many seconds")
+    demo.add_argument("--timeout", type=float, default=420.0,
+                      help="give up after this many simulated seconds")
+    demo.add_argument("--seed", type=int, default=None,
+                      help="scene seed of the simulator (default: the simulator's default, 0)")
+    demo.add_argument("--speedup", type=launcher._speedup, default=1.0, metavar="K",
+                      help="run the whole stack K times faster than real time (where the CPU allows)")
     demo.add_argument("--out", default="runs", help="folder for the run's MCAP recording and trajectory plot")
     demo.set_defaults(func=_demo)
 

@@ -25,6 +25,17 @@ model, the fuzzy servo with the shipped rule set, the recorder):
 The simulator's truth topic is read only to REPORT the distance travelled and
 to draw the plot; nothing in the mission is steered by it. Exit 0 only when
 every phase passed and the summary's errors are inside their tolerances.
+
+Time (DESIGN.md "Clocks"): every limit and wait of the mission — the 5 m drive, the
+turn, the settle waits, the 240 s capture limit, the mission's own limit — counts
+simulated seconds, read from the vehicle clock in the telemetry
+(``Telemetry.vehicle_time_s``, the autopilot's boot clock), as ArduPilot's autotest
+waits on simulation time. A loaded machine makes the demo take longer on the wall
+clock, never fail sooner. Only the start-up (services loading, the link coming up) is
+waited for on the host clock, and a simulator whose clock stops for
+``STALL_LIMIT_S`` of host time fails the mission. ``--seed N`` picks the scene
+(printed at the start and in the summary); ``--speedup K`` runs the whole stack K
+times faster.
 """
 
 from __future__ import annotations
@@ -41,6 +52,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from shared.api_client import call_api
+from shared.clock import VehicleClock
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 
@@ -67,6 +79,9 @@ CRUISE_SPEED_MPS = 0.46
 DEPTH_TOLERANCE_M = 0.25
 HEADING_TOLERANCE_DEG = 8.0
 DISTANCE_TOLERANCE_M = 1.0
+DEFAULT_SEED = 0          # the simulator's default scene
+STALL_LIMIT_S = 10.0      # host seconds without simulated time passing: the simulator has stopped
+PILOT_PERIOD_S = 0.1      # the mission's pilot commands, every 100 ms of simulated time
 
 
 class PhaseFailed(Exception):
@@ -80,7 +95,11 @@ class Mission:
     token: str
     bus: Any
     timeout_s: float
+    seed: int = DEFAULT_SEED
+    speedup: float = 1.0
+    clock: VehicleClock = field(default_factory=VehicleClock)
     started: float = field(default_factory=time.monotonic)
+    sim_started: float | None = None
     results: dict[str, Any] = field(default_factory=dict)
     failsafes: list[str] = field(default_factory=list)
     telemetry: Any = None
@@ -118,12 +137,41 @@ class Mission:
         value = self.truth.get()
         return None if value is None else tuple(value.position_m)
 
+    def on_telemetry(self, telemetry) -> None:
+        self.clock.observe(telemetry.vehicle_time_s)
+
+    def sim_now(self) -> float:
+        """Simulated seconds (the autopilot's boot clock). Fails the mission if it stopped."""
+        now = self.clock.now()
+        if now is None:
+            raise PhaseFailed("no vehicle clock in the telemetry (vehicle_time_s)")
+        if self.clock.stalled_for() > STALL_LIMIT_S:
+            raise PhaseFailed(f"the simulated clock stopped at {now:.1f} s for {STALL_LIMIT_S:.0f} s of host time")
+        return now
+
+    def sim_elapsed(self) -> float:
+        if self.sim_started is None:
+            self.sim_started = self.sim_now()
+        return self.sim_now() - self.sim_started
+
     def check_time(self) -> None:
-        if time.monotonic() - self.started > self.timeout_s:
-            raise PhaseFailed(f"mission ran past its {self.timeout_s:.0f} s limit")
+        if self.sim_elapsed() > self.timeout_s:
+            raise PhaseFailed(f"mission ran past its {self.timeout_s:.0f} s limit (simulated)")
+
+    def pause(self, sim_s: float) -> None:
+        """Sleep about ``sim_s`` simulated seconds (paced by the nominal speedup; used between
+        commands, never to measure anything)."""
+        time.sleep(sim_s / max(self.speedup, 1.0) if self.speedup > 0 else sim_s / 10.0)
+
+    def sim_elapsed_or_none(self) -> float | None:
+        """For reports: the simulated seconds so far, None when unknown (never raises)."""
+        now = self.clock.now()
+        return None if now is None or self.sim_started is None else now - self.sim_started
 
     def say(self, text: str) -> None:
-        print(f"[demo {time.monotonic() - self.started:6.1f} s] {text}", flush=True)
+        elapsed = self.sim_elapsed_or_none()
+        sim = f", sim {elapsed:6.1f} s" if elapsed is not None else ""
+        print(f"[demo {time.monotonic() - self.started:6.1f} s{sim}] {text}", flush=True)
 
 
 def heading_error(target: float, heading: float) -> float:
@@ -131,23 +179,33 @@ def heading_error(target: float, heading: float) -> float:
 
 
 def wait_for(m: Mission, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
+    """Wait ``timeout_s`` simulated seconds for ``predicate``."""
+    deadline = m.sim_now() + timeout_s
     while not predicate():
-        if time.monotonic() > deadline:
-            raise PhaseFailed(f"timed out after {timeout_s:.0f} s waiting for {what}")
-        time.sleep(0.05)
+        if m.sim_now() > deadline:
+            raise PhaseFailed(f"timed out after {timeout_s:.0f} s (simulated) waiting for {what}")
+        m.pause(0.05)
+
+
+def hold_sticks(m: Mission, seconds: float, **axes: float) -> None:
+    """Send one pilot command every PILOT_PERIOD_S for ``seconds`` of simulated time."""
+    end = m.sim_now() + seconds
+    while m.sim_now() < end:
+        m.pilot(**axes)
+        m.pause(PILOT_PERIOD_S)
 
 
 # ---------------------------------------------------------------------- phases
 
 def phase_stack(m: Mission) -> str:
-    deadline = time.monotonic() + 40.0
+    deadline = time.monotonic() + 40.0  # start-up: host time (nothing simulated is waited for yet)
     status: dict = {}
     while time.monotonic() < deadline:
-        m.check_time()
         try:
             status = m.ok("GET", "status")
-            if status["vehicle_link"] == "up" and status.get("telemetry", {}).get("heading_deg") is not None:
+            if status["vehicle_link"] == "up" and status.get("telemetry", {}).get("heading_deg") is not None \
+                    and m.clock.now() is not None:
+                m.sim_elapsed()  # the mission's simulated clock starts here
                 alive = sorted({s["service"] for s in status["services"]})
                 return f"vehicle link up; alive: {', '.join(alive)}"
         except (PhaseFailed, OSError):
@@ -158,10 +216,10 @@ def phase_stack(m: Mission) -> str:
 
 def phase_arm(m: Mission) -> str:
     reply = m.ok("POST", "arm")
-    if not m.tele().armed:
-        time.sleep(0.5)
-    if not m.tele().armed:
-        raise PhaseFailed("the arm call succeeded but the telemetry does not show the vehicle armed")
+    try:
+        wait_for(m, lambda: m.tele().armed, 1.0, "the vehicle armed")
+    except PhaseFailed:
+        raise PhaseFailed("the arm call succeeded but the telemetry does not show the vehicle armed") from None
     return f"armed ({reply['result']})"
 
 
@@ -170,21 +228,21 @@ def phase_hybrid(m: Mission) -> str:
     m.ok("PUT", "mode", {"mode": "hybrid", "depth_m": TARGET_DEPTH_M, "heading_deg": round(heading, 1) % 360.0})
     m.results["heading_start_deg"] = heading
     wait_for(m, lambda: m.tele().mode == "hybrid", 3.0, "the gateway to follow the mode to hybrid")
-    deadline = time.monotonic() + 30.0
+    deadline = m.sim_now() + 30.0
     settled_since = None
-    while time.monotonic() < deadline:
+    while m.sim_now() < deadline:
         m.check_time()
         m.pilot()  # the pilot is there, sticks centred: the hold does the work
         t = m.tele()
         if t.mode != "hybrid":
             raise PhaseFailed(f"the gateway left hybrid mode: mode {t.mode}, failsafe {t.failsafe!r}")
         if t.depth_m is not None and abs(t.depth_m - TARGET_DEPTH_M) <= 0.1:
-            settled_since = settled_since or time.monotonic()
-            if time.monotonic() - settled_since >= 1.5:
+            settled_since = settled_since or m.sim_now()
+            if m.sim_now() - settled_since >= 1.5:
                 return f"holding {t.depth_m:.2f} m (setpoint {TARGET_DEPTH_M:.1f} m) in {t.ardusub_mode}"
         else:
             settled_since = None
-        time.sleep(0.1)
+        m.pause(PILOT_PERIOD_S)
     raise PhaseFailed(f"did not reach {TARGET_DEPTH_M} m in 30 s (depth {m.tele().depth_m})")
 
 
@@ -193,26 +251,24 @@ def phase_forward(m: Mission) -> str:
     drive_s = DISTANCE_M / CRUISE_SPEED_MPS
     depth_errors, heading_errors = [], []
     target_heading = m.tele().heading_setpoint_deg or m.results["heading_start_deg"]
-    began = time.monotonic()
+    began = m.sim_now()
     last_report = began
-    while time.monotonic() - began < drive_s:
+    while m.sim_now() - began < drive_s:
         m.check_time()
         m.pilot(surge=CRUISE_SURGE)
         t = m.tele()
         if t.mode != "hybrid":
             raise PhaseFailed(f"the gateway left hybrid mode while driving: {t.mode}, failsafe {t.failsafe!r}")
-        if time.monotonic() - began > 2.0:  # past the acceleration
+        if m.sim_now() - began > 2.0:  # past the acceleration
             depth_errors.append(abs(t.depth_m - TARGET_DEPTH_M))
             heading_errors.append(abs(heading_error(target_heading, t.heading_deg)))
-        if time.monotonic() - last_report >= 2.0:
-            last_report = time.monotonic()
+        if m.sim_now() - last_report >= 2.0:
+            last_report = m.sim_now()
             now = m.position()
             travelled = math.dist(start[:2], now[:2]) if start and now else float("nan")
             m.say(f"  forward: {travelled:4.1f} m, depth {t.depth_m:.2f} m, heading {t.heading_deg:5.1f} deg")
-        time.sleep(0.1)
-    for _ in range(25):  # sticks centred: let the vehicle coast to a stop
-        m.pilot()
-        time.sleep(0.1)
+        m.pause(PILOT_PERIOD_S)
+    hold_sticks(m, 2.5)  # sticks centred: let the vehicle coast to a stop
     end = m.position()
     distance = math.dist(start[:2], end[:2]) if start and end else None
     m.results["distance_m"] = distance
@@ -226,19 +282,17 @@ def phase_forward(m: Mission) -> str:
 def phase_turn(m: Mission) -> str:
     start = m.tele().heading_deg
     target = (start + TURN_DEG) % 360.0
-    deadline = time.monotonic() + 20.0
-    while time.monotonic() < deadline:
+    deadline = m.sim_now() + 20.0
+    while True:
+        if m.sim_now() > deadline:
+            raise PhaseFailed(f"the turn did not reach {target:.0f} deg in 20 s (simulated)")
         m.check_time()
         remaining = heading_error(target, m.tele().heading_deg)
         if remaining < 4.0:  # release a little early: the turn coasts
             break
         m.pilot(yaw=0.5 if remaining > 30 else 0.2)
-        time.sleep(0.05)
-    else:
-        raise PhaseFailed(f"the turn did not reach {target:.0f} deg in 20 s")
-    for _ in range(30):  # stick released: the gateway captures and holds the new heading
-        m.pilot()
-        time.sleep(0.1)
+        m.pause(0.05)
+    hold_sticks(m, 3.0)  # stick released: the gateway captures and holds the new heading
     t = m.tele()
     error = heading_error(target, t.heading_deg)
     m.results["heading_error_deg"] = error
@@ -257,7 +311,7 @@ def phase_capture(m: Mission) -> str:
     from services.fuzzy_servo.mission import run_capture_mission
 
     result = run_capture_mission(m.base_url, m.token, m.bus, CAPTURE_TIMEOUT_S, MIN_CAPTURES,
-                                 say=lambda text: m.say(f"  capture: {text}"))
+                                 say=lambda text: m.say(f"  capture: {text}"), clock=m.sim_now)
     m.results["capture"] = result
     m.failsafes.extend(reason for reason in result["failsafes"] if reason not in m.failsafes)
     if not result["success"]:
@@ -268,9 +322,10 @@ def phase_capture(m: Mission) -> str:
 
 def phase_disarm(m: Mission) -> str:
     m.ok("POST", "disarm")
-    time.sleep(0.3)
-    if m.tele().armed:
-        raise PhaseFailed("disarm answered but the vehicle still reports armed")
+    try:
+        wait_for(m, lambda: not m.tele().armed, 1.0, "the vehicle disarmed")
+    except PhaseFailed:
+        raise PhaseFailed("disarm answered but the vehicle still reports armed") from None
     return "disarmed; control back to the pilot"
 
 
@@ -351,6 +406,7 @@ def run_phases(m: Mission, phases: list[Phase]) -> bool:
 def summary(m: Mission, passed: bool) -> str:
     r = m.results
     lines = ["", "=== demo summary ==="]
+    lines.append(f"  {'scene seed':<28}{m.seed}" + (f" (speedup {m.speedup:g})" if m.speedup != 1.0 else ""))
 
     def row(label: str, value: Any, fmt: str) -> None:
         lines.append(f"  {label:<28}{format(value, fmt) if isinstance(value, (int, float)) else value}")
@@ -365,7 +421,9 @@ def summary(m: Mission, passed: bool) -> str:
     row("recording (MCAP)", r.get("recording_file", "n/a"), "")
     row("trajectory plot", r.get("plot", "n/a"), "")
     row("failsafes seen", ", ".join(m.failsafes) or "none", "")
-    row("time", time.monotonic() - m.started, ".1f")
+    row("time (wall, s)", time.monotonic() - m.started, ".1f")
+    elapsed = m.sim_elapsed_or_none()
+    row("time (simulated, s)", "n/a" if elapsed is None else elapsed, ".1f")
     problems = evaluate(m) if passed else []
     for problem in problems:
         lines.append(f"  out of tolerance: {problem}")
@@ -397,18 +455,25 @@ def main(args) -> int:
         "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mavlink_port}",
         **STACK_ENV,
     }
-    timeout = float(getattr(args, "timeout", 240.0) or 240.0)
+    timeout = float(getattr(args, "timeout", 420.0) or 420.0)
+    seed = getattr(args, "seed", None)
+    seed = DEFAULT_SEED if seed is None else int(seed)
+    speedup = getattr(args, "speedup", None)
+    speedup = 1.0 if speedup is None else float(speedup)
+    env["TREPANG_SIMULATOR_SEED"] = str(seed)
     vehicle = "demo"
+    print(f"[demo] scene seed {seed}" + (f", speedup {speedup:g}" if speedup != 1.0 else ""), flush=True)
     print(f"[demo] starting {', '.join(NEEDED)} (router {router}, MAVLink tcp:127.0.0.1:{mavlink_port})", flush=True)
-    launcher = Launcher([specs[n] for n in NEEDED], router, env=env, vehicle=vehicle, quiet=True)
+    launcher = Launcher([specs[n] for n in NEEDED], router, env=env, vehicle=vehicle, quiet=True, speedup=speedup)
     launcher.start()
     bus = None
     passed = False
     mission = None
     try:
         bus = open_bus(BusSettings(connect=[router]), vehicle, "demo")
-        mission = Mission(launcher, f"http://127.0.0.1:{port}", token, bus, timeout)
+        mission = Mission(launcher, f"http://127.0.0.1:{port}", token, bus, timeout, seed=seed, speedup=speedup)
         mission.telemetry = bus.latest(topics.TELEMETRY)
+        bus.subscribe(topics.TELEMETRY, mission.on_telemetry)
         mission.truth = bus.latest(topics.SIM_TRUTH)  # reporting only
         bus.subscribe(topics.SIM_TRUTH, lambda truth: mission.track.append((*truth.position_m, truth.stamp_ns)))
         bus.subscribe(topics.CAPTURE, lambda _event: mission.position() and mission.captured_at.append(mission.position()))

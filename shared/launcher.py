@@ -7,6 +7,12 @@ is what a real deployment has (topside router linked to the onboard one), it
 gives one place to attach zenohd, Foxglove bridges or a second machine, and
 with multicast scouting off a mesh would need every endpoint listed anyway.
 
+Time: ``--speedup K`` starts the simulator K times faster than real time and tells every
+service (``TREPANG_SPEEDUP``, read by :func:`shared.clock.nominal_speedup`) so that their
+control loops keep their rate in simulated time; their timeouts and dt already come from
+the vehicle clock (DESIGN.md "Clocks"). Where the CPU cannot keep up the simulator runs
+slower than K and the stack with it: a run gets slower, never different.
+
 Supervision: each service's :class:`~shared.registry.RestartPolicy` (backoff
 doubling from 0.5 s to 10 s, reset after 30 s of stable running). Children get
 PR_SET_PDEATHSIG so they die with the launcher even if it is killed with -9;
@@ -76,7 +82,8 @@ class Child:
 class Launcher:
     def __init__(self, specs: Iterable[ServiceSpec], router_endpoint: str | None = None,
                  start_router: bool = True, env: dict[str, str] | None = None,
-                 output: IO[str] | None = None, vehicle: str = "rov1", quiet: bool = False) -> None:
+                 output: IO[str] | None = None, vehicle: str = "rov1", quiet: bool = False,
+                 speedup: float | None = None) -> None:
         self.router_endpoint = router_endpoint or f"tcp/127.0.0.1:{7447}"
         self.start_router = start_router
         self.vehicle = vehicle
@@ -89,6 +96,8 @@ class Launcher:
             "TREPANG_BUS__MODE": "client",
             "TREPANG_BUS__CONNECT": json.dumps([self.router_endpoint]),
         })
+        if speedup is not None:
+            self.env.update(speedup_env(speedup))
         self.env.update(env or {})
         self.children: list[Child] = []
         if start_router:
@@ -235,6 +244,14 @@ class Launcher:
         self.stop()
 
 
+def speedup_env(speedup: float) -> dict[str, str]:
+    """The environment that runs the stack ``speedup`` times faster than real time: the
+    simulator's own clock, and the nominal pace every service's loop keeps."""
+    if not (speedup >= 0.0):
+        raise ValueError(f"speedup must be >= 0 (0: as fast as possible), got {speedup}")
+    return {"TREPANG_SPEEDUP": str(speedup), "TREPANG_SIMULATOR_SPEEDUP": str(speedup)}
+
+
 def select(specs: dict[str, ServiceSpec], only: list[str] | None, without: list[str] | None) -> list[ServiceSpec]:
     for name in (only or []) + (without or []):
         if name not in specs:
@@ -246,13 +263,25 @@ def select(specs: dict[str, ServiceSpec], only: list[str] | None, without: list[
     return [s for s in chosen if s.name not in (without or [])]
 
 
+def _speedup(text: str) -> float:
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value >= 0.0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
 def up(args) -> int:
     specs = discover()
     chosen = select(specs, args.only, args.without)
     port = free_port() if args.router_port == 0 else args.router_port
     endpoint = args.router or f"tcp/127.0.0.1:{port}"
     launcher = Launcher(chosen, endpoint, start_router=args.router is None, vehicle=args.vehicle,
-                        quiet=args.quiet)
+                        quiet=args.quiet, speedup=args.speedup)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -279,4 +308,7 @@ def add_parser(sub) -> None:
     parser.add_argument("--vehicle", default=os.environ.get("TREPANG_VEHICLE", "rov1"), help="vehicle id")
     parser.add_argument("--status-interval", type=float, default=10.0, help="seconds between status tables")
     parser.add_argument("--quiet", action="store_true", help="show only warnings and errors from services")
+    parser.add_argument("--speedup", type=_speedup, metavar="K",
+                        help="run the simulator and every service's loop K times faster than real time "
+                             "(0: as fast as the CPU allows); timeouts count simulated seconds")
     parser.set_defaults(func=up)

@@ -24,16 +24,20 @@ from shared.api_client import call_api
 
 def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, min_captures: int = 3,
                         say: Callable[[str], None] | None = None, max_resumes: int = 5,
-                        progress_every_s: float = 5.0) -> dict:
+                        progress_every_s: float = 5.0, clock: Callable[[], float] = time.monotonic) -> dict:
     """Fly autonomous capture until ``min_captures`` capture events or ``timeout_s``.
 
     Returns a summary dict: ``success``, ``captured``, ``captures`` (label, object
     id, seconds into the mission), ``time_s``, ``failsafes`` (reasons the vehicle
     left autonomous mode), ``resumes``, ``phases`` (seconds per servo phase),
     ``error`` (why it stopped early, or None).
+
+    ``clock`` (seconds) times the mission: its limit, the capture times and the phases.
+    The demo and the stack tests pass the simulated clock (DESIGN.md "Clocks"), so a
+    slow machine gets more wall time for the same simulated limit.
     """
     say = say or (lambda text: print(f"[capture] {text}", flush=True))
-    started = time.monotonic()
+    started = clock()
     lock = threading.Lock()
     captures: list[dict] = []
     mode_changes: list[str] = []
@@ -41,7 +45,7 @@ def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, mi
     def on_capture(event) -> None:
         with lock:
             captures.append({"label": event.label, "object_id": event.object_id, "by": event.by,
-                             "t_s": round(time.monotonic() - started, 1)})
+                             "t_s": round(clock() - started, 1)})
 
     def on_event(event) -> None:
         with lock:
@@ -77,16 +81,16 @@ def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, mi
     if not ok:
         result["error"] = f"could not enter autonomous capture: {detail}"
         say(result["error"])
-        result["time_s"] = round(time.monotonic() - started, 1)
+        result["time_s"] = round(clock() - started, 1)
         return result
     say(f"mode {detail}; capturing {min_captures} organisms (limit {timeout_s:.0f} s)")
-    last_progress = time.monotonic()
-    last_tick = time.monotonic()
+    last_progress = clock()
+    last_tick = clock()
     seen_captures = 0
     phases: dict[str, float] = {}
     try:
         while True:
-            now = time.monotonic()
+            now = clock()
             with lock:
                 count = len(captures)
                 new = captures[seen_captures:]
@@ -139,7 +143,7 @@ def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, mi
         result["captured"] = len(captures)
         result["mode_events"] = list(mode_changes)
     result["phases"] = {k: round(v, 1) for k, v in phases.items()}
-    result["time_s"] = round(time.monotonic() - started, 1)
+    result["time_s"] = round(clock() - started, 1)
     say(f"{'done' if result['success'] else 'stopped'}: {result['captured']} captured in {result['time_s']:.0f} s"
         + (f"; {result['error']}" if result["error"] else ""))
     return result
