@@ -208,3 +208,61 @@ def test_depth_from_pressure_until_the_estimator_has_an_origin():
     assert v.heading_deg == pytest.approx(270.0)
     assert not v.update(_msg("ATTITUDE", time_boot_ms=4, roll=float("nan"), pitch=0, yaw=0, rollspeed=0,
                              pitchspeed=0, yawspeed=0)) and v.bad_values == 1
+
+
+# ---------------------------------------------------------------------- source age on the vehicle clock
+
+def test_a_source_ages_on_the_vehicle_clock_bounded_by_the_host_clock():
+    from services.vehicle_gateway.arbitration import Received, command_age_s
+
+    cmd = Command(surge=0.5, source="pilot", stamp_ns=1)
+    got = Received(cmd, vehicle_s=10.0, host_s=500.0)
+    assert command_age_s(None, 10.0, 500.0, 1.0) == INF
+    # 0.35 s of vehicle time in 0.1 s of host time (a sped-up simulator): stale by the 0.3 s timeout
+    assert command_age_s(got, 10.35, 500.1, 1.0) == pytest.approx(0.35)
+    # a slow simulator: 0.8 s of host time but only 0.1 s of vehicle time: still fresh
+    assert command_age_s(got, 10.1, 500.8, 1.0) == pytest.approx(0.1)
+    # a frozen vehicle clock: the host bound ends it
+    assert command_age_s(got, 10.0, 501.01, 1.0) == INF
+    # no vehicle clock at all: the host age
+    assert command_age_s(Received(cmd, None, 500.0), None, 500.2, 1.0) == pytest.approx(0.2)
+
+
+def test_a_command_stamped_on_the_vehicle_clock_is_as_old_as_its_stamp():
+    from services.vehicle_gateway.arbitration import Received, command_age_s
+
+    old = Command(surge=0.5, source="servo", stamp_ns=9_000_000_000)   # computed at vehicle 9.0 s
+    got = Received(old, vehicle_s=10.0, host_s=500.0)                   # arrived at 10.0 s
+    assert command_age_s(got, 10.05, 500.05, 1.0, vehicle_now_ns=10_050_000_000, stamped=True) \
+        == pytest.approx(1.05)
+    assert command_age_s(got, 10.05, 500.05, 1.0, vehicle_now_ns=10_050_000_000, stamped=False) \
+        == pytest.approx(0.05)
+
+
+def test_the_vehicle_clock_is_time_boot_ms_placed_on_the_epoch_by_system_time():
+    from services.vehicle_gateway.vehicle_state import VehicleState
+
+    v = VehicleState()
+    v.update(_msg("HEARTBEAT", type=12, autopilot=3, base_mode=1, custom_mode=19, system_status=3,
+                  mavlink_version=3))
+    assert v.boot_time_s is None and v.stamp_ns() is None
+    wall = 1_800_000_000_000_000_000
+    v.update(_msg("ATTITUDE", time_boot_ms=2500, roll=0, pitch=0, yaw=0, rollspeed=0, pitchspeed=0, yawspeed=0),
+             wall_ns=wall)
+    # no SYSTEM_TIME yet: the host's wall clock at the first reading is the epoch
+    assert v.boot_time_s == 2.5 and v.stamp_ns() == wall
+    # the autopilot knows the time (a simulated epoch here, far from the host's): it wins
+    epoch = 1_700_000_000_000_000_000
+    v.update(_msg("SYSTEM_TIME", time_unix_usec=(epoch + 3_000_000_000) // 1000, time_boot_ms=3000),
+             wall_ns=wall + 10**9)
+    assert v.boot_time_s == 3.0 and v.stamp_ns() == epoch + 3_000_000_000
+    # a late message never moves the clock back; another system's never moves it at all
+    v.update(_msg("SCALED_PRESSURE2", time_boot_ms=2900, press_abs=1100.0, press_diff=0, temperature=0))
+    v.update(_msg("ATTITUDE", system=7, time_boot_ms=99_000, roll=0, pitch=0, yaw=0, rollspeed=0, pitchspeed=0,
+                  yawspeed=0))
+    assert v.boot_time_s == 3.0
+    # a reboot (the clock jumps back by more than 5 s): boot time starts again, and so does the epoch
+    v.update(_msg("ATTITUDE", time_boot_ms=60_000, roll=0, pitch=0, yaw=0, rollspeed=0, pitchspeed=0, yawspeed=0))
+    v.update(_msg("ATTITUDE", time_boot_ms=400, roll=0, pitch=0, yaw=0, rollspeed=0, pitchspeed=0, yawspeed=0),
+             wall_ns=wall + 20 * 10**9)
+    assert v.boot_time_s == 0.4 and v.stamp_ns() == wall + 20 * 10**9

@@ -195,7 +195,103 @@ def test_no_ack_is_a_timeout_and_no_link_is_said_plainly(plane, peer):
 
 
 def test_gateway_asks_for_its_telemetry_streams_when_the_link_comes_up(plane, peer):
-    wait_until(lambda: len({int(m.param1) for _, m in peer.messages("COMMAND_LONG") if m.command == 511}) >= 5, 5)
+    wait_until(lambda: len({int(m.param1) for _, m in peer.messages("COMMAND_LONG") if m.command == 511}) >= 6, 5)
     requests = {int(m.param1): m.param2 for _, m in peer.messages("COMMAND_LONG") if m.command == 511}
-    assert requests[30] == 100_000          # ATTITUDE at 10 Hz
+    assert requests[30] == 40_000           # ATTITUDE at 25 Hz: the vehicle clock's tick
+    assert requests[2] == 1_000_000         # SYSTEM_TIME at 1 Hz: the vehicle clock's epoch
     assert requests[137] == 200_000         # SCALED_PRESSURE2 at 5 Hz
+
+
+# ---------------------------------------------------------------------- source timeouts on the vehicle clock
+
+class ScriptedVehicleClock:
+    """The peer's boot clock: ``rate`` vehicle seconds per host second, sent as ATTITUDE.time_boot_ms
+    every ``period_s`` of host time (rate 0: frozen)."""
+
+    def __init__(self, peer: MavPeer, period_s: float = 0.004) -> None:
+        import threading
+
+        self.peer, self.period_s = peer, period_s
+        self.base_s, self.base_host, self.rate = 10.0, time.monotonic(), 1.0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._send, daemon=True)
+        self._thread.start()
+
+    def at(self, host: float) -> float:
+        with self._lock:
+            return self.base_s + self.rate * (host - self.base_host)
+
+    def set_rate(self, rate: float) -> None:
+        now = time.monotonic()
+        base = self.at(now)
+        with self._lock:
+            self.base_s, self.base_host, self.rate = base, now, rate
+
+    def _send(self) -> None:
+        from tests.vehicle_gateway.peer import mavlink2
+
+        while not self._stop.wait(self.period_s):
+            boot_ms = int(self.at(time.monotonic()) * 1000)
+            self.peer.send(mavlink2.MAVLink_attitude_message(boot_ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+
+def _drive_then_fall_silent(bus, seconds: float) -> float:
+    """Pilot surge 0.5 every 10 ms for ``seconds``; returns the host time of the last one."""
+    from shared.schemas import Command
+
+    pub = bus.publisher(topics.CMD_PILOT)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        pub.put(Command(surge=0.5))
+        last = time.monotonic()
+        time.sleep(0.01)
+    return last
+
+
+def _first_neutral_after(peer: MavPeer, since: float, timeout: float = 3.0) -> float:
+    def neutral():
+        return [t for t, m in peer.messages("MANUAL_CONTROL") if t > since and m.x == 0 and m.z == 500]
+    return wait_until(neutral, timeout, interval=0.01, message="a neutral MANUAL_CONTROL")[0]
+
+
+def test_a_source_timeout_fires_after_300_ms_of_vehicle_time_and_a_frozen_clock_after_the_host_bound(
+        spawn, make_bus, peer):
+    bus = make_bus("tester")
+    telemetry = bus.latest(topics.TELEMETRY)
+    vclock = ScriptedVehicleClock(peer)
+    try:
+        spawn(["services.vehicle_gateway.service"], name="gateway",
+              env={"TREPANG_VEHICLE_GATEWAY_CONNECTION": peer.url, "TREPANG_VEHICLE_GATEWAY_STREAM_RATES_HZ": "{}",
+                   "TREPANG_VEHICLE_GATEWAY_HOST_TIMEOUT_S": "0.8", "TREPANG_SPEEDUP": "10"})
+        wait_until(lambda: telemetry.get() is not None and telemetry.get().link.value == "up"
+                   and telemetry.get().vehicle_time_s is not None, 20, message="link up with a vehicle clock")
+        tele = telemetry.get()
+        assert abs(tele.vehicle_time_s - vclock.at(time.monotonic())) < 1.0
+
+        # The vehicle clock runs 10 times faster than the host's: 300 ms of it pass in 30 ms.
+        vclock.set_rate(10.0)
+        last = _drive_then_fall_silent(bus, 0.5)
+        assert any(m.x == 500 for t, m in peer.messages("MANUAL_CONTROL") if t > last - 0.3), "surge on the wire"
+        neutral = _first_neutral_after(peer, last)
+        vehicle_elapsed = vclock.at(neutral) - vclock.at(last)
+        # never before 300 ms of vehicle time (less one 40 ms tick of the clock's stamps) ...
+        assert vehicle_elapsed >= 0.3 - 0.045, f"neutral after only {vehicle_elapsed * 1000:.0f} ms of vehicle time"
+        # ... and long before 300 ms of host time, which a host-clock timeout would take
+        assert neutral - last < 0.25, f"neutral {1000 * (neutral - last):.0f} ms (host) after the last command"
+
+        # The vehicle clock freezes: on it the command never ages, and the host bound (0.8 s) ends it.
+        vclock.set_rate(0.0)
+        last = _drive_then_fall_silent(bus, 0.3)
+        neutral = _first_neutral_after(peer, last)
+        assert 0.8 - 0.05 <= neutral - last <= 0.8 + 0.4, f"neutral {neutral - last:.2f} s after the last command"
+        surges = [t for t, m in peer.messages("MANUAL_CONTROL") if last < t < neutral and m.x == 500]
+        assert surges and surges[-1] - last > 0.5, "the command stood past 300 ms of host time: vehicle time rules"
+        print(f"\nvehicle clock x10: neutral after {vehicle_elapsed * 1000:.0f} ms of vehicle time; frozen: after "
+              f"{neutral - last:.2f} s of host time (bound 0.8 s)")
+    finally:
+        vclock.close()
