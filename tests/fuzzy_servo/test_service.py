@@ -152,3 +152,58 @@ def test_online_learning_saves_the_refined_rules(spawn, make_bus, service_env):
     assert rules.name == "learned-online" and rules.provenance["updates"] > 10
     assert rules.build().n_rules == 25
     assert proc.poll() is None
+
+
+def test_the_servo_runs_on_the_stamps_not_on_the_host_clock(servo):
+    """Telemetry and images stamped on a vehicle clock that runs 10 times faster than the host's:
+    detections go stale after 0.6 s of vehicle time (60 ms of host time), which the commands'
+    own stamps (vehicle time) show; then the clock freezes and the host backstop goes neutral."""
+    proc, bus = servo
+    commands = Recorder()
+    bus.subscribe(t.CMD_SERVO, commands)
+    mode_pub, tele_pub, det_pub = bus.publisher(t.MODE), bus.publisher(t.TELEMETRY), bus.publisher(t.DETECTIONS)
+    tele = s.Telemetry(link=s.LinkState.up, armed=True, depth_m=5.0, heading_deg=90.0, roll_rad=0.0, pitch_rad=0.0)
+    epoch, h0 = 1_700_000_000_000_000_000, time.monotonic()
+
+    def vehicle_ns() -> int:
+        return epoch + round((time.monotonic() - h0) * 10 * 1e9)
+
+    def feed(duration, boxes=None, frozen_ns=None):
+        end = time.monotonic() + duration
+        seq = 0
+        while time.monotonic() < end:
+            stamp = frozen_ns or vehicle_ns()
+            mode_pub.put(s.ModeState(mode=s.OperatingMode.autonomous, controller=s.Controller.fuzzy))
+            tele_pub.put(tele.model_copy(update={"stamp_ns": stamp}))
+            if boxes is not None:
+                det_pub.put(s.Detections(image_seq=seq, image_stamp_ns=stamp, width=640, height=480, boxes=boxes))
+                seq += 1
+            time.sleep(0.01)
+
+    feed(1.0, boxes_at(500, 200))
+    last_image_ns = vehicle_ns()
+    t1 = time.monotonic()
+    feed(0.5)   # telemetry goes on, the images stop
+    after = [(ts, c) for ts, c in commands.items if ts >= t1]
+    neutral = [(ts, c) for ts, c in after if c.is_neutral()]
+    assert neutral, "neutral once the images are stale"
+    # (after the lost timeout, 1.2 s of vehicle time, the search moves again: only what came before counts)
+    steering = [c for ts, c in after if ts < neutral[0][0]]
+    assert steering and not any(c.is_neutral() for c in steering), "steered until then"
+    # every command is stamped on the vehicle clock; the last steering one was computed from an
+    # image at most 0.6 s (vehicle) old, the first neutral one from an image more than 0.6 s old
+    assert all(epoch < c.stamp_ns <= vehicle_ns() for _, c in after)
+    last_steer_age = (max(c.stamp_ns for c in steering) - last_image_ns) / 1e9
+    first_neutral_age = (neutral[0][1].stamp_ns - last_image_ns) / 1e9
+    assert last_steer_age <= 0.6 + 0.15 and 0.6 - 0.15 <= first_neutral_age, (last_steer_age, first_neutral_age)
+    # on the host clock that was well under the 0.6 s a host-timed servo would have waited
+    assert neutral[0][0] - t1 < 0.45, f"neutral {neutral[0][0] - t1:.2f} s (host) after the images stopped"
+
+    # The vehicle clock freezes (stamps stop advancing) while images keep coming: after the
+    # 1 s host backstop (clock_stale_s) the servo is neutral, never steering on a stopped clock.
+    frozen = vehicle_ns()
+    t2 = time.monotonic()
+    feed(2.0, boxes_at(500, 200), frozen_ns=frozen)
+    late = [c for ts, c in commands.items if ts >= t2 + 1.3]
+    assert late and all(c.is_neutral() for c in late)
+    assert proc.poll() is None
