@@ -1,0 +1,109 @@
+"""The whole capture stack at --speedup 4 captures as it does at 1 (DESIGN.md "Clocks").
+
+Simulator (rendered camera), vehicle gateway, control plane, the shipped detector and the
+fuzzy servo as real processes, started by the launcher with ``speedup`` as ``trepang up
+--speedup K`` does; the same scene seed both times. The mission's limit and the capture
+time count simulated seconds (the telemetry's vehicle clock), so the two runs are compared
+on simulated time: close, not equal (the processes are asynchronous, and where the CPU
+cannot keep up the simulator runs slower than K)."""
+
+from __future__ import annotations
+
+import json
+import secrets
+import time
+
+import httpx
+import pytest
+
+from services.detector.inference import DEFAULT_MODEL
+from services.fuzzy_servo.mission import run_capture_mission
+from shared import topics
+from shared.bus import open_bus
+from shared.clock import VehicleClock
+from shared.demo import STACK_ENV
+from shared.launcher import Launcher, free_port
+from shared.registry import discover
+from shared.settings import BusSettings
+from tests.helpers import wait_until
+
+pytestmark = pytest.mark.slow
+
+SERVICES = ("simulator", "vehicle_gateway", "control_plane", "detector", "fuzzy_servo")
+SEED = 8
+LIMIT_S = 150.0   # simulated
+
+
+def capture_once(router_endpoint: str, vehicle: str, tmp_path, speedup: float) -> dict:
+    specs = discover()
+    port, mav = free_port(), free_port()
+    token = secrets.token_urlsafe(16)
+    env = {
+        "TREPANG_CONTROL_PLANE_PORT": str(port),
+        "TREPANG_CONTROL_PLANE_TOKEN": token,
+        "TREPANG_STATE_DIR": str(tmp_path / f"state-{speedup:g}"),
+        "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mav}"]),
+        "TREPANG_SIMULATOR_CAMERA_HZ": "10",
+        "TREPANG_SIMULATOR_SEED": str(SEED),
+        "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mav}",
+        "TREPANG_DETECTOR_THREADS": "1",
+        "TREPANG_DETECTOR_SCORE_THRESHOLD": STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"],
+    }
+    launcher = Launcher([specs[n] for n in SERVICES], router_endpoint, start_router=False, env=env,
+                        vehicle=vehicle, quiet=True, output=open(tmp_path / f"stack-{speedup:g}.log", "w"),
+                        speedup=speedup)
+    launcher.start()
+    bus = open_bus(BusSettings(connect=[router_endpoint]), vehicle, "speedup-test")
+    clock = VehicleClock()
+    bus.subscribe(topics.TELEMETRY, lambda tele: clock.observe(tele.vehicle_time_s))
+    base = f"http://127.0.0.1:{port}"
+
+    def sim_now() -> float:
+        now = clock.now()
+        assert now is not None and clock.stalled_for() < 10.0, "the simulated clock stopped"
+        return now
+
+    try:
+        api = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=10)
+
+        def ready():
+            try:
+                status = api.get("/api/v1/status").json()
+            except httpx.HTTPError:
+                return False
+            alive = {s["service"] for s in status["services"]}
+            return status["vehicle_link"] == "up" and {"detector", "fuzzy_servo"} <= alive and clock.now()
+
+        wait_until(ready, 120, 0.5, message="vehicle link and the detector + servo alive")
+        assert api.post("/api/v1/arm").status_code == 200
+        wall0, sim0 = time.monotonic(), sim_now()
+        result = run_capture_mission(base, token, bus, timeout_s=LIMIT_S, min_captures=1, clock=sim_now,
+                                     say=lambda text: print(f"[x{speedup:g}] {text}", flush=True))
+        result["wall_s"] = time.monotonic() - wall0
+        result["real_time_factor"] = (sim_now() - sim0) / result["wall_s"]
+        return result
+    finally:
+        try:
+            httpx.post(f"{base}/api/v1/disarm", headers={"Authorization": f"Bearer {token}"}, timeout=3)
+        except httpx.HTTPError:
+            pass
+        bus.close()
+        launcher.stop()
+
+
+@pytest.mark.timeout(900)
+def test_a_stack_at_speedup_4_captures_like_one_at_1(router_endpoint, tmp_path, vehicle):
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"the shipped detector model {DEFAULT_MODEL} is not there")
+    at1 = capture_once(router_endpoint, vehicle + "a", tmp_path, 1.0)
+    at4 = capture_once(router_endpoint, vehicle + "b", tmp_path, 4.0)
+    print(f"\nseed {SEED}: first capture after {at1['captures'][0]['t_s'] if at1['captures'] else None} s "
+          f"(simulated) at x1 ({at1['wall_s']:.0f} s wall, x{at1['real_time_factor']:.2f}); "
+          f"{at4['captures'][0]['t_s'] if at4['captures'] else None} s at x4 "
+          f"({at4['wall_s']:.0f} s wall, x{at4['real_time_factor']:.2f})")
+    assert at1["success"], at1
+    assert at4["success"], at4
+    t1, t4 = at1["captures"][0]["t_s"], at4["captures"][0]["t_s"]
+    assert abs(t4 - t1) <= max(20.0, 0.5 * t1), f"first capture at {t1} s (x1) and {t4} s (x4), simulated"
+    # it did run faster on the wall clock (by less than 4 where the CPU could not keep up)
+    assert at4["real_time_factor"] > 1.3 * at1["real_time_factor"]
