@@ -70,3 +70,22 @@ def test_the_loop_survives_a_failing_tick_and_stops_when_told():
 
     loop.run(stop, tick, errors.append)
     assert len(calls) == 5 and loop.ticks == 5 and [str(e) for e in errors] == ["boom"]
+
+
+def test_trepang_up_speedup_reaches_the_simulator_and_every_loop():
+    import argparse
+
+    from shared.cli import build_parser
+    from shared.launcher import Launcher, speedup_env
+
+    assert speedup_env(4.0) == {"TREPANG_SPEEDUP": "4.0", "TREPANG_SIMULATOR_SPEEDUP": "4.0"}
+    launcher = Launcher([], "tcp/127.0.0.1:1", start_router=False, speedup=4.0)
+    assert launcher.env["TREPANG_SPEEDUP"] == "4.0" and nominal_speedup(launcher.env) == 4.0
+    parser = build_parser()
+    assert parser.parse_args(["up", "--speedup", "4"]).speedup == 4.0
+    args = parser.parse_args(["demo", "--seed", "7", "--speedup", "2"])
+    assert (args.seed, args.speedup) == (7, 2.0)
+    for bad in ("-1", "nan", "fast"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["up", "--speedup", bad])
+    assert isinstance(args, argparse.Namespace)
