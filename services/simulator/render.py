@@ -380,8 +380,18 @@ class Renderer:
             lvl[lr0:lr0 + small.shape[0], lc0:lc0 + small.shape[1]] = small[:lvl.shape[0] - lr0, :lvl.shape[1] - lc0]
 
     # ------------------------------------------------------------------ frames
+    @staticmethod
+    def _ray_key(camera: Camera, step: int) -> tuple:
+        """What the grid rays depend on: the image size and the intrinsics, by value.
+
+        Never ``id(camera)``: a camera freed after one view and a new one allocated at the same
+        address (the dataset makes a camera per view) would reuse the old camera's rays, so a
+        forward view after a down view (another field of view) depended on the allocator."""
+        c = camera.config
+        return (c.width, c.height, camera.K.tobytes(), step)
+
     def _grid(self, camera: Camera, step: int) -> tuple[np.ndarray, np.ndarray]:
-        key = (id(camera), step)
+        key = ("rays", *self._ray_key(camera, step))
         if key not in self._grids:
             c = camera.config
             us = np.arange(step / 2, c.width, step, dtype=np.float64)
@@ -399,7 +409,7 @@ class Renderer:
 
     def _cone(self, camera: Camera, step: int, cos_axis: np.ndarray, cone_deg: float) -> np.ndarray:
         """Lamp beam profile per grid ray; fixed in the camera frame, so cached per camera."""
-        key = ("cone", id(camera), step, cone_deg)
+        key = ("cone", *self._ray_key(camera, step), cone_deg)
         if key not in self._grids:
             theta = np.arccos(np.clip(cos_axis, -1, 1))
             self._grids[key] = np.exp(-(theta / math.radians(cone_deg)) ** 2)
