@@ -16,6 +16,10 @@ def _run_sim(args: argparse.Namespace) -> int:
                         ("--origin-delay", args.origin_delay), ("--prearm-failure", args.prearm_failure)):
         if value is not None:
             argv += [flag, str(value)]
+    for flag, value in (("--start-depth", args.start_depth), ("--seabed-depth", args.seabed_depth),
+                        ("--cage-size", args.cage_size)):
+        if value is not None:
+            argv += [flag, str(value)]
     for endpoint in args.mavlink or []:
         argv += ["--mavlink", endpoint]
     for endpoint in args.router or []:

@@ -13,7 +13,8 @@ try to catch up by more than 0.5 s at once (it re-bases its clock and counts the
 
 Outputs go to a :class:`Sinks` object (the bus service gives one that publishes; tests
 and ``--no-bus`` may give none): camera frames (JPEG) with their truth boxes, truth at
-the frame rate (10 Hz without a camera), and capture events.
+the frame rate (10 Hz without a camera), capture events, and contact events (the hull hit a
+net wall or the seabed; the truth carries their count).
 """
 
 from __future__ import annotations
@@ -26,9 +27,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from shared.schemas import BoundingBox, CaptureEvent, SimTruth
+from shared.schemas import BoundingBox, CaptureEvent, SimContact, SimTruth
 from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER, ArduSubLink, LinkConfig
 from services.simulator.camera import CameraConfig
+from services.simulator.scene import SceneConfig
 from services.simulator.transport import DEFAULT_ENDPOINT, Endpoint, Transports
 from services.simulator.world import World, WorldConfig
 
@@ -57,6 +59,9 @@ class RunnerOptions:
     camera_tilt_deg: float = 35.0
     start_near: str | None = None    # "facing" | "over" an organism, else random near the centre
     start_altitude_m: float = 1.5
+    start_depth_m: float | None = None        # given: start at this depth instead of start_altitude_m
+    seabed_depth_m: float | None = None       # None: drawn from the seed (4-8 m)
+    cage_size_m: float = 15.0
     # ArduSub 4.7 boot and refusal behaviours (see ardusub_link.py)
     boot_banner: str = ARDUSUB_BOOT_BANNER   # to the first client of each TCP port; "" for none
     boot_critical_s: float = 3.0             # HEARTBEAT MAV_STATE_CRITICAL for this long after boot
@@ -81,6 +86,9 @@ class Sinks:
     def capture(self, event: CaptureEvent) -> None:
         pass
 
+    def contact(self, event: SimContact) -> None:
+        pass
+
 
 class SimulatorRunner:
     def __init__(self, options: RunnerOptions, sinks: Sinks | None = None) -> None:
@@ -94,7 +102,9 @@ class SimulatorRunner:
         epoch = o.epoch_ns if o.epoch_ns is not None else time.time_ns()
         config = WorldConfig(seed=o.seed, currents=o.currents, pushes=o.pushes, camera=o.camera,
                              down_camera=o.down_camera and o.camera, frame=o.frame, failsafes=True,
-                             epoch_ns=epoch, start_near=o.start_near, start_altitude_m=o.start_altitude_m)
+                             epoch_ns=epoch, start_near=o.start_near, start_altitude_m=o.start_altitude_m,
+                             start_depth_m=o.start_depth_m,
+                             scene=SceneConfig(cage_size_m=o.cage_size_m, floor_depth_m=o.seabed_depth_m))
         config.push.rate_per_min = o.push_rate_per_min
         config.camera_config = CameraConfig(width=o.camera_width, height=o.camera_height, hfov_deg=o.camera_hfov_deg,
                                             tilt_deg=o.camera_tilt_deg)
@@ -124,6 +134,7 @@ class SimulatorRunner:
             "frames": self.frames,
             "remaining": self.world.remaining,
             "captured": self.world.captured_total,
+            "contacts": self.world.contacts,
             "armed": self.world.armed,
             "mode": self.world.mode,
             "mavlink_clients": len(self.transports.connections()),
@@ -177,6 +188,9 @@ class SimulatorRunner:
                 for event in world.pop_captures():
                     log.info("captured %s #%s at depth %.2f m", event.label, event.object_id, event.vehicle_depth_m)
                     self.sinks.capture(event)
+                for event in world.pop_contacts():
+                    log.info("contact with the %s at %.2f m/s", event.surface.replace("_", " "), event.normal_speed_mps)
+                    self.sinks.contact(event)
                 if render and world.time_s + 1e-9 >= next_frame:
                     next_frame += frame_period
                     if next_frame < world.time_s:
@@ -212,7 +226,7 @@ class SimulatorRunner:
         return SimTruth(position_m=(pose.north, pose.east, pose.depth),
                         velocity_mps=(float(vel[0]), float(vel[1]), float(vel[2])),
                         rpy_rad=(pose.roll, pose.pitch, pose.yaw), image_seq=image_seq, boxes=boxes,
-                        remaining=world.remaining, stamp_ns=stamp_ns or world.stamp_ns)
+                        remaining=world.remaining, contacts=world.contacts, stamp_ns=stamp_ns or world.stamp_ns)
 
     def close(self) -> None:
         self.transports.close()

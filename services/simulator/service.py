@@ -2,7 +2,8 @@
 
 Publishes camera frames (JPEG payload, ImageHeader attached) on ``camera/forward``
 (and ``camera/down`` with ``--down-camera``), ground truth on ``sim/truth`` (evaluation
-only: no service may use it for control) and organism captures on ``capture/event``.
+only: no service may use it for control), organism captures on ``capture/event`` and
+each new contact of the hull with a net wall or the seabed on ``sim/contact``.
 The vehicle itself is controlled only over MAVLink, like a real ArduSub.
 
 Run: ``python -m services.simulator.service [simulator options] [service options]``
@@ -20,16 +21,18 @@ import sys
 import threading
 from typing import Any, ClassVar
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from shared import topics
 from shared.runtime import Service, run_service
-from shared.schemas import BoundingBox, CaptureEvent, ImageHeader, SimTruth
+from shared.schemas import BoundingBox, CaptureEvent, ImageHeader, SimContact, SimTruth
 from shared.settings import ServiceSettings
 from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER
 from services.simulator.autopilot import FLYABLE_MODES
 from services.simulator.runner import RunnerOptions, Sinks, SimulatorRunner
+from services.simulator.scene import SceneConfig
 from services.simulator.transport import DEFAULT_ENDPOINT
+from services.simulator.world import WorldConfig, seabed_depth_for, start_depth_for
 
 
 class SimulatorSettings(ServiceSettings):
@@ -49,7 +52,13 @@ class SimulatorSettings(ServiceSettings):
     jpeg_quality: int = Field(85, ge=10, le=100)
     start_near: str | None = Field(None, pattern="^(facing|over)$",
                                    description="start facing (camera on it) or over (pipe above) an organism")
-    start_altitude_m: float = Field(1.5, gt=0.1, le=3.5, description="start height above the seabed")
+    start_altitude_m: float = Field(1.5, gt=0.0, description="start height above the seabed")
+    start_depth_m: float | None = Field(None, ge=0.0, description=(
+        "start depth instead of start_altitude_m (give one of them)"))
+    seabed_depth_m: float | None = Field(None, ge=0.5, le=100.0, description=(
+        "seabed depth (the BlueROV2 is rated to 100 m); None: drawn from the seed, 4-8 m"))
+    cage_size_m: float = Field(15.0, ge=3.0, le=30.0, description=(
+        "side of the square net cage (paper 002's URPC cage: 15 m); its walls are solid"))
     camera_width: int = Field(640, ge=64, le=4096, description="image width, px")
     camera_height: int = Field(480, ge=48, le=4096, description="image height, px")
     camera_hfov_deg: float = Field(80.0, gt=10.0, lt=170.0, description="horizontal field of view in water")
@@ -80,6 +89,15 @@ class SimulatorSettings(ServiceSettings):
                              "the others are refused anyway")
         return modes
 
+    @model_validator(mode="after")
+    def _start_fits_the_scene(self) -> "SimulatorSettings":
+        if self.start_depth_m is not None and "start_altitude_m" in self.model_fields_set:
+            raise ValueError("give start_depth_m or start_altitude_m, not both")
+        config = WorldConfig(seed=self.seed, start_altitude_m=self.start_altitude_m, start_depth_m=self.start_depth_m,
+                             scene=SceneConfig(cage_size_m=self.cage_size_m, floor_depth_m=self.seabed_depth_m))
+        start_depth_for(config, seabed_depth_for(config))   # raises with the numbers when the hull cannot be there
+        return self
+
 
 class BusSinks(Sinks):
     wants_frames = True
@@ -90,6 +108,7 @@ class BusSinks(Sinks):
         self.down = bus.publisher(topics.CAMERA_DOWN)
         self.truth_pub = bus.publisher(topics.SIM_TRUTH)
         self.capture_pub = bus.publisher(topics.CAPTURE)
+        self.contact_pub = bus.publisher(topics.SIM_CONTACT)
 
     def frame(self, camera: str, stamp_ns: int, jpeg: bytes, width: int, height: int,
               boxes: list[BoundingBox]) -> int | None:
@@ -104,6 +123,9 @@ class BusSinks(Sinks):
     def capture(self, event: CaptureEvent) -> None:
         self.capture_pub.put(event)
 
+    def contact(self, event: SimContact) -> None:
+        self.contact_pub.put(event)
+
 
 def options_from_settings(s: SimulatorSettings) -> RunnerOptions:
     return RunnerOptions(seed=s.seed, speedup=s.speedup, mavlink=list(s.mavlink), camera=s.camera,
@@ -112,6 +134,7 @@ def options_from_settings(s: SimulatorSettings) -> RunnerOptions:
                          camera_width=s.camera_width, camera_height=s.camera_height,
                          camera_hfov_deg=s.camera_hfov_deg, camera_tilt_deg=s.camera_tilt_deg,
                          start_near=s.start_near, start_altitude_m=s.start_altitude_m,
+                         start_depth_m=s.start_depth_m, seabed_depth_m=s.seabed_depth_m, cage_size_m=s.cage_size_m,
                          boot_banner=s.boot_banner, boot_critical_s=s.boot_critical_s,
                          origin_delay_s=s.origin_delay_s, prearm_failure=s.prearm_failure,
                          refuse_modes=list(s.refuse_modes))
@@ -154,7 +177,12 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--push-rate", type=float, metavar="PER_MIN", help="mean pushes per simulated minute (default 2)")
     g.add_argument("--start-near", choices=["facing", "over"],
                    help="start with the camera on an organism (facing) or the suction pipe above one (over)")
-    g.add_argument("--start-altitude", type=float, metavar="M", help="start height above the seabed (default 1.5)")
+    start = g.add_mutually_exclusive_group()
+    start.add_argument("--start-altitude", type=float, metavar="M", help="start height above the seabed (default 1.5)")
+    start.add_argument("--start-depth", type=float, metavar="M", help="start depth instead of a start altitude")
+    g.add_argument("--seabed-depth", type=float, metavar="M",
+                   help="seabed depth, 0.5-100 m (default: drawn from the seed, 4-8 m)")
+    g.add_argument("--cage-size", type=float, metavar="M", help="side of the square net cage, 3-30 m (default 15)")
     g.add_argument("--no-boot-banner", action="store_true",
                    help="no plain-text boot banner to the first TCP client (SITL sends one)")
     g.add_argument("--boot-critical", type=float, metavar="S",
@@ -195,6 +223,12 @@ def env_from_args(args: argparse.Namespace) -> dict[str, str]:
         env[prefix + "START_NEAR"] = args.start_near
     if args.start_altitude is not None:
         env[prefix + "START_ALTITUDE_M"] = str(args.start_altitude)
+    if args.start_depth is not None:
+        env[prefix + "START_DEPTH_M"] = str(args.start_depth)
+    if args.seabed_depth is not None:
+        env[prefix + "SEABED_DEPTH_M"] = str(args.seabed_depth)
+    if args.cage_size is not None:
+        env[prefix + "CAGE_SIZE_M"] = str(args.cage_size)
     if args.push_rate is not None:
         env[prefix + "PUSH_RATE_PER_MIN"] = str(args.push_rate)
     if args.no_boot_banner:

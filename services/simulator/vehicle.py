@@ -51,8 +51,12 @@ Our choices where the sources leave it open (stated, not hidden):
   about a second (the thrust acts 8.5 cm below the CG while the vehicle accelerates);
   STABILIZE and ALT_HOLD hold it level on the Heavy frame.
 * The attitude is a unit quaternion (no gimbal lock when a push rolls the vehicle).
-* Floor contact is a stiff spring-damper with Coulomb-like friction, so the vehicle can
-  land on the seabed as the operator of paper 000 does before closing the manipulator.
+* The hull is a box of the frame's real extent (Blue Robotics' BlueROV2 specifications:
+  0.457 m long, 0.575 m wide with the Heavy's vectored side thrusters, 0.338 m for the
+  standard frame, 0.254 m high), centred on the CG. The seabed and the cage's net walls are
+  solid against it (``contact.py``: inelastic, with friction along the surface), so the
+  vehicle can land on the seabed as the operator of paper 000 does before closing the
+  manipulator, and cannot leave the cage.
 """
 
 from __future__ import annotations
@@ -67,6 +71,8 @@ GRAVITY = 9.81
 SEA_WATER_DENSITY = 1025.0
 
 FrameName = Literal["heavy", "standard"]
+# Overall width: the Heavy's vectored side thrusters stick out (Blue Robotics, BlueROV2 specifications)
+FRAME_WIDTH_M = {"heavy": 0.575, "standard": 0.338}
 
 
 def t200_thrust(u: np.ndarray) -> np.ndarray:
@@ -217,9 +223,9 @@ class BlueROV2Params:
     net_buoyancy_n: float = 2.0          # B - W, slightly positive
     thruster_tau_s: float = 0.05
     height_m: float = 0.254              # Heavy frame height: bottom is 0.127 m below the CG
-    floor_stiffness: float = 3000.0      # N/m, seabed contact
-    floor_damping: float = 300.0         # N s/m
-    floor_friction: float = 40.0         # N s/m, horizontal drag while touching the seabed
+    length_m: float = 0.457              # hull box along x
+    width_m: float | None = None         # hull box along y; None: the frame's (0.575 Heavy, 0.338 standard)
+    contact_friction: float = 0.4        # Coulomb coefficient against the net and the sand (contact.py)
 
     @property
     def weight(self) -> float:
@@ -245,9 +251,10 @@ class VehicleState:
 class BlueROV2:
     """The vehicle: state, thrusters and one integration step.
 
-    ``step(h, motor_commands, current_ned, external_wrench_ned, floor_depth)`` advances by
-    ``h`` seconds with semi-implicit Euler (velocity first, then pose with the new
-    velocity), which is stable here for h <= 0.02 s.
+    ``step(h, motor_commands, current_ned, external_wrench_ned)`` advances by ``h``
+    seconds with semi-implicit Euler (velocity first, then pose with the new velocity),
+    which is stable here for h <= 0.02 s. Solid surfaces are resolved after the step
+    (``contact.resolve`` with :attr:`hull_half_extents`).
     """
 
     def __init__(self, frame: FrameName = "heavy", params: BlueROV2Params | None = None) -> None:
@@ -299,7 +306,7 @@ class BlueROV2:
         return rot_to_euler(self.rotation())
 
     def step(self, h: float, motor_commands: np.ndarray, current_ned: np.ndarray,
-             external_wrench_ned: np.ndarray | None = None, floor_depth: float | None = None) -> None:
+             external_wrench_ned: np.ndarray | None = None) -> None:
         p = self.params
         st = self.state
         cmd = np.clip(np.nan_to_num(motor_commands, nan=0.0), -1.0, 1.0)
@@ -335,8 +342,6 @@ class BlueROV2:
         restoring = np.concatenate([f_w + f_b, cross(self._r_g, f_w) + cross(self._r_b, f_b)])
 
         wrench_ned = np.zeros(6) if external_wrench_ned is None else np.array(external_wrench_ned, dtype=float)
-        if floor_depth is not None:
-            wrench_ned = wrench_ned + self._floor_contact(st, rot, floor_depth)
         external = np.concatenate([rot_t @ wrench_ned[:3], rot_t @ wrench_ned[3:]])
 
         rhs = tau + restoring + external - damping - np.concatenate([f_c, m_c])
@@ -361,18 +366,12 @@ class BlueROV2:
             ])
             st.quaternion = q_new / np.linalg.norm(q_new)
 
-    def _floor_contact(self, st: VehicleState, rot: np.ndarray, floor_depth: float) -> np.ndarray:
-        """Seabed reaction (NED wrench) when the vehicle's bottom touches the floor."""
+    @property
+    def hull_half_extents(self) -> np.ndarray:
+        """Half the hull box's length, width and height (body x, y, z), m."""
         p = self.params
-        bottom = st.position[2] + 0.5 * p.height_m
-        penetration = bottom - floor_depth
-        if penetration <= 0.0:
-            return np.zeros(6)
-        vel_ned = rot @ st.velocity[:3]
-        normal = -(p.floor_stiffness * penetration + p.floor_damping * vel_ned[2])
-        normal = min(normal, 0.0)  # the floor only pushes up
-        friction = -p.floor_friction * vel_ned[:2]
-        return np.array([friction[0], friction[1], normal, 0.0, 0.0, 0.0])
+        width = p.width_m if p.width_m is not None else FRAME_WIDTH_M[self.frame]
+        return 0.5 * np.array([p.length_m, width, p.height_m])
 
     def steady_surge_speed(self, surge_input: float) -> float:
         """Steady forward speed in still water for a constant surge input (analytic check).

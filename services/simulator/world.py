@@ -12,6 +12,19 @@ MAVLink service (``runner.py``) drives the same object. Usage::
     image_bgr, truth_boxes = world.render()         # 480x640x3 uint8, list[BoundingBox] (label, object_id)
     world.depth_m, world.heading_deg, world.time_s, world.pose, world.remaining
     world.pop_captures()                            # list[CaptureEvent] since the last call
+    world.pop_contacts(), world.contacts            # list[SimContact] since the last call, count so far
+
+Geometry: ``WorldConfig(scene=SceneConfig(floor_depth_m=6.0, cage_size_m=12.0))`` sets the
+seabed depth (default: drawn from the seed, 4-8 m) and the cage; the vehicle starts
+``start_altitude_m`` above the seabed, or at ``start_depth_m`` when that is given. A start
+that leaves the hull through the seabed, above the surface or outside the cage is refused
+(ValueError) with the numbers that make it impossible.
+
+Solid surfaces (``contact.py``): the seabed and the cage's four net walls stop the hull (a
+box of the vehicle's real extent); the motion into a surface is removed, with friction along
+it, currents and pushes act as before. A contact is an event (:class:`~shared.schemas.SimContact`)
+when the hull touches a surface after having been more than 5 cm clear of it, so resting on
+the sand or scraping along the net is one event.
 
 Determinism: every random draw comes from generators spawned from ``seed`` with one
 stream per purpose (scene, texture, sensors, current, pushes, rendering noise), so
@@ -36,7 +49,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from shared.schemas import BoundingBox, CaptureEvent
+from shared.schemas import BoundingBox, CaptureEvent, SimContact
+from services.simulator import contact
 from services.simulator.autopilot import Autopilot, AutopilotConfig, PilotInput
 from services.simulator.camera import Camera, CameraConfig, down_camera_config
 from services.simulator.environment import Current, CurrentConfig, PushConfig, Pushes
@@ -59,6 +73,7 @@ class WorldConfig:
     failsafes: bool = False
     joystick_gain: float = 0.5
     start_altitude_m: float = 1.5            # above the seabed
+    start_depth_m: float | None = None       # given: start at this depth instead (start_altitude_m is ignored)
     start_position_ne: tuple[float, float] | None = None   # None: near the cage centre
     start_heading_deg: float | None = None   # None: random from the seed
     start_near: Literal["facing", "over"] | None = None   # start looking at / above the organism nearest the centre
@@ -77,6 +92,57 @@ class WorldConfig:
     render_quality: Literal["full", "fast"] = "full"
 
 
+def _world_seeds(seed: int) -> list[np.random.SeedSequence]:
+    """One stream per purpose: scene, texture, sensors, current, pushes, rendering noise, start."""
+    return np.random.SeedSequence([int(seed), 0x7EE48E44]).spawn(7)
+
+
+def check_scene_geometry(scene: SceneConfig) -> None:
+    """Refuse a cage or seabed no vehicle fits in (ValueError)."""
+    if not (math.isfinite(scene.cage_size_m) and scene.cage_size_m >= 2.0):
+        raise ValueError(f"cage size must be a finite width of at least 2 m, got {scene.cage_size_m!r}")
+    floor = scene.floor_depth_m
+    if floor is not None and not (math.isfinite(floor) and floor > 0):
+        raise ValueError(f"seabed depth must be a finite depth > 0 m, got {floor!r}")
+
+
+def seabed_depth_for(config: WorldConfig) -> float:
+    """The seabed depth of the world this config makes (given, or drawn from the seed), m."""
+    check_scene_geometry(config.scene)
+    if config.scene.floor_depth_m is not None:
+        return float(config.scene.floor_depth_m)
+    scene_rng = np.random.default_rng(_world_seeds(config.seed)[0])
+    return generate_scene(config.seed, config.scene, scene_rng).floor_depth_m
+
+
+def start_depth_for(config: WorldConfig, seabed_depth_m: float) -> float:
+    """The vehicle's start depth: ``start_depth_m``, else ``start_altitude_m`` above the seabed.
+
+    Refused (ValueError) when it is not a finite number, negative (above the surface), or
+    puts the hull's bottom (half its height below the centre) into the seabed."""
+    below_centre = config.vehicle.height_m / 2.0
+    if config.start_depth_m is not None:
+        depth = float(config.start_depth_m)
+        if not (math.isfinite(depth) and depth >= 0):
+            raise ValueError(f"start depth must be a finite depth >= 0 m (0: at the surface), "
+                             f"got {config.start_depth_m!r}")
+        what = f"start depth {depth:g} m"
+    else:
+        altitude = float(config.start_altitude_m)
+        if not (math.isfinite(altitude) and altitude > 0):
+            raise ValueError(f"start altitude must be a finite height > 0 m above the seabed, "
+                             f"got {config.start_altitude_m!r}")
+        depth = seabed_depth_m - altitude
+        if depth < 0:
+            raise ValueError(f"start altitude {altitude:g} m is above the surface: "
+                             f"the seabed is {seabed_depth_m:.2f} m deep")
+        what = f"start altitude {altitude:g} m"
+    if depth + below_centre > seabed_depth_m:
+        raise ValueError(f"{what} puts the hull into the seabed ({seabed_depth_m:.2f} m deep): the vehicle's "
+                         f"bottom is {below_centre:.3f} m below its centre; start at least that far above the seabed")
+    return depth
+
+
 @dataclass
 class Pose:
     north: float
@@ -90,9 +156,9 @@ class Pose:
 class World:
     def __init__(self, config: WorldConfig | None = None) -> None:
         self.config = c = config or WorldConfig()
-        seeds = np.random.SeedSequence([int(c.seed), 0x7EE48E44]).spawn(7)
+        check_scene_geometry(c.scene)
         self._rng_scene, self._rng_texture, self._rng_sensors, self._rng_current, self._rng_push, \
-            self._rng_render, self._rng_start = (np.random.default_rng(s) for s in seeds)
+            self._rng_render, self._rng_start = (np.random.default_rng(s) for s in _world_seeds(c.seed))
         self.scene: Scene = generate_scene(c.seed, c.scene, self._rng_scene)
         self.vehicle = BlueROV2(c.frame, c.vehicle)
         ap_config = c.autopilot or AutopilotConfig(joystick_gain=c.joystick_gain)
@@ -110,7 +176,15 @@ class World:
         self._steps = 0
         self._captures: list[CaptureEvent] = []
         self.captured_total = 0
+        self._contacts: list[SimContact] = []
+        self.contacts = 0
         self._renderer = None
+        self._hull = self.vehicle.hull_half_extents
+        self.surfaces = contact.cage_surfaces(self.scene.config.cage_size_m, self.scene.floor_depth_m)
+        self._solids = contact.Solids(self.surfaces, self._hull, self.vehicle.params.contact_friction)
+        self._contact_tracker = contact.ContactTracker(self._solids)
+        start_depth = start_depth_for(c, self.scene.floor_depth_m)
+        start_altitude = self.scene.floor_depth_m - start_depth
         start = c.start_position_ne
         if start is None:
             start = tuple(self._rng_start.uniform(-1.0, 1.0, 2))
@@ -124,16 +198,25 @@ class World:
             if c.start_near == "facing":
                 # where the camera's optical axis meets the floor, plus the camera's mount offset
                 tilt = math.radians(c.camera_config.tilt_deg)
-                ahead = c.start_altitude_m / max(math.tan(tilt), 0.1) + c.camera_config.mount_body[0]
+                ahead = start_altitude / max(math.tan(tilt), 0.1) + c.camera_config.mount_body[0]
             else:
                 ahead = c.capture_mouth_body[0]
             start = tuple(target - ahead * forward)
         st = self.vehicle.state
-        st.position = np.array([start[0], start[1], self.scene.floor_depth_m - c.start_altitude_m])
+        st.position = np.array([start[0], start[1], start_depth])
         st.quaternion = euler_to_quat(0.0, 0.0, math.radians(heading))
+        self._check_start_inside_cage()
         self.sensors.update(self.vehicle, c.physics_dt)
         if c.camera:
             self._build_renderer()
+
+    def _check_start_inside_cage(self) -> None:
+        rot = self.vehicle.rotation()
+        for surface in self.surfaces[:4]:
+            if contact.clearance(self.vehicle.state.position, rot, self._hull, surface) < 0:
+                n, e = self.vehicle.state.position[:2]
+                raise ValueError(f"the start position ({n:.2f}, {e:.2f}) m puts the hull through the "
+                                 f"{surface.name.replace('_', ' ')} wall of the {self.scene.config.cage_size_m:g} m cage")
 
     # ------------------------------------------------------------------ control
     def arm(self, force: bool = False) -> None:
@@ -200,9 +283,10 @@ class World:
         commands = self.autopilot.update(self.time_s, h, readings)
         self.current.step(h)
         push = self.pushes.step(self.time_s, h)
-        self.vehicle.step(h, commands, self.current.velocity(), push, self.scene.floor_depth_m)
+        self.vehicle.step(h, commands, self.current.velocity(), push)
         self.time_s += h
         self._steps += 1
+        self._resolve_contacts(h)
         self.sensors.update(self.vehicle, h)
         if self.pump_on:
             self._check_capture()
@@ -230,6 +314,22 @@ class World:
 
     def pop_captures(self) -> list[CaptureEvent]:
         events, self._captures = self._captures, []
+        return events
+
+    def _resolve_contacts(self, h: float) -> None:
+        """Stop the hull at the net walls and the seabed; queue an event per new contact."""
+        st = self.vehicle.state
+        rot = self.vehicle.rotation()
+        touches = self._solids.resolve(st, rot, h)
+        for touch in self._contact_tracker.update(touches, st.position, rot):
+            self.contacts += 1
+            self._contacts.append(SimContact(surface=touch.surface.name, position_m=touch.point_ned,
+                                             normal_speed_mps=touch.normal_speed_mps, count=self.contacts,
+                                             stamp_ns=self.stamp_ns))
+
+    def pop_contacts(self) -> list[SimContact]:
+        """New contacts with the net or the seabed since the last call (debounced, see the module docstring)."""
+        events, self._contacts = self._contacts, []
         return events
 
     # ------------------------------------------------------------------ state
