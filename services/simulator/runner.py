@@ -119,8 +119,9 @@ class SimulatorRunner:
         self.lag_events = 0
         self.wall_started = 0.0
         self.render_s = 0.0
-        log.info("simulated BlueROV2 (%s frame) at depth %.2f m over a %.1f m seabed; MAVLink on %s",
-                 o.frame, self.world.pose.depth, self.world.scene.floor_depth_m, ", ".join(self.transports.bound))
+        log.info("simulated BlueROV2 (%s frame) at depth %.2f m over a %.2f m seabed in a %g m cage; MAVLink on %s",
+                 o.frame, self.world.pose.depth, self.world.scene.floor_depth_m, self.world.scene.config.cage_size_m,
+                 ", ".join(self.transports.bound))
 
     @property
     def bound(self) -> list[str]:
