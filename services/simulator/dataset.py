@@ -24,7 +24,9 @@ seabed depth, sand colour, organism density (0.3-1.5 per m^2), organism size (x0
 and class mix. Boxes of organisms too dark to see (lighting gain < 0.15 at the box centre: under ~15 grey levels of contrast) are
 left out. Views are aimed near a random organism so most images hold some.
 
-Same seed, same dataset, byte for byte (JPEG encoding is deterministic).
+Same seed, same dataset, byte for byte, in any process: every draw comes from the seed, JPEG
+encoding is deterministic, and the renderer's caches are keyed by the camera's intrinsics,
+not by the camera object (``Renderer._ray_key``).
 """
 
 from __future__ import annotations
