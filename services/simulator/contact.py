@@ -6,13 +6,16 @@ of the vehicle's real extent (BlueROV2 Heavy: 0.457 m long, 0.575 m wide, 0.254 
 centred on the CG); how far it reaches along ``n`` is the box's support function,
 ``sum_i half_i |n . R e_i|`` (so a yawed or pitched vehicle reaches further).
 
-After each physics step (:func:`resolve`), a hull that crossed a surface is put back on
-it (along the normal) and its velocity into the surface is removed: an inelastic contact,
-as a soft net or sand absorbs the blow. Friction acts along the surface as Coulomb's law
-in impulse form: the sliding velocity loses at most ``friction`` times the normal velocity
-removed in that step, so a vehicle pressed against the net by a force ``F`` is slowed
-along it by ``friction * F`` as a dry contact would be. Velocity away from the surface
-(a push, a current, thrust) is kept: nothing sticks.
+After each physics step (:meth:`Solids.resolve`), a hull that crossed a surface is put
+back on it (along the normal), and impulses at the touching corners of the box stop their
+motion into the surface: an inelastic contact, as a soft net or sand absorbs the blow.
+Impulses act through the vehicle's mass matrix (rigid body and added mass), so a corner
+strike turns the hull and a face pressed flat stays flat. Friction acts along the surface as
+Coulomb's law in impulse form: with each normal impulse the sliding velocity (of the hull's
+centre: spread over a soft net or sand, friction does not spin the hull) takes at most
+``friction`` times that impulse, so a vehicle pressed against the net by a force ``F`` is
+slowed along it by ``friction * F`` as a dry contact would be. Velocity away from the surface (a push, a
+current, thrust) is kept: nothing sticks.
 
 Contact events (:class:`ContactTracker`) are debounced by distance: a contact with a
 surface is *new* when the hull touches it after having been more than ``release_m``
@@ -25,6 +28,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from services.simulator.vehicle import cross
 
 # Twine on nylon netting and a ROV's plastic skids on wet sand: a dry-contact estimate (our choice).
 DEFAULT_FRICTION = 0.4
@@ -69,14 +74,21 @@ def clearance(position: np.ndarray, rotation: np.ndarray, half_extents: np.ndarr
 
 
 class Solids:
-    """The surfaces as arrays, so that one physics step costs a few microseconds when nothing touches."""
+    """The surfaces as arrays, so that one physics step costs a few microseconds when nothing touches.
 
-    def __init__(self, surfaces: list[Surface], half_extents: np.ndarray, friction: float) -> None:
+    ``mass_inv`` is the inverse of the vehicle's 6x6 mass matrix (rigid body plus added mass,
+    body frame): contact impulses act at the hull's corners, so they change its rotation too."""
+
+    def __init__(self, surfaces: list[Surface], half_extents: np.ndarray, friction: float,
+                 mass_inv: np.ndarray) -> None:
         self.surfaces = surfaces
         self.normals = np.array([s.normal for s in surfaces], float)
         self.offsets = np.array([s.offset for s in surfaces], float)
         self.half_extents = np.asarray(half_extents, float)
         self.friction = friction
+        self.mass_inv = np.asarray(mass_inv, float)
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        self.corners = signs * self.half_extents          # (8, 3) body frame, from the CG
 
     def gaps(self, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
         """Gap between the hull and each surface, m (negative: through it)."""
@@ -92,28 +104,52 @@ class Solids:
         gaps = self.gaps(state.position, rotation)
         if gaps.min() >= 0.0:
             return []
-        touches = []
-        for i in np.flatnonzero(gaps < 0.0):
-            touches.append(self._stop(state, rotation, i, float(gaps[i]), h))
-        return touches
+        return [self._stop(state, rotation, int(i), float(gaps[i]), h) for i in np.flatnonzero(gaps < 0.0)]
 
     def _stop(self, state, rotation: np.ndarray, i: int, gap: float, h: float) -> Touch:
-        """Inelastic contact with surface ``i``: back onto it, no velocity into it, Coulomb friction along it."""
+        """Back onto surface ``i``, then impulses at the touching corners until none moves into it.
+
+        Each impulse stops one corner's motion into the surface (inelastic) and, along the
+        surface, takes at most ``friction`` times that impulse (Coulomb). A box pressed flat
+        on the net by thrust below its centre stays flat, as the corners that would dig in
+        push back; a hull that strikes with a corner is turned by it."""
         n = self.normals[i]
         state.position = state.position + gap * n
-        vel_ned = rotation @ state.velocity[:3]
-        removed = max(float(n @ vel_ned), 0.0)
-        new_ned = vel_ned - removed * n
-        tangential = new_ned - float(n @ new_ned) * n
-        sliding = float(np.linalg.norm(tangential))
-        if sliding > 0.0 and removed > 0.0:
-            new_ned = new_ned - tangential * (min(sliding, self.friction * removed) / sliding)
-        new_body = rotation.T @ new_ned
-        state.acceleration = state.acceleration.copy()
-        state.acceleration[:3] += (new_body - state.velocity[:3]) / h
-        state.velocity = np.concatenate([new_body, state.velocity[3:]])
+        n_body = rotation.T @ n
+        depth = self.corners @ n_body                        # how far each corner reaches along n
+        touching = self.corners[depth >= depth.max() - 1e-3]
+        nu = state.velocity.copy()
+        approach = max(0.0, max(float(n_body @ (nu[:3] + cross(nu[3:], r))) for r in touching))
+        # first at the centre of the touching face, edge or corner (a flat face pressed square on
+        # stops without turning), then at any corner the rotation still drives into the surface
+        centre = touching.mean(axis=0)
+        speed = float(n_body @ (nu[:3] + cross(nu[3:], centre)))
+        if speed > 0.0:
+            nu = self._corner_impulse(nu, centre, n_body, speed)
+        for _ in range(4 * len(touching)):
+            speeds = [float(n_body @ (nu[:3] + cross(nu[3:], r))) for r in touching]
+            k = int(np.argmax(speeds))
+            if speeds[k] <= 1e-9:
+                break
+            nu = self._corner_impulse(nu, touching[k], n_body, speeds[k])
+        state.acceleration = state.acceleration + (nu - state.velocity) / h
+        state.velocity = nu
         point = state.position - (float(n @ state.position) - self.offsets[i]) * n
-        return Touch(self.surfaces[i], removed, tuple(float(x) for x in point))
+        return Touch(self.surfaces[i], approach, tuple(float(x) for x in point))
+
+    def _corner_impulse(self, nu: np.ndarray, r: np.ndarray, n_body: np.ndarray, speed: float) -> np.ndarray:
+        """The body velocity after an impulse at hull point ``r`` that stops its ``speed`` along ``n_body``."""
+        j_n = np.concatenate([n_body, cross(r, n_body)])   # d(corner speed along n) / d(nu)
+        impulse = speed / float(j_n @ self.mass_inv @ j_n)
+        nu = nu - self.mass_inv @ j_n * impulse
+        # friction on the translation only: spread over a soft net or sand, it does not spin the hull
+        tangential = nu[:3] - float(n_body @ nu[:3]) * n_body
+        sliding = float(np.linalg.norm(tangential))
+        if sliding > 1e-12:
+            j_t = np.concatenate([tangential / sliding, np.zeros(3)])
+            stop = sliding / float(j_t @ self.mass_inv @ j_t)
+            nu = nu - self.mass_inv @ j_t * min(stop, self.friction * impulse)
+        return nu
 
 
 class ContactTracker:

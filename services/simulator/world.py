@@ -181,7 +181,8 @@ class World:
         self._renderer = None
         self._hull = self.vehicle.hull_half_extents
         self.surfaces = contact.cage_surfaces(self.scene.config.cage_size_m, self.scene.floor_depth_m)
-        self._solids = contact.Solids(self.surfaces, self._hull, self.vehicle.params.contact_friction)
+        self._solids = contact.Solids(self.surfaces, self._hull, self.vehicle.params.contact_friction,
+                                      self.vehicle.m_inv)
         self._contact_tracker = contact.ContactTracker(self._solids)
         start_depth = start_depth_for(c, self.scene.floor_depth_m)
         start_altitude = self.scene.floor_depth_m - start_depth

@@ -91,18 +91,35 @@ def test_a_hard_descent_onto_the_seabed_never_goes_below_it_and_is_one_contact()
     assert [c.surface for c in world.pop_contacts()] == ["seabed"] and world.contacts == 2
 
 
-def test_an_inelastic_contact_removes_only_the_velocity_into_the_surface():
-    solids = Solids([Surface("net_north", (1.0, 0.0, 0.0), 1.0)], np.array([0.2, 0.3, 0.1]), friction=0.5)
-    state = VehicleState(position=np.array([0.85, 0.0, 3.0]), velocity=np.array([0.6, 1.0, 0.0, 0, 0, 0.2]))
-    touches = solids.resolve(state, np.eye(3), 0.01)
+def corner_speeds_into(solids: Solids, state: VehicleState, normal) -> np.ndarray:
+    v, w = state.velocity[:3], state.velocity[3:]
+    return np.array([np.dot(normal, v + np.cross(w, r)) for r in solids.corners])
+
+
+def test_an_inelastic_contact_removes_only_the_motion_into_the_surface():
+    mass_inv = np.linalg.inv(np.diag([20.0, 20.0, 30.0, 0.4, 0.4, 0.6]))
+    net = [Surface("net_north", (1.0, 0.0, 0.0), 1.0)]
+    half = np.array([0.2, 0.3, 0.1])
+    # square on, without friction: the motion into the net stops, the rest is untouched
+    slippery = Solids(net, half, 0.0, mass_inv)
+    state = VehicleState(position=np.array([0.85, 0.0, 3.0]), velocity=np.array([0.6, 1.0, 0.0, 0, 0, 0]))
+    touches = slippery.resolve(state, np.eye(3), 0.01)
     assert len(touches) == 1 and touches[0].normal_speed_mps == pytest.approx(0.6)
-    assert state.position[0] == pytest.approx(0.8)                    # back on the net
-    assert state.velocity[0] == pytest.approx(0.0)                    # no more motion into it
-    assert state.velocity[1] == pytest.approx(1.0 - 0.5 * 0.6)        # Coulomb: friction x normal impulse
-    assert state.velocity[5] == pytest.approx(0.2)                    # rotation untouched
+    assert state.position[0] == pytest.approx(0.8)                      # back on the net
+    assert state.velocity == pytest.approx([0.0, 1.0, 0.0, 0.0, 0.0, 0.0], abs=1e-9)
+    assert touches[0].point_ned == pytest.approx((1.0, 0.0, 3.0))
+    # with friction the slide along the net loses friction x the normal impulse (Coulomb)
+    rough = Solids(net, half, 0.5, mass_inv)
+    state = VehicleState(position=np.array([0.85, 0.0, 3.0]), velocity=np.array([0.6, 1.0, 0.0, 0, 0, 0]))
+    rough.resolve(state, np.eye(3), 0.01)
+    assert state.velocity == pytest.approx([0.0, 1.0 - 0.5 * 0.6, 0.0, 0.0, 0.0, 0.0], abs=1e-9)
+    # a yawing hull that meets the net with a corner: no corner moves into the net afterwards
+    state = VehicleState(position=np.array([0.85, 0.0, 3.0]), velocity=np.array([0.3, 0.0, 0.0, 0, 0, 0.8]))
+    rough.resolve(state, np.eye(3), 0.01)
+    assert corner_speeds_into(rough, state, [1.0, 0.0, 0.0]).max() < 1e-6
     # moving away from the wall while touching it: nothing is taken
     state = VehicleState(position=np.array([0.81, 0.0, 3.0]), velocity=np.array([-0.3, 0.4, 0, 0, 0, 0]))
-    solids.resolve(state, np.eye(3), 0.01)
+    rough.resolve(state, np.eye(3), 0.01)
     assert state.velocity[:2] == pytest.approx([-0.3, 0.4])
 
 
