@@ -29,8 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.simulator.vehicle import cross
-
 # Twine on nylon netting and a ROV's plastic skids on wet sand: a dry-contact estimate (our choice).
 DEFAULT_FRICTION = 0.4
 RELEASE_M = 0.05
@@ -118,38 +116,62 @@ class Solids:
         n_body = rotation.T @ n
         depth = self.corners @ n_body                        # how far each corner reaches along n
         touching = self.corners[depth >= depth.max() - 1e-3]
-        nu = state.velocity.copy()
-        approach = max(0.0, max(float(n_body @ (nu[:3] + cross(nu[3:], r))) for r in touching))
-        # first at the centre of the touching face, edge or corner (a flat face pressed square on
-        # stops without turning), then at any corner the rotation still drives into the surface
-        centre = touching.mean(axis=0)
-        speed = float(n_body @ (nu[:3] + cross(nu[3:], centre)))
-        if speed > 0.0:
-            nu = self._corner_impulse(nu, centre, n_body, speed)
-        for _ in range(4 * len(touching)):
-            speeds = [float(n_body @ (nu[:3] + cross(nu[3:], r))) for r in touching]
-            k = int(np.argmax(speeds))
-            if speeds[k] <= 1e-9:
-                break
-            nu = self._corner_impulse(nu, touching[k], n_body, speeds[k])
-        state.acceleration = state.acceleration + (nu - state.velocity) / h
+        # a corner r's speed along n is n . (v + w x r) = [n, r x n] . nu
+        rows = np.empty((len(touching), 6))
+        rows[:, :3] = n_body
+        rows[:, 3] = touching[:, 1] * n_body[2] - touching[:, 2] * n_body[1]   # r x n (np.cross is slow)
+        rows[:, 4] = touching[:, 2] * n_body[0] - touching[:, 0] * n_body[2]
+        rows[:, 5] = touching[:, 0] * n_body[1] - touching[:, 1] * n_body[0]
+        before = state.velocity
+        impulses, nu = self._normal_impulses(rows, before)
+        nu = self._friction(nu, n_body, float(impulses.sum()))
+        state.acceleration = state.acceleration + (nu - before) / h
         state.velocity = nu
         point = state.position - (float(n @ state.position) - self.offsets[i]) * n
-        return Touch(self.surfaces[i], approach, tuple(float(x) for x in point))
+        return Touch(self.surfaces[i], max(0.0, float((rows @ before).max())), tuple(float(x) for x in point))
 
-    def _corner_impulse(self, nu: np.ndarray, r: np.ndarray, n_body: np.ndarray, speed: float) -> np.ndarray:
-        """The body velocity after an impulse at hull point ``r`` that stops its ``speed`` along ``n_body``."""
-        j_n = np.concatenate([n_body, cross(r, n_body)])   # d(corner speed along n) / d(nu)
-        impulse = speed / float(j_n @ self.mass_inv @ j_n)
-        nu = nu - self.mass_inv @ j_n * impulse
-        # friction on the translation only: spread over a soft net or sand, it does not spin the hull
+    def _normal_impulses(self, rows: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Impulses >= 0 at the touching corners that leave none moving into the surface (inelastic).
+
+        Solves ``J M^-1 J^T lambda = J nu`` on an active set of corners (those that would move in),
+        dropping a corner that would have to pull and adding one that still moves in. A face's
+        four coplanar corners make the system singular: a tiny ridge (1e-9 of its scale) picks
+        the least-norm solution, which spreads the load over them."""
+        speeds = rows @ nu
+        active = speeds > 1e-9
+        impulses = np.zeros(len(rows))
+        after = nu
+        for _ in range(2 * len(rows)):
+            if not active.any():
+                return impulses, nu
+            j = rows[active]
+            m_jt = self.mass_inv @ j.T
+            a = j @ m_jt
+            a[np.diag_indices_from(a)] += 1e-9 * float(np.trace(a))
+            lam = np.linalg.solve(a, speeds[active])
+            if lam.min() < -1e-12:
+                active[np.flatnonzero(active)[int(np.argmin(lam))]] = False
+                continue
+            impulses = np.zeros(len(rows))
+            impulses[active] = lam
+            after = nu - m_jt @ lam
+            moving_in = (rows @ after > 1e-9) & ~active
+            if not moving_in.any():
+                break
+            active |= moving_in
+        return impulses, after
+
+    def _friction(self, nu: np.ndarray, n_body: np.ndarray, normal_impulse: float) -> np.ndarray:
+        """Coulomb in impulse form: the sliding velocity of the hull's centre takes at most
+        ``friction`` times the normal impulse (on the translation only: spread over a soft net
+        or sand, friction does not spin the hull)."""
         tangential = nu[:3] - float(n_body @ nu[:3]) * n_body
         sliding = float(np.linalg.norm(tangential))
-        if sliding > 1e-12:
-            j_t = np.concatenate([tangential / sliding, np.zeros(3)])
-            stop = sliding / float(j_t @ self.mass_inv @ j_t)
-            nu = nu - self.mass_inv @ j_t * min(stop, self.friction * impulse)
-        return nu
+        if sliding <= 1e-12 or normal_impulse <= 0.0:
+            return nu
+        j_t = np.concatenate([tangential / sliding, np.zeros(3)])
+        m_t = self.mass_inv @ j_t
+        return nu - m_t * min(sliding / float(j_t @ m_t), self.friction * normal_impulse)
 
 
 class ContactTracker:

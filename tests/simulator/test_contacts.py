@@ -106,13 +106,13 @@ def test_an_inelastic_contact_removes_only_the_motion_into_the_surface():
     touches = slippery.resolve(state, np.eye(3), 0.01)
     assert len(touches) == 1 and touches[0].normal_speed_mps == pytest.approx(0.6)
     assert state.position[0] == pytest.approx(0.8)                      # back on the net
-    assert state.velocity == pytest.approx([0.0, 1.0, 0.0, 0.0, 0.0, 0.0], abs=1e-9)
+    assert state.velocity == pytest.approx([0.0, 1.0, 0.0, 0.0, 0.0, 0.0], abs=1e-6)
     assert touches[0].point_ned == pytest.approx((1.0, 0.0, 3.0))
     # with friction the slide along the net loses friction x the normal impulse (Coulomb)
     rough = Solids(net, half, 0.5, mass_inv)
     state = VehicleState(position=np.array([0.85, 0.0, 3.0]), velocity=np.array([0.6, 1.0, 0.0, 0, 0, 0]))
     rough.resolve(state, np.eye(3), 0.01)
-    assert state.velocity == pytest.approx([0.0, 1.0 - 0.5 * 0.6, 0.0, 0.0, 0.0, 0.0], abs=1e-9)
+    assert state.velocity == pytest.approx([0.0, 1.0 - 0.5 * 0.6, 0.0, 0.0, 0.0, 0.0], abs=1e-6)
     # a yawing hull that meets the net with a corner: no corner moves into the net afterwards
     state = VehicleState(position=np.array([0.85, 0.0, 3.0]), velocity=np.array([0.3, 0.0, 0.0, 0, 0, 0.8]))
     rough.resolve(state, np.eye(3), 0.01)
