@@ -14,8 +14,8 @@ strike turns the hull and a face pressed flat stays flat. Friction acts along th
 Coulomb's law in impulse form: with each normal impulse the sliding velocity (of the hull's
 centre: spread over a soft net or sand, friction does not spin the hull) takes at most
 ``friction`` times that impulse, so a vehicle pressed against the net by a force ``F`` is
-slowed along it by ``friction * F`` as a dry contact would be. Velocity away from the surface (a push, a
-current, thrust) is kept: nothing sticks.
+slowed along it by ``friction * F`` as a dry contact would be. Velocity away from the
+surface (a push, a current, thrust) is kept: nothing sticks.
 
 Contact events (:class:`ContactTracker`) are debounced by distance: a contact with a
 surface is *new* when the hull touches it after having been more than ``release_m``
@@ -29,9 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Twine on nylon netting and a ROV's plastic skids on wet sand: a dry-contact estimate (our choice).
-DEFAULT_FRICTION = 0.4
-RELEASE_M = 0.05
+RELEASE_M = 0.05   # a contact ends when the hull is this far clear of the surface
 
 
 @dataclass(frozen=True)

@@ -225,7 +225,9 @@ class BlueROV2Params:
     height_m: float = 0.254              # Heavy frame height: bottom is 0.127 m below the CG
     length_m: float = 0.457              # hull box along x
     width_m: float | None = None         # hull box along y; None: the frame's (0.575 Heavy, 0.338 standard)
-    contact_friction: float = 0.4        # Coulomb coefficient against the net and the sand (contact.py)
+    # Coulomb coefficient against the net and the sand (contact.py): twine on nylon netting and
+    # plastic skids on wet sand, a dry-contact estimate (our choice; no source measures it)
+    contact_friction: float = 0.4
 
     @property
     def weight(self) -> float:
