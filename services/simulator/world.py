@@ -216,8 +216,9 @@ class World:
         for surface in self.surfaces[:4]:
             if contact.clearance(self.vehicle.state.position, rot, self._hull, surface) < 0:
                 n, e = self.vehicle.state.position[:2]
-                raise ValueError(f"the start position ({n:.2f}, {e:.2f}) m puts the hull through the "
-                                 f"{surface.name.replace('_', ' ')} wall of the {self.scene.config.cage_size_m:g} m cage")
+                wall = surface.name.replace("_", " ")
+                raise ValueError(f"the start position ({n:.2f}, {e:.2f}) m puts the hull through the {wall} wall "
+                                 f"of the {self.scene.config.cage_size_m:g} m cage")
 
     # ------------------------------------------------------------------ control
     def arm(self, force: bool = False) -> None:
