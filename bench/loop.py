@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tqdm import tqdm  # noqa: E402
 
-from services.vehicle_gateway.wiretap import WireTap  # noqa: E402
+from tests.vehicle_gateway.wiretap import WireTap  # noqa: E402
 from shared import topics  # noqa: E402
 from shared.bus import open_bus  # noqa: E402
 from shared.launcher import Launcher, free_port  # noqa: E402

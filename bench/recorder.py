@@ -35,7 +35,8 @@ import psutil
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from services.recorder import reader, synthetic  # noqa: E402
+from services.recorder import reader  # noqa: E402
+from tests.recorder import synthetic  # noqa: E402
 from shared import topics as t  # noqa: E402
 from shared.bus import open_bus  # noqa: E402
 from shared.launcher import free_port  # noqa: E402

@@ -11,7 +11,13 @@ What it gives a service:
 * Explicit input policies (dora-rs style): a plain callback, a
   :class:`LatestValue` reader that reports the age of its value (what control
   loops use for staleness), or a bounded :class:`InputQueue` with a declared
-  drop policy.
+  drop policy. :meth:`Bus.input` builds the one its ServiceSpec declares.
+* The declared dataflow holds: a service's bus (one opened with the name of an
+  installed service) checks every publisher, subscription, queryable and request
+  against its :class:`~shared.registry.ServiceSpec`. An undeclared one is logged
+  as an error once and counted (:meth:`Bus.undeclared`); with
+  ``TREPANG_DATAFLOW_STRICT=1`` it raises :class:`UndeclaredTopic` instead.
+* The router: :class:`RouterSession`, a Zenoh session in router mode.
 * Request/reply on ``query`` topics (arming, crop detection).
 * Health: one liveliness token per service instance, and :meth:`Bus.alive`.
 
@@ -27,6 +33,7 @@ import atexit
 import collections
 import json
 import logging
+import os
 import threading
 import time
 import uuid
@@ -37,6 +44,7 @@ from typing import Any, Callable, Generic, Iterable, Literal, TypeVar
 import zenoh
 from pydantic import BaseModel, ValidationError
 
+from shared import registry
 from shared import topics as t
 from shared.schemas import ImageHeader, Message, now_ns
 from shared.settings import BusSettings
@@ -50,6 +58,14 @@ _OPEN_BUSES: "weakref.WeakSet[Bus]" = weakref.WeakSet()
 
 class BusError(RuntimeError):
     """A bus operation that could not be done (no reply, refused, session closed)."""
+
+
+class UndeclaredTopic(BusError):
+    """A service used a topic its ServiceSpec does not declare (strict mode, or :meth:`Bus.input`)."""
+
+
+STRICT_ENV = "TREPANG_DATAFLOW_STRICT"
+_LOOK_UP = object()  # Bus(dataflow=...) default: find the spec by the service's name
 
 
 def zenoh_config(settings: BusSettings) -> zenoh.Config:
@@ -77,6 +93,17 @@ def router_config(listen: Iterable[str], connect: Iterable[str] = ()) -> zenoh.C
     config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     config.insert_json5("scouting/multicast/enabled", "false")
     return config
+
+
+class RouterSession:
+    """A Zenoh session in router mode (what ``trepang router`` runs); :meth:`close` ends it."""
+
+    def __init__(self, listen: Iterable[str], connect: Iterable[str] = ()) -> None:
+        self._session = zenoh.open(router_config(listen, connect))
+        self.id = str(self._session.zid())
+
+    def close(self) -> None:
+        self._session.close()
 
 
 class _DropCounter:
@@ -170,6 +197,7 @@ class LatestValue(Generic[M]):
         self._blob: bytes | None = None
         self._received = 0.0
         self.count = 0
+        self.timeout_s: float | None = None   # the declared input's timeout (Bus.input)
 
     def _set(self, value: M, blob: bytes | None = None) -> None:
         with self._lock:
@@ -199,8 +227,13 @@ class LatestValue(Generic[M]):
                 return float("inf")
             return (now_stamp_ns - self._value.stamp_ns) / 1e9
 
-    def fresh(self, timeout_s: float) -> M | None:
-        """The value if it is younger than ``timeout_s``, else None."""
+    def fresh(self, timeout_s: float | None = None) -> M | None:
+        """The value if it is younger than ``timeout_s`` (default: the declared
+        input's timeout), else None."""
+        if timeout_s is None:
+            timeout_s = self.timeout_s
+            if timeout_s is None:
+                raise ValueError("fresh() needs a timeout: this input declares none")
         value, age = self.get_with_age()
         return value if age <= timeout_s else None
 
@@ -283,7 +316,8 @@ class Bus:
     """One Zenoh session of one service instance on one vehicle."""
 
     def __init__(self, session: zenoh.Session, settings: BusSettings, vehicle: str,
-                 service: str = "client", instance: str | None = None) -> None:
+                 service: str = "client", instance: str | None = None, dataflow: Any = _LOOK_UP,
+                 strict: bool | None = None) -> None:
         self.session = session
         self.settings = settings
         self.vehicle = t.check_chunk(vehicle, "vehicle id")
@@ -296,6 +330,11 @@ class Bus:
         self._health_token: Any = None
         self._closed = False
         self._lock = threading.Lock()
+        # The declaration this bus is held to: the installed service of this name, if any
+        # (tools, tests and the demo open buses under other names and are not held).
+        self._dataflow = registry.spec_for(self.service) if dataflow is _LOOK_UP else dataflow
+        self._strict = os.environ.get(STRICT_ENV, "") not in ("", "0") if strict is None else strict
+        self._undeclared: dict[str, int] = collections.defaultdict(int)
         _OPEN_BUSES.add(self)
 
     # ------------------------------------------------------------------ lifecycle
@@ -339,11 +378,47 @@ class Bus:
         boxes, absurd values): the same counters and rate-limited log."""
         self._drops.drop(key, reason)
 
+    # ------------------------------------------------------------------ the declared dataflow
+    @property
+    def dataflow(self) -> "registry.ServiceSpec | None":
+        """The ServiceSpec this bus is held to, or None (not a service's bus)."""
+        return self._dataflow
+
+    def undeclared(self) -> dict[str, int]:
+        """Uses of topics the ServiceSpec does not declare, e.g. ``{"publish sim/contact": 1}``."""
+        with self._lock:
+            return dict(self._undeclared)
+
+    def _hold_to_declaration(self, use: str, topic: str) -> None:
+        """Check one use (publish, subscribe, serve, call) of ``topic`` against the spec."""
+        spec = self._dataflow
+        if spec is None:
+            return
+        declared, field_name = {
+            "publish": (spec.publishes(topic), "outputs"),
+            "subscribe": (spec.input(topic) is not None, "inputs"),
+            "serve": (topic in spec.serves, "serves"),
+            "call": (topic in spec.calls, "calls"),
+        }[use]
+        if declared:
+            return
+        what = f"{use} {topic}"
+        message = (f"{spec.name} uses {topic!r} ({use}) but its ServiceSpec (services/{spec.name}/__init__.py) "
+                   f"does not declare it in {field_name}")
+        if self._strict:
+            raise UndeclaredTopic(message)
+        with self._lock:
+            self._undeclared[what] += 1
+            first = self._undeclared[what] == 1
+        if first:
+            log.error("%s; `trepang graph --check` lists every such use", message)
+
     # ------------------------------------------------------------------ publish
     def publisher(self, topic: t.Topic, *suffix: str, express: bool | None = None) -> Publisher:
         key = self.key(topic, *suffix)
         if key in self._publishers:
             return self._publishers[key]
+        self._hold_to_declaration("publish", topic.name)
         interactive = topic.area in ("cmd", "control", "vehicle")
         zpub = self.session.declare_publisher(
             key,
@@ -408,6 +483,7 @@ class Bus:
         """Call ``callback(msg)`` (``callback(header, data)`` for images) for each valid
         message. It runs on a Zenoh thread: keep it short, or use :meth:`latest`
         or :meth:`queue`. ``suffix`` may be ``"**"`` for per-service topics."""
+        self._hold_to_declaration("subscribe", topic.name)
         if suffix:
             key = f"{topic.key(vehicle or self.vehicle)}/{'/'.join(suffix)}"
         elif topic.per_service:
@@ -446,8 +522,32 @@ class Bus:
             self.subscribe(topic, q._push, *suffix)
         return q
 
+    def input(self, topic: t.Topic, callback: Callable[..., None] | None = None) -> Any:
+        """The reader this service's ServiceSpec declares for ``topic``: a
+        :class:`LatestValue` (``latest``; ``fresh()`` defaults to the declared timeout),
+        an :class:`InputQueue` (``drop_oldest`` / ``drop_newest``, the declared length),
+        or ``callback`` subscribed (``callback``). :class:`UndeclaredTopic` if the topic
+        is not a declared input: there is no policy to follow."""
+        spec = self._dataflow
+        declared = spec.input(topic.name) if spec is not None else None
+        if declared is None:
+            owner = f"the {spec.name} ServiceSpec" if spec is not None else f"no ServiceSpec (bus {self.service!r})"
+            raise UndeclaredTopic(f"{topic.name!r} is not an input declared by {owner}")
+        if declared.policy == "callback":
+            if callback is None:
+                raise TypeError(f"input {topic.name!r} is declared 'callback': pass the callback")
+            return self.subscribe(topic, callback)
+        if callback is not None:
+            raise TypeError(f"input {topic.name!r} is declared {declared.policy!r}, not 'callback'")
+        if declared.policy == "latest":
+            reader = self.latest(topic)
+            reader.timeout_s = declared.timeout_s
+            return reader
+        return self.queue(topic, declared.queue, declared.policy)
+
     def subscribe_raw(self, key_expr: str, callback: Callable[[RawSample], None]) -> Any:
         """Bytes as they are on the wire (recorder). No validation, no counting."""
+        self._hold_to_declaration("subscribe", registry.EVERY_TOPIC)
 
         def on_sample(sample: Any) -> None:
             try:
@@ -477,6 +577,7 @@ class Bus:
         for a worker, more are answered "busy" at once and counted."""
         if topic.kind != "query" or topic.reply_model is None:
             raise TypeError(f"{topic.name} is not a query topic")
+        self._hold_to_declaration("serve", topic.name)
         key = self.key(topic, *suffix)
         drops = self._drops
 
@@ -545,6 +646,7 @@ class Bus:
         answers in time or the server answers with an error."""
         if topic.kind != "query" or topic.reply_model is None:
             raise TypeError(f"{topic.name} is not a query topic")
+        self._hold_to_declaration("call", topic.name)
         if isinstance(msg, Message) and msg.stamp_ns == 0:
             msg.stamp_ns = now_ns()
         key = self.key(topic, *suffix)

@@ -6,7 +6,13 @@ zenoh): ``trepang --help`` and the launcher import every one of them. Adding a
 service is adding a folder; neither the launcher nor the CLI is edited.
 
 The restart and health policies are declared here, per service, not implied by
-the launcher (dora-rs style).
+the launcher (dora-rs style), and so is the dataflow: the topics a service reads
+(:class:`Input`: queue, drop policy, timeout, as a dora-rs node's ``inputs``), the
+topics it publishes, the queries it answers and the queries it asks. Topics are
+named as in :mod:`shared.topics` (``Topic.name``: ``"camera/forward"``) so that
+this module and the ``__init__.py`` files stay free of pydantic; ``trepang graph
+--check`` (:mod:`shared.graph`) resolves and checks the names, and the bus holds a
+running service to its declaration (:meth:`shared.bus.Bus.input`).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 from dataclasses import dataclass, field
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -29,6 +36,79 @@ class RestartPolicy:
     max_restarts: int | None = None
 
 
+InputPolicy = Literal["latest", "drop_oldest", "drop_newest", "callback"]
+INPUT_POLICIES: tuple[str, ...] = ("latest", "drop_oldest", "drop_newest", "callback")
+
+# Every service publishes these through the runtime (shared.runtime, shared.logs):
+# its log records and its 1 Hz stats. They need no declaration.
+RUNTIME_OUTPUTS: tuple[str, ...] = ("log", "stats")
+
+# The input name of "every topic, as raw bytes" (the recorder's subscribe_raw).
+EVERY_TOPIC = "**"
+
+
+@dataclass(frozen=True)
+class Input:
+    """One stream a service reads, with how it is held (a dora-rs node's input).
+
+    ``policy``:
+
+    * ``latest`` — only the newest message is kept (a control loop's input);
+      ``timeout_s`` is when the held value is stale and the reader treats it as
+      absent (``LatestValue.fresh()``);
+    * ``drop_oldest`` / ``drop_newest`` — a bounded queue of ``queue`` messages;
+      when full the oldest is dropped (recent data matters) or the new one is
+      (events processed in order); drops are counted;
+    * ``callback`` — every message is handed to the service on arrival.
+
+    There is no ``block`` policy: a reader that blocks holds Zenoh's callback
+    thread, and then nothing else arrives on the session.
+
+    ``optional``: the stream may have no producer on the bus and the service
+    works without it (its silence is handled as a timeout); ``trepang graph
+    --check`` notes it instead of failing."""
+
+    topic: str
+    policy: InputPolicy = "latest"
+    queue: int = 1
+    timeout_s: float | None = None
+    optional: bool = False
+    note: str = ""
+
+    def __post_init__(self) -> None:
+        if self.policy not in INPUT_POLICIES:
+            raise ValueError(f"input {self.topic!r}: policy {self.policy!r} is not one of {', '.join(INPUT_POLICIES)}")
+        if self.queue < 1:
+            raise ValueError(f"input {self.topic!r}: queue must be at least 1")
+        if self.timeout_s is not None and self.timeout_s <= 0:
+            raise ValueError(f"input {self.topic!r}: timeout_s must be positive")
+
+    def describe(self) -> str:
+        """``latest, stale after 0.3 s`` / ``queue of 8, drop_oldest`` / ``callback``."""
+        if self.policy == "latest":
+            text = "latest"
+        elif self.policy == "callback":
+            text = "callback"
+        else:
+            text = f"queue of {self.queue}, {self.policy}"
+        if self.timeout_s is not None:
+            text += f", stale after {self.timeout_s:g} s"
+        if self.optional:
+            text += ", optional"
+        return text
+
+
+@dataclass(frozen=True)
+class ExternalSource:
+    """A producer outside Trepang's services (a real eye tracker, a third-party
+    camera driver): what it publishes, so that its consumers are not orphans.
+    A package declares them as ``SOURCES = (ExternalSource(...), ...)``."""
+
+    name: str
+    description: str
+    outputs: tuple[str, ...]
+
+
 @dataclass(frozen=True)
 class ServiceSpec:
     name: str
@@ -41,6 +121,43 @@ class ServiceSpec:
     restart: RestartPolicy = field(default_factory=RestartPolicy)
     args: tuple[str, ...] = ()     # extra command-line arguments for the process
     ready_after_s: float = 2.0     # how long it may take to declare its health token
+    # The dataflow (topic names as in shared.topics; see Input):
+    inputs: tuple[Input, ...] = ()       # topics it subscribes to
+    outputs: tuple[str, ...] = ()        # topics it publishes (log and stats are implied)
+    serves: tuple[str, ...] = ()         # query topics it answers
+    calls: tuple[str, ...] = ()          # query topics it asks
+
+    def input(self, topic: str) -> Input | None:
+        """The declaration of input ``topic``, or None."""
+        return next((i for i in self.inputs if i.topic == topic), None)
+
+    def publishes(self, topic: str) -> bool:
+        return topic in self.outputs or topic in RUNTIME_OUTPUTS
+
+
+def spec_for(name: str) -> ServiceSpec | None:
+    """The spec of installed service ``name`` (importing only its package), or None."""
+    import importlib.util
+
+    try:
+        if importlib.util.find_spec(f"services.{name}") is None:
+            return None
+        spec = getattr(importlib.import_module(f"services.{name}"), "SERVICE", None)
+    except (ImportError, ValueError):
+        return None
+    return spec if isinstance(spec, ServiceSpec) and spec.name == name else None
+
+
+def discover_sources() -> list[ExternalSource]:
+    """Every external producer the service packages declare (their ``SOURCES``)."""
+    import services
+
+    found: list[ExternalSource] = []
+    for info in pkgutil.iter_modules(services.__path__):
+        if info.ispkg:
+            module = importlib.import_module(f"services.{info.name}")
+            found.extend(s for s in getattr(module, "SOURCES", ()) if isinstance(s, ExternalSource))
+    return found
 
 
 def discover() -> dict[str, ServiceSpec]:

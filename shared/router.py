@@ -2,7 +2,8 @@
 
 ``trepang router --listen tcp/127.0.0.1:7447`` runs it alone; ``trepang up``
 starts it first and points every service at it. zenohd with the same listen
-endpoint and multicast scouting off is a drop-in replacement.
+endpoint and multicast scouting off is a drop-in replacement. The session
+itself comes from :mod:`shared.bus`, the one module that calls Zenoh.
 """
 
 from __future__ import annotations
@@ -13,9 +14,7 @@ import signal
 import sys
 import threading
 
-import zenoh
-
-from shared.bus import router_config
+from shared.bus import RouterSession
 from shared.settings import DEFAULT_ROUTER_ENDPOINT
 
 log = logging.getLogger("trepang.router")
@@ -23,9 +22,9 @@ log = logging.getLogger("trepang.router")
 
 def serve(listen: list[str], connect: list[str] | None = None, stop: threading.Event | None = None) -> None:
     stop = stop or threading.Event()
-    session = zenoh.open(router_config(listen, connect or []))
+    session = RouterSession(listen, connect or [])
     try:
-        log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
+        log.info("zenoh router %s listening on %s", session.id, ", ".join(listen))
         print(f"router ready on {', '.join(listen)}", flush=True)
         stop.wait()
     finally:

@@ -40,12 +40,12 @@ class BusBackend:
         self.service = service
         bus = service.bus
         self.bus = bus
-        self._telemetry = bus.latest(topics.TELEMETRY)
+        self._telemetry = bus.input(topics.TELEMETRY)
         self._mode_pub = bus.publisher(topics.MODE)
         self._pilot_pub = bus.publisher(topics.CMD_PILOT)
         self._stats: dict[str, ServiceStats] = {}
         self._stats_lock = threading.Lock()
-        bus.subscribe(topics.STATS, self._on_stats)
+        bus.input(topics.STATS, self._on_stats)
         self._alive_cache: tuple[float, list[dict[str, Any]]] = (0.0, [])
 
     def _on_stats(self, stats: ServiceStats) -> None:
@@ -102,7 +102,7 @@ class BusBackend:
 
     def extra_routes(self, app: FastAPI, require_token) -> None:
         """Routes other capabilities add to the control plane (recording, servo state)."""
-        from services.recorder.api_routes import add_routes as add_recording_routes
+        from services.control_plane.recording_routes import add_routes as add_recording_routes
 
         add_recording_routes(app, require_token, self.bus)
 
@@ -121,7 +121,7 @@ class ControlPlaneService(Service):
             print(f"control-plane token (stored in {path}, mode 0600; shown this once):\n  {token}", flush=True)
         self.backend = BusBackend(self)
         self.plane = ControlPlane(self.backend, token, settings.telemetry_stale_s)
-        self.bus.subscribe(topics.VEHICLE_EVENT, self._on_vehicle_event)
+        self.bus.input(topics.VEHICLE_EVENT, self._on_vehicle_event)
         self.app = create_app(self.plane)
         config = uvicorn.Config(self.app, host=settings.host, port=settings.port, log_level="warning",
                                 access_log=False, lifespan="off")

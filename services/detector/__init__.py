@@ -4,7 +4,7 @@ CenterNet models, training, VOC evaluation by class and size, and the bus servic
 Kept import-light: no torch here (``trepang --help`` and the launcher import it).
 """
 
-from shared.registry import ServiceSpec
+from shared.registry import Input, ServiceSpec
 
 SERVICE = ServiceSpec(
     name="detector",
@@ -14,4 +14,10 @@ SERVICE = ServiceSpec(
     uses_torch=True,
     cli="services.detector.cli:register",
     ready_after_s=10.0,
+    inputs=(
+        Input("camera/forward", "latest", note="one pending frame: a newer one replaces it before inference"),
+        Input("stats", "callback", note="the other detector instances' stats, to share frames between them"),
+    ),
+    outputs=("detector/detections",),
+    serves=("detector/detect_crop",),
 )

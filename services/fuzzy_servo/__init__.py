@@ -3,7 +3,7 @@
 Kept import-light (no numpy work, no zenoh): the launcher and ``trepang --help`` import it.
 """
 
-from shared.registry import ServiceSpec
+from shared.registry import Input, ServiceSpec
 
 SERVICE = ServiceSpec(
     name="fuzzy_servo",
@@ -11,4 +11,12 @@ SERVICE = ServiceSpec(
     description="IT2 fuzzy visual servo: detections + telemetry -> cmd/servo (autonomous capture)",
     order=60,
     cli="services.fuzzy_servo.cli:register",
+    # Timeouts are the settings' defaults (detections/telemetry/mode_stale_s).
+    inputs=(
+        Input("detector/detections", "latest", timeout_s=0.6),
+        Input("vehicle/telemetry", "latest", timeout_s=1.0),
+        Input("control/mode", "latest", timeout_s=3.0),
+        Input("capture/event", "callback", note="each capture ends the current approach"),
+    ),
+    outputs=("cmd/servo", "servo/state"),
 )

@@ -10,4 +10,6 @@ SERVICE = ServiceSpec(
     cli="services.simulator.cli:register",
     restart=RestartPolicy(initial_backoff_s=0.5),
     ready_after_s=5.0,
+    # MAVLink (not the bus) carries the vehicle's commands and telemetry: it reads no topic.
+    outputs=("camera/forward", "camera/down", "sim/truth", "capture/event"),
 )

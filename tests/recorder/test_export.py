@@ -7,7 +7,7 @@ import pytest
 
 from services.recorder import dataset as ds
 from services.recorder.export import ExportError, ExportOptions, export
-from services.recorder.synthetic import Rates, Scene
+from tests.recorder.synthetic import Rates, Scene
 from services.recorder.writer import McapRecorder, RecorderConfig
 from shared import schemas as s, topics as t
 

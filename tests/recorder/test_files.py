@@ -6,7 +6,7 @@ import pytest
 from mcap.reader import make_reader
 
 from services.recorder import reader
-from services.recorder.synthetic import Rates, Scene
+from tests.recorder.synthetic import Rates, Scene
 from services.recorder.writer import McapRecorder, RecorderConfig, RecorderError
 from shared import schemas as s, topics as t
 

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.recorder import dataset as ds, reader, synthetic
+from services.recorder import dataset as ds, reader
+from tests.recorder import synthetic
 from shared import topics as t
 from shared.bus import open_bus
 from shared.schemas import RecorderRequest

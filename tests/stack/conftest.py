@@ -2,7 +2,7 @@
 between it and the vehicle gateway, the gateway, and the control plane — real
 processes on the session's Zenoh router, on a vehicle id of their own.
 
-The tap (services.vehicle_gateway.wiretap) is a TCP relay: it lets the tests see
+The tap (tests.vehicle_gateway.wiretap) is a TCP relay: it lets the tests see
 when each MANUAL_CONTROL left the gateway, cut the cable, and inject bytes, with
 the real simulator behind it.
 """
@@ -27,7 +27,7 @@ from shared.bus import open_bus
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 from shared.settings import BusSettings
-from services.vehicle_gateway.wiretap import WireTap
+from tests.vehicle_gateway.wiretap import WireTap
 from tests.helpers import wait_port, wait_until
 
 REPO = Path(__file__).resolve().parents[2]

@@ -7,7 +7,7 @@ Used by the whole-stack tests and ``bench/loop.py`` to measure at the wire (when
 MANUAL_CONTROL left the gateway) with the real vehicle behind, and handy on a bench
 with a real ROV to see exactly what Trepang sends::
 
-    python -m services.vehicle_gateway.wiretap --listen 5761 --vehicle 127.0.0.1:5760
+    python -m tests.vehicle_gateway.wiretap --listen 5761 --vehicle 127.0.0.1:5760
 """
 
 from __future__ import annotations

@@ -1,8 +1,10 @@
 """Control-plane routes for recording: ``POST /api/v1/recording/start``, ``/stop``, ``GET /api/v1/recording``.
 
 The control plane calls :func:`add_routes` from its ``extra_routes``; the routes
-talk to the recorder service over the bus (``recorder/control`` query), so the
-control plane holds no recording state of its own.
+talk to the recorder service over the bus (the ``recorder/control`` query, with
+the :class:`~shared.schemas.RecorderRequest` / ``RecorderReply`` schemas), so the
+control plane holds no recording state of its own and imports nothing of the
+recorder's.
 
 Status codes: 200 with a :class:`~shared.schemas.RecorderReply`; 401 without the
 bearer token on start/stop; 409 when the recorder refuses (already recording, a
