@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run `trepang <command> --help` for the options of each command.")
     sub = parser.add_subparsers(dest="command", metavar="command", required=True)
     launcher.add_parser(sub)
+    importlib.import_module("shared.graph").add_parser(sub)
 
     demo = sub.add_parser("demo", help="run the demonstration mission on the simulator")
     demo.add_argument("--timeout", type=float, default=420.0, help="give up after this many seconds")
