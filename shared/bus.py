@@ -707,16 +707,20 @@ class Bus:
 
 
 def open_bus(settings: BusSettings | None = None, vehicle: str = "rov1", service: str = "client",
-             instance: str | None = None) -> Bus:
+             instance: str | None = None, dataflow: Any = _LOOK_UP, strict: bool | None = None) -> Bus:
     """Open a Zenoh session. Use as a context manager, or call :meth:`Bus.close`;
-    any bus still open at interpreter exit is closed by an atexit hook."""
+    any bus still open at interpreter exit is closed by an atexit hook.
+
+    ``dataflow``: the ServiceSpec the bus is held to (default: the installed
+    service named ``service``, if any; None: not held). ``strict``: raise on an
+    undeclared use instead of logging it (default: ``TREPANG_DATAFLOW_STRICT``)."""
     settings = settings or BusSettings()
     try:
         session = zenoh.open(zenoh_config(settings))
     except Exception as exc:
         raise BusError(f"cannot open the Zenoh session ({settings.mode} to {settings.connect}): {exc}. "
                        "Is the router running? (`trepang up` starts one, or run `trepang router`)") from exc
-    return Bus(session, settings, vehicle, service, instance)
+    return Bus(session, settings, vehicle, service, instance, dataflow, strict)
 
 
 @atexit.register
