@@ -11,5 +11,5 @@ SERVICE = ServiceSpec(
     restart=RestartPolicy(initial_backoff_s=0.5),
     ready_after_s=5.0,
     # MAVLink (not the bus) carries the vehicle's commands and telemetry: it reads no topic.
-    outputs=("camera/forward", "camera/down", "sim/truth", "capture/event"),
+    outputs=("camera/forward", "camera/down", "sim/truth", "sim/contact", "capture/event"),
 )
