@@ -30,7 +30,8 @@ def fly(world: World, seconds: float, surge=0.0, sway=0.0, heave=0.0, yaw=0.0) -
 
 def test_full_surge_into_the_net_for_20_s_stays_inside_the_cage_and_is_one_contact():
     # 30 deg off the wall's normal: it hits, then scrapes along the net for the rest of the 20 s
-    world = World(WorldConfig(seed=4, camera=False, currents=True, start_position_ne=(4.0, 0.0),
+    # (from 4 m west of the centre line: at ~0.35 m/s along the net it does not reach the corner)
+    world = World(WorldConfig(seed=4, camera=False, currents=True, start_position_ne=(4.0, -4.0),
                               start_heading_deg=30.0, joystick_gain=1.0))   # full stick is full thrust
     world.arm()
     world.set_mode("STABILIZE")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from services.simulator.dvl import DVL, DVLConfig, attitude_rotation
+from services.simulator.scene import SceneConfig
 from services.simulator.world import World, WorldConfig
 
 FLOOR_M = 10.0
@@ -172,18 +173,20 @@ def test_drift_grows_with_the_distance_travelled():
     """Straight runs: the heading error and the scale error turn into an error proportional to the distance."""
     errors_5, errors_20 = [], []
     for seed in range(3):
-        world = World(WorldConfig(seed=seed, camera=False, currents=False, start_heading_deg=45.0))
+        # a 30 m cage: 15 m to the net each way, room for a 12 m run from near the centre
+        world = World(WorldConfig(seed=seed, camera=False, currents=False, start_heading_deg=45.0,
+                                  scene=SceneConfig(cage_size_m=30.0)))
         world.arm()
         world.set_mode("ALT_HOLD")
         world.set_pilot_input(1.0, 0.0, 0.0, 0.0)
         start = world.pose
-        for errors, distance in ((errors_5, 5.0), (errors_20, 20.0)):
+        for errors, distance in ((errors_5, 4.0), (errors_20, 12.0)):
             while math.hypot(world.pose.north - start.north, world.pose.east - start.east) < distance:
                 world.step(0.1)
             errors.append(estimate_error(world))
     assert sum(errors_20) > 2.0 * sum(errors_5), (errors_5, errors_20)
     # within what the heading (~2-3 deg at most) and scale (~1 %) errors allow
-    assert max(errors_20) < 0.06 * 20.0
+    assert max(errors_20) < 0.06 * 12.0
 
 
 def test_drift_after_a_60_s_lawnmower():
