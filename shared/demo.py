@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from shared.angles import wrap_deg_180
 from shared.api_client import call_api
 from shared.clock import VehicleClock
 from shared.launcher import Launcher, free_port
@@ -175,7 +176,7 @@ class Mission:
 
 
 def heading_error(target: float, heading: float) -> float:
-    return (target - heading + 180.0) % 360.0 - 180.0
+    return wrap_deg_180(target - heading)
 
 
 def wait_for(m: Mission, predicate: Callable[[], bool], timeout_s: float, what: str) -> None:

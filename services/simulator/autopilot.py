@@ -47,6 +47,7 @@ import numpy as np
 
 from services.simulator.sensors import SensorReadings
 from services.simulator.vehicle import BlueROV2
+from shared.angles import wrap_pi
 
 MODE_NUMBERS: dict[str, int] = {
     "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "CIRCLE": 7,
@@ -62,10 +63,6 @@ class ModeError(ValueError):
 
 class ArmingError(RuntimeError):
     """Arming refused by a failing pre-arm check; the message is ArduPilot's "PreArm: ..." text."""
-
-
-def wrap_pi(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 @dataclass

@@ -53,7 +53,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from services.vehicle_gateway.ardusub import wrap_deg
+from shared.angles import wrap_deg_180
 from shared.schemas import Command, CommandSource, Controller, ModeState, OperatingMode
 
 
@@ -284,7 +284,7 @@ class Arbiter:
                     self.heading_setpoint = heading     # keep the heading the pilot turned to
                     self._yaw_released_at = None
             elif heading is not None and self.heading_setpoint is not None:
-                error = wrap_deg(self.heading_setpoint - heading)
+                error = wrap_deg_180(self.heading_setpoint - heading)
                 if abs(error) > cfg.heading_tolerance_deg:
                     yaw = _clamp(cfg.heading_gain * error, cfg.heading_max_yaw)
 

@@ -120,16 +120,6 @@ def to_manual_control(command: Command | None, buttons: int = 0) -> ManualContro
     return ManualControl(x, y, max(0, min(1000, z)), r, buttons & 0xFFFF)
 
 
-def from_manual_control(x: int, y: int, z: int, r: int) -> tuple[float, float, float, float]:
-    """Inverse of :func:`to_manual_control` (surge, sway, heave, yaw), for tests and the bench."""
-    return x / MANUAL_AXIS_MAX, y / MANUAL_AXIS_MAX, (z - MANUAL_Z_NEUTRAL) / MANUAL_Z_NEUTRAL, r / MANUAL_AXIS_MAX
-
-
-def wrap_deg(angle: float) -> float:
-    """An angle difference wrapped to [-180, 180)."""
-    return (angle + 180.0) % 360.0 - 180.0
-
-
 def heading_from_yaw(yaw_rad: float) -> float:
     """Compass heading in [0, 360) from ATTITUDE.yaw (radians, -pi..pi, clockwise +)."""
     heading = math.degrees(yaw_rad) % 360.0
