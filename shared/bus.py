@@ -212,11 +212,6 @@ class LatestValue(Generic[M]):
         with self._lock:
             return self._value, (time.monotonic() - self._received) if self._value is not None else float("inf")
 
-    def get_image(self) -> tuple[M | None, bytes | None, float]:
-        with self._lock:
-            age = (time.monotonic() - self._received) if self._value is not None else float("inf")
-            return self._value, self._blob, age
-
     def age_s(self) -> float:
         with self._lock:
             return (time.monotonic() - self._received) if self._value is not None else float("inf")

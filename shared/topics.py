@@ -94,13 +94,15 @@ SIM_TRUTH = Topic("sim", "truth", s.SimTruth, description="simulator ground trut
 SIM_CONTACT = Topic("sim", "contact", s.SimContact, description="simulator: the vehicle hit the net or the seabed")
 SERVO_STATE = Topic("servo", "state", s.ServoState, description="fuzzy servo phase, target, errors")
 RECORDING = Topic("recorder", "status", s.RecordingStatus, description="recording state")
+RECORDER_CONTROL = Topic("recorder", "control", s.RecorderRequest, "query", reply_model=s.RecorderReply,
+                         description="start, stop or ask the recorder; answered by the recorder service")
 LOG = Topic("log", "", s.LogRecord, per_service=True, description="logs as foxglove.Log, one stream per service")
 STATS = Topic("stats", "", s.ServiceStats, per_service=True, description="per-instance stats, 1 Hz")
 
 ALL_TOPICS: tuple[Topic, ...] = (
     CAMERA_FORWARD, CAMERA_DOWN, DETECTIONS, DETECT_CROP, GAZE_SAMPLE, GAZE_FIXATION, GAZE_FEATURES,
     GAZE_TARGET, CMD_PILOT, CMD_SERVO, CMD_POLICY, TELEMETRY, VEHICLE_REQUEST, VEHICLE_EVENT,
-    VEHICLE_WARNING, MODE, CAPTURE, SIM_TRUTH, SIM_CONTACT, SERVO_STATE, RECORDING, LOG, STATS,
+    VEHICLE_WARNING, MODE, CAPTURE, SIM_TRUTH, SIM_CONTACT, SERVO_STATE, RECORDING, LOG, STATS, RECORDER_CONTROL,
 )
 
 
@@ -130,17 +132,3 @@ def topic_for_key(key: str) -> Topic | None:
         if topic.per_service or topic.stream == stream:
             return topic
     return None
-
-
-def split_key(key: str) -> tuple[str, str]:
-    """(vehicle, rest) of a Trepang key: ``trepang/rov1/cmd/pilot`` -> (``rov1``, ``cmd/pilot``)."""
-    parts = key.split("/", 2)
-    if len(parts) < 3 or parts[0] != ROOT:
-        raise ValueError(f"{key!r} is not a Trepang key (trepang/<vehicle>/<area>/<stream>)")
-    return parts[1], parts[2]
-
-
-# Recorder control (issue 5): start / stop / status of the recorder service.
-RECORDER_CONTROL = Topic("recorder", "control", s.RecorderRequest, "query", reply_model=s.RecorderReply,
-                         description="start, stop or ask the recorder; answered by the recorder service")
-ALL_TOPICS = ALL_TOPICS + (RECORDER_CONTROL,)

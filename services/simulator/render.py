@@ -710,7 +710,3 @@ def release_freed_memory() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):
         pass
-
-
-def with_overrides(style: WaterStyle, **kwargs) -> WaterStyle:
-    return replace(style, **kwargs)
