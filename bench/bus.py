@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from shared import schemas as s, topics as t  # noqa: E402
 from shared.bus import open_bus, zenoh_config  # noqa: E402
+from shared.jpeg import encode_jpeg  # noqa: E402
 from shared.launcher import free_port  # noqa: E402
 from shared.settings import BusSettings  # noqa: E402
 
@@ -39,7 +40,7 @@ def jpeg_frame() -> bytes:
     rng = np.random.default_rng(0)
     base = cv2.resize(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (640, 480))
     noisy = np.clip(base.astype(np.int16) + rng.integers(-12, 12, base.shape), 0, 255).astype(np.uint8)
-    return cv2.imencode(".jpg", noisy, [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+    return encode_jpeg(noisy, 80)
 
 
 def qos(kind: str):

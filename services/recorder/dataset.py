@@ -116,12 +116,16 @@ def iter_frames(root: Path | str, split: str = "train", decode_images: bool = Fa
             frame = {key: value[i] for key, value in episode.items()}
             data = Path(paths[i]).read_bytes()
             if decode_images:
-                import cv2
-
-                bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-                if bgr is None:
-                    raise DatasetError(f"{paths[i]} is not a readable image")
-                frame[IMAGE_KEY] = bgr[:, :, ::-1].copy()
+                frame[IMAGE_KEY] = _decode_rgb(data, paths[i])
             else:
                 frame[IMAGE_KEY] = data
             yield frame
+
+
+def _decode_rgb(data: bytes, path) -> np.ndarray:
+    from shared.jpeg import decode_image   # cv2 only when images are decoded
+
+    try:
+        return decode_image(data, order="rgb")
+    except ValueError as exc:
+        raise DatasetError(f"{path} is not a readable image") from exc

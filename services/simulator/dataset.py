@@ -39,9 +39,9 @@ from dataclasses import asdict
 from pathlib import Path
 from xml.sax.saxutils import escape
 
-import cv2
 import numpy as np
 
+from shared.jpeg import encode_jpeg
 from shared.schemas import BoundingBox
 from services.simulator.camera import Camera, CameraConfig, down_camera_config
 from services.simulator.render import Renderer, random_style
@@ -252,10 +252,7 @@ def _write_view(out: Path, image_id: str, renderer: Renderer, cam: Camera, r_wc:
     boxes = renderer.visible(boxes, min_gain=0.15)
     contrast = renderer.box_contrast(boxes, cam, r_wc, centre, time_s, float(centre[2]), style)
     difficult = difficult_flags(boxes, contrast, min_contrast)
-    ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    (out / "JPEGImages" / f"{image_id}.jpg").write_bytes(jpeg.tobytes())
+    (out / "JPEGImages" / f"{image_id}.jpg").write_bytes(encode_jpeg(image, jpeg_quality))
     (out / "Annotations" / f"{image_id}.xml").write_text(voc_xml(image_id, width, height, boxes, difficult))
     return boxes, contrast, difficult
 

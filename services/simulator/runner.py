@@ -25,8 +25,8 @@ import time
 from dataclasses import dataclass, field
 
 import cv2
-import numpy as np
 
+from shared.jpeg import encode_jpeg
 from shared.schemas import BoundingBox, CaptureEvent, SimContact, SimTruth
 from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER, ArduSubLink, LinkConfig
 from services.simulator.camera import CameraConfig
@@ -212,12 +212,10 @@ class SimulatorRunner:
         started = time.perf_counter()
         stamp = world.stamp_ns
         image, boxes = world.render("forward")
-        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, o.jpeg_quality])
-        seq = self.sinks.frame("forward", stamp, jpeg.tobytes(), image.shape[1], image.shape[0], boxes)
+        seq = self.sinks.frame("forward", stamp, encode_jpeg(image, o.jpeg_quality), image.shape[1], image.shape[0], boxes)
         if world.down_camera is not None:
             down, down_boxes = world.render("down")
-            ok, down_jpeg = cv2.imencode(".jpg", down, [cv2.IMWRITE_JPEG_QUALITY, o.jpeg_quality])
-            self.sinks.frame("down", stamp, down_jpeg.tobytes(), down.shape[1], down.shape[0], down_boxes)
+            self.sinks.frame("down", stamp, encode_jpeg(down, o.jpeg_quality), down.shape[1], down.shape[0], down_boxes)
         self.frames += 1
         self.sinks.truth(self._truth(seq, boxes, stamp))
         self.render_s += time.perf_counter() - started
@@ -234,9 +232,3 @@ class SimulatorRunner:
     def close(self) -> None:
         self.transports.close()
 
-
-def numpy_image_to_jpeg(image: np.ndarray, quality: int = 85) -> bytes:
-    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return data.tobytes()

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from shared import topics as t
+from shared.jpeg import encode_jpeg
 from shared.schemas import (BoundingBox, CaptureEvent, Command, Detections, GazeSample, ImageHeader, LinkState,
                             Telemetry)
 
@@ -73,9 +74,7 @@ class Scene:
             if rates.sensor_noise > 0:
                 noise = rng.normal(0, rates.sensor_noise, img.shape)
                 img = np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
-            ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, rates.jpeg_quality])
-            assert ok
-            self.frames.append(jpg.tobytes())
+            self.frames.append(encode_jpeg(img, rates.jpeg_quality))
             self.boxes.append((cx - ax, cy - ay, cx + ax, cy + ay))
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from services.recorder import codec, foxglove, keyexpr
 from shared import schemas as s, topics as t
+from shared.jpeg import encode_jpeg
 
 KEY_CAM = t.CAMERA_FORWARD.key("rov1")
 KEY_PILOT = t.CMD_PILOT.key("rov1")
@@ -17,7 +18,7 @@ KEY_PILOT = t.CMD_PILOT.key("rov1")
 def _jpeg() -> bytes:
     img = np.zeros((48, 64, 3), np.uint8)
     cv2.circle(img, (30, 20), 10, (0, 200, 255), -1)
-    return cv2.imencode(".jpg", img)[1].tobytes()
+    return encode_jpeg(img)
 
 
 def test_json_message_is_stored_verbatim_with_its_model_schema():

@@ -11,7 +11,6 @@ import sys
 import threading
 import time
 
-import cv2
 import httpx
 import numpy as np
 from mcap.reader import make_reader
@@ -20,6 +19,7 @@ from mcap.records import Channel, Message
 
 from services.recorder import reader
 from shared import schemas as s, topics as t
+from shared.jpeg import encode_jpeg
 from shared.launcher import free_port
 from shared.schemas import RecorderRequest
 from tests.helpers import wait_port, wait_until
@@ -46,7 +46,7 @@ class Pacer(threading.Thread):
             self.sent.append((msg.seq, time.time_ns()))
             if self.images:  # fresh noise every frame: nothing for zstd to squeeze
                 noise = self.rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
-                cam.put_image(s.ImageHeader(width=160, height=120), cv2.imencode(".jpg", noise)[1].tobytes())
+                cam.put_image(s.ImageHeader(width=160, height=120), encode_jpeg(noise))
             due += self.period
             self.stop.wait(max(0.0, due - time.monotonic()))
 

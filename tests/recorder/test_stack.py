@@ -10,13 +10,13 @@ import threading
 import time
 import uuid
 
-import cv2
 import numpy as np
 import pytest
 
 from services.recorder import codec, dataset as ds, reader
 from shared import schemas as s, topics as t
 from shared.bus import open_bus
+from shared.jpeg import decode_image
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 from shared.schemas import RecorderRequest
@@ -79,7 +79,7 @@ def test_record_replay_export_the_real_stack(router_endpoint, tmp_path):
         # the simulator's frames decode, as Foxglove would show them
         first = next(m for m in reader.iter_file(path) if m.kind == codec.KIND_IMAGE)
         header, jpeg = codec.decode_image(first.data)
-        image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        image = decode_image(jpeg)
         assert image.shape == (header.height, header.width, 3)
 
         # replay onto another vehicle: every message back, bytes and order

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 
 from shared import schemas as s, topics as t
+from shared.jpeg import encode_jpeg
 
 
 def jpeg_640x480(seed: int = 0) -> bytes:
@@ -13,9 +14,7 @@ def jpeg_640x480(seed: int = 0) -> bytes:
     rng = np.random.default_rng(seed)
     base = cv2.resize(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (640, 480), interpolation=cv2.INTER_LINEAR)
     noisy = np.clip(base.astype(np.int16) + rng.integers(-12, 12, base.shape), 0, 255).astype(np.uint8)
-    ok, data = cv2.imencode(".jpg", noisy, [cv2.IMWRITE_JPEG_QUALITY, 80])
-    assert ok
-    return data.tobytes()
+    return encode_jpeg(noisy, 80)
 
 
 BOX = s.BoundingBox(x_min=10.5, y_min=20, x_max=110, y_max=95.25, label="sea_cucumber", score=0.875)

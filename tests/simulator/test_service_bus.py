@@ -9,11 +9,10 @@ os.environ.setdefault("MAVLINK20", "1")  # noqa: E402
 import math
 import time
 
-import cv2
-import numpy as np
 from pymavlink import mavutil
 
 from shared import topics
+from shared.jpeg import decode_image
 from shared.launcher import free_port
 from tests.helpers import wait_port, wait_until
 
@@ -44,7 +43,7 @@ def test_service_publishes_frames_and_truth_and_obeys_mavlink(spawn, make_bus):
     assert 25 <= rate <= 33, rate
     _, header, blob = frames[-1]
     assert header.width == 640 and header.height == 480 and header.encoding == "jpeg"
-    image = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
+    image = decode_image(blob)
     assert image.shape == (480, 640, 3)
     with_seq = [t for t in truths if t.image_seq is not None]
     seqs = {h.seq for _, h, _ in frames}
