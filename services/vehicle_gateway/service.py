@@ -1,8 +1,9 @@
 """Vehicle gateway service: the one process that speaks MAVLink to the ROV.
 
 Wires :mod:`.link` (MAVLink connection), :mod:`.vehicle_state` (telemetry),
-:mod:`.arbitration` (modes, holds, failsafes) and :mod:`.ardusub` (ranges and
-modes) to the bus:
+:mod:`.arbitration` (modes, holds, failsafes), :mod:`.pump` (the pump's demand and
+retries), :mod:`.mode_follow` (ArduSub's mode following Trepang's) and :mod:`.ardusub`
+(ranges and modes) to the bus:
 
 * in: ``control/mode`` (the control plane's ModeState), ``cmd/pilot``,
   ``cmd/servo``, ``cmd/policy`` (latest value with age), ``vehicle/request``
@@ -38,6 +39,8 @@ from services.vehicle_gateway import ardusub
 from services.vehicle_gateway.arbitration import (Arbiter, ArbiterConfig, Decision, Inputs, ModeChange, Received,
                                                   command_age_s)
 from services.vehicle_gateway.link import MavlinkLink, mavlink2
+from services.vehicle_gateway.mode_follow import ArduSubModeFollower
+from services.vehicle_gateway.pump import PumpConfig, PumpDriver
 from services.vehicle_gateway.vehicle_state import SecondSourceDetector, VehicleState
 from shared import topics
 from shared.clock import FixedRateLoop, VehicleClock
@@ -148,15 +151,14 @@ class VehicleGatewayService(Service):
         self._last_decision: Decision | None = None
         self._last_sent: Command | None = None
         self._last_telemetry = 0.0
-        self._pump_request: bool | None = None
-        self._pump_sent: bool | None = None
-        self._pump_attempt_at = 0.0
-        self._ardusub_override: str | None = None
+        self.pump = PumpDriver(PumpConfig(cfg.pump_method, cfg.pump_button, cfg.pump_servo_channel,
+                                          cfg.pump_pwm_on, cfg.pump_pwm_off))
+        self.mode_follower = ArduSubModeFollower({OperatingMode.pilot: cfg.pilot_ardusub_mode,
+                                                  OperatingMode.hybrid: cfg.hybrid_ardusub_mode,
+                                                  OperatingMode.autonomous: cfg.autonomous_ardusub_mode},
+                                                 enabled=cfg.manage_ardusub_mode)
         self._mode_worker: threading.Thread | None = None
-        self._mode_attempt_at = 0.0
-        self._mode_refused: str | None = None
-        self.counters = {"mode_events": 0, "warnings": 0, "ticks": 0, "late_ticks": 0, "neutral_failsafes": 0,
-                         "requests": 0}
+        self.counters = {"mode_events": 0, "warnings": 0, "neutral_failsafes": 0, "requests": 0}
 
         self.clock = VehicleClock()
         self._host_started = time.monotonic()
@@ -288,7 +290,7 @@ class VehicleGatewayService(Service):
         retries = self.settings.command_retries
         if request.action in ("arm", "disarm"):
             if request.action == "disarm":
-                self._pump_request = None  # the operator's pump latch ends with the dive
+                self.pump.latch(None)  # the operator's pump latch ends with the dive
             outcome = self.link.command_long(MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if request.action == "arm" else 0.0,),
                                              request.timeout_s, retries)
         elif request.action == "set_ardusub_mode":
@@ -299,11 +301,11 @@ class VehicleGatewayService(Service):
             outcome = self.link.command_long(MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                                                    float(number)), request.timeout_s, retries)
             if outcome.ok:
-                self._ardusub_override = ardusub.mode_name(number)
+                self.mode_follower.set_override(ardusub.mode_name(number))
         else:  # set_pump
             if request.pump is None:
                 return VehicleReply(ok=False, result="BAD_REQUEST", message="set_pump needs pump: true or false")
-            self._pump_request = request.pump
+            self.pump.latch(request.pump)
             if self.settings.pump_method == "servo":
                 outcome = self._send_pump_servo(request.pump, request.timeout_s)
             elif self.settings.pump_method == "none":
@@ -322,113 +324,106 @@ class VehicleGatewayService(Service):
         return VehicleReply(ok=outcome.ok, result=outcome.result, message=outcome.message)
 
     def _send_pump_servo(self, on: bool, timeout_s: float = 2.0):
-        cfg = self.settings
-        outcome = self.link.command_long(MAV_CMD_DO_SET_SERVO, (float(cfg.pump_servo_channel),
-                                                                float(cfg.pump_pwm_on if on else cfg.pump_pwm_off)),
-                                         timeout_s, cfg.command_retries)
-        if outcome.ok:
-            self._pump_sent = on
-        else:  # try again on a later tick (at most once a second)
-            self._pump_sent = None
+        outcome = self.link.command_long(MAV_CMD_DO_SET_SERVO, self.pump.servo_pwm(on), timeout_s,
+                                         self.settings.command_retries)
+        self.pump.servo_result(on, outcome.ok)
+        if not outcome.ok:  # PumpDriver sends it again on a later tick
             self.log.warning("pump %s refused: %s %s", "on" if on else "off", outcome.result, outcome.message)
         return outcome
 
     # ------------------------------------------------------------------ ArduSub mode following
-    def _desired_ardusub_mode(self) -> str:
-        if self._ardusub_override:
-            return self._ardusub_override
-        mode = self.arbiter.mode
-        cfg = self.settings
-        return {OperatingMode.pilot: cfg.pilot_ardusub_mode, OperatingMode.hybrid: cfg.hybrid_ardusub_mode,
-                OperatingMode.autonomous: cfg.autonomous_ardusub_mode}[mode]
-
     def _reconcile_ardusub_mode(self, now: float) -> None:
-        if not self.settings.manage_ardusub_mode or self.link.state(now) != "up" or self.vehicle.custom_mode < 0:
-            return
-        desired = self._desired_ardusub_mode()
-        if self.vehicle.ardusub_mode == desired:
-            return
-        if (self._mode_worker is not None and self._mode_worker.is_alive()) or now - self._mode_attempt_at < 2.0:
-            return
-        self._mode_attempt_at = now
-        trepang_mode = self.arbiter.mode
+        vehicle_mode = self.vehicle.ardusub_mode if self.vehicle.custom_mode >= 0 else None
+        in_flight = self._mode_worker is not None and self._mode_worker.is_alive()
+        mode = self.arbiter.mode
+        desired = self.mode_follower.due(now, mode, self.link.state(now) == "up", vehicle_mode, in_flight)
+        if desired is not None:
+            self._mode_worker = threading.Thread(target=self._set_ardusub_mode, args=(desired, mode),
+                                                 name="ardusub-mode", daemon=True)
+            self._mode_worker.start()
 
-        def work() -> None:
-            outcome = self.link.command_long(MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                                                   float(ardusub.mode_number(desired))),
-                                             2.0, self.settings.command_retries)
-            if outcome.ok:
-                self.log.info("ArduSub mode %s for %s mode", desired, trepang_mode.value)
-            elif outcome.result == "TIMEOUT":
-                self.link.send_set_mode(ardusub.mode_number(desired))  # a vehicle that does not ack the command
-            else:
-                self._warn("ardusub_mode_refused", f"the vehicle refused {desired}: {outcome.result} {outcome.message}")
-                if trepang_mode is not OperatingMode.pilot:
-                    self._mode_refused = f"the vehicle refused {desired} ({outcome.result}): {trepang_mode.value} " \
-                                         "suspended"
-
-        self._mode_worker = threading.Thread(target=work, name="ardusub-mode", daemon=True)
-        self._mode_worker.start()
+    def _set_ardusub_mode(self, desired: str, trepang_mode: OperatingMode) -> None:
+        number = ardusub.mode_number(desired)
+        outcome = self.link.command_long(MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                               float(number)), 2.0, self.settings.command_retries)
+        action = self.mode_follower.outcome(desired, trepang_mode, outcome.ok, outcome.result)
+        if action == "set":
+            self.log.info("ArduSub mode %s for %s mode", desired, trepang_mode.value)
+        elif action == "resend_set_mode":
+            self.link.send_set_mode(number)
+        else:
+            self._warn("ardusub_mode_refused", f"the vehicle refused {desired}: {outcome.result} {outcome.message}")
 
     # ------------------------------------------------------------------ the control loop
     def _tick(self, now: float) -> None:
         """One control period. ``now`` is the host clock (the link, telemetry and request pacing);
         the arbiter runs on the vehicle clock (:meth:`_control_now`)."""
-        mode_state, mode_age = self._mode.get_with_age()
         link_up = self.link.state(now) == "up"
-        previous = self.arbiter.mode
         vnow = self._control_now()
-        if mode_state is not None:
-            if self.arbiter.follow(mode_state, vnow, link_up):
-                self.log.info("mode %s (revision %d: %s)", self.arbiter.mode.value, mode_state.revision,
-                              mode_state.reason or "requested")
-                self._publish_telemetry(now)
+        mode_age = self._follow_control_plane(now, vnow, link_up)
+        decision = self._decide(now, vnow, link_up, mode_age)
+        command = self._drive(decision.command, now, link_up)
+        self._report_failsafe(decision)
+        with self._lock:
+            self._last_decision = decision
+            self._last_sent = command
+        self._publish_mode_changes(decision.changes, now)
+        self._reconcile_ardusub_mode(now)
+        if now - self._last_telemetry >= self.settings.telemetry_idle_s:
+            self._publish_telemetry(now)
+
+    def _follow_control_plane(self, now: float, vnow: float, link_up: bool) -> float:
+        """Take the control plane's newest ModeState; returns its age (0 before the first)."""
+        mode_state, mode_age = self._mode.get_with_age()
+        previous = self.arbiter.mode
+        if mode_state is not None and self.arbiter.follow(mode_state, vnow, link_up):
+            self.log.info("mode %s (revision %d: %s)", self.arbiter.mode.value, mode_state.revision,
+                          mode_state.reason or "requested")
+            self._publish_telemetry(now)
         if self.arbiter.mode is not previous:
-            self._ardusub_override = None
-            self._mode_attempt_at = 0.0  # the new mode's ArduSub mode now, not after the retry pause
+            self.mode_follower.mode_changed()
+        return mode_age if mode_state is not None else 0.0
+
+    def _decide(self, now: float, vnow: float, link_up: bool, mode_age: float) -> Decision:
+        """The arbiter's decision for this period, after a refused ArduSub mode's hand-back."""
         changes: list[ModeChange] = []
-        if self._mode_refused and self.arbiter.mode is not OperatingMode.pilot:
-            changes.append(self.arbiter.hand_back(self._mode_refused, vnow))
-        self._mode_refused = None
+        refusal = self.mode_follower.take_refusal()
+        if refusal and self.arbiter.mode is not OperatingMode.pilot:
+            changes.append(self.arbiter.hand_back(refusal, vnow))
         with self._lock:
             depth, _ = self.vehicle.depth
             heading = self.vehicle.heading_deg
-        commands = self._command_ages()
-        decision = self.arbiter.step(vnow, Inputs(commands, link_up, depth, heading,
-                                                 mode_age if mode_state is not None else 0.0))
+        decision = self.arbiter.step(vnow, Inputs(self._command_ages(), link_up, depth, heading, mode_age))
         decision.changes[:0] = changes
         if decision.failsafe == "link_lost" and self.link.state(now) == "never":
             decision.failsafe = "no_link"  # not lost: never heard yet
-        command = decision.command
-        pump = command.pump if self._pump_request is None else (command.pump or self._pump_request)
+        return decision
+
+    def _drive(self, command: Command, now: float, link_up: bool) -> Command:
+        """Send ``command`` (the pump's latch merged in) as MANUAL_CONTROL, and the pump servo
+        when due; returns the command as sent."""
+        pump = self.pump.demand(command.pump)
         if pump != command.pump:
             command = command.model_copy(update={"pump": pump})
-        buttons = (1 << self.settings.pump_button) if (pump and self.settings.pump_method == "button") else 0
-        manual = ardusub.to_manual_control(command, buttons)
-        self.link.send_manual_control(manual)
-        if (self.settings.pump_method == "servo" and self._pump_sent is not pump and link_up
-                and now - self._pump_attempt_at >= (1.0 if self._pump_sent is None else 0.0)):
-            self._pump_sent = pump
-            self._pump_attempt_at = now
+        self.link.send_manual_control(ardusub.to_manual_control(command, self.pump.buttons(pump)))
+        if self.pump.claim_servo_send(pump, link_up, now):
             threading.Thread(target=self._send_pump_servo, args=(pump,), daemon=True).start()
+        return command
+
+    def _report_failsafe(self, decision: Decision) -> None:
         if decision.failsafe and (self._last_decision is None or self._last_decision.failsafe != decision.failsafe):
             self.counters["neutral_failsafes"] += 1
             # A pilot who lets go of the sticks is ordinary; a lost link or a silent controller is not.
             level = 20 if decision.failsafe in ("pilot_silent", "no_link") else 30
             self.log.log(level, "failsafe: %s (neutral on all axes)", decision.failsafe)
-        with self._lock:
-            self._last_decision = decision
-            self._last_sent = command
-        for change in decision.changes:
+
+    def _publish_mode_changes(self, changes: list[ModeChange], now: float) -> None:
+        for change in changes:
             self.counters["mode_events"] += 1
             self.log.warning("mode %s -> %s: %s", change.from_mode.value, change.to_mode.value, change.reason)
-            self._ardusub_override = None
-            self._mode_attempt_at = 0.0
+            self.mode_follower.mode_changed()
             self._event_pub.put(ModeEvent(from_mode=change.from_mode, to_mode=change.to_mode, reason=change.reason))
-        if decision.changes:
-            self._publish_telemetry(now)
-        self._reconcile_ardusub_mode(now)
-        if now - self._last_telemetry >= self.settings.telemetry_idle_s:
+        if changes:
             self._publish_telemetry(now)
 
     def run(self, stop: threading.Event) -> None:
