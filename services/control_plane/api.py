@@ -25,7 +25,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services.control_plane.auth import token_matches
-from services.control_plane.modes import ModeMachine, TransitionRefused, VehicleView
+from services.control_plane.modes import ModeMachine, TransitionRefused, VehicleReadiness
 from shared.schemas import Command, CommandSource, ModeRequest, ModeState, Telemetry, VehicleReply, VehicleRequest
 
 API = "/api/v1"
@@ -70,11 +70,11 @@ class ControlPlane:
         self.telemetry_stale_s = telemetry_stale_s
         self.modes = ModeMachine()
 
-    def vehicle_view(self) -> VehicleView:
+    def vehicle_readiness(self) -> VehicleReadiness:
         tele, age = self.backend.telemetry()
         if tele is None or age > self.telemetry_stale_s:
-            return VehicleView()
-        return VehicleView(link_up=tele.link.value == "up", armed=tele.armed, depth_m=tele.depth_m,
+            return VehicleReadiness()
+        return VehicleReadiness(link_up=tele.link.value == "up", armed=tele.armed, depth_m=tele.depth_m,
                            heading_deg=tele.heading_deg)
 
     def alive_names(self) -> set[str]:
@@ -89,7 +89,7 @@ class ControlPlane:
         return tele.link.value
 
     def observe(self) -> None:
-        changed = self.modes.observe(self.vehicle_view(), self.alive_names())
+        changed = self.modes.observe(self.vehicle_readiness(), self.alive_names())
         if changed is not None:
             self.backend.publish_mode(changed)
 
@@ -154,7 +154,7 @@ def create_app(plane: ControlPlane) -> FastAPI:
              responses={409: {"description": "transition not allowed now; detail says why"}})
     def put_mode(request: ModeRequest) -> ModeState:
         try:
-            state = plane.modes.request(request, plane.vehicle_view(), plane.alive_names())
+            state = plane.modes.request(request, plane.vehicle_readiness(), plane.alive_names())
         except TransitionRefused as exc:
             raise HTTPException(status_code=409, detail=str(exc)) from exc
         plane.backend.publish_mode(state)
@@ -178,7 +178,7 @@ def create_app(plane: ControlPlane) -> FastAPI:
     @app.post(f"{API}/disarm", response_model=VehicleReply, dependencies=[Depends(require_token)],
               summary="disarm the vehicle; always returns control to the pilot")
     def disarm() -> VehicleReply:
-        state = plane.modes.request(ModeRequest(mode="pilot"), plane.vehicle_view(), plane.alive_names())
+        state = plane.modes.request(ModeRequest(mode="pilot"), plane.vehicle_readiness(), plane.alive_names())
         plane.backend.publish_mode(state)
         return vehicle(VehicleRequest(action="disarm"))
 

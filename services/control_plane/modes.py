@@ -36,7 +36,11 @@ class TransitionRefused(Exception):
 
 
 @dataclass
-class VehicleView:
+class VehicleReadiness:
+    """What a mode transition checks about the vehicle, from its newest telemetry: hybrid and
+    autonomous need the link up; autonomous needs the vehicle armed; hybrid takes the depth and
+    heading as setpoints when the request gives none."""
+
     link_up: bool = False
     armed: bool = False
     depth_m: float | None = None
@@ -56,12 +60,12 @@ class ModeMachine:
         self.state = ModeState(**data)
         return self.state
 
-    def request(self, req: ModeRequest, vehicle: VehicleView, alive: set[str]) -> ModeState:
+    def request(self, req: ModeRequest, vehicle: VehicleReadiness, alive: set[str]) -> ModeState:
         """Apply a requested transition, or raise :class:`TransitionRefused`."""
         with self.lock:
             return self._request(req, vehicle, alive)
 
-    def _request(self, req: ModeRequest, vehicle: VehicleView, alive: set[str]) -> ModeState:
+    def _request(self, req: ModeRequest, vehicle: VehicleReadiness, alive: set[str]) -> ModeState:
         if req.mode is OperatingMode.pilot:
             return self._set(mode=OperatingMode.pilot, reason="requested")
         if not vehicle.link_up:
@@ -85,13 +89,13 @@ class ModeMachine:
         return self._set(mode=OperatingMode.autonomous, controller=controller, depth_m=depth,
                          heading_deg=heading, reason="requested")
 
-    def observe(self, vehicle: VehicleView, alive: set[str]) -> ModeState | None:
+    def observe(self, vehicle: VehicleReadiness, alive: set[str]) -> ModeState | None:
         """Fall back to pilot when autonomous (or hybrid) can no longer hold.
         Returns the new state if it changed."""
         with self.lock:
             return self._observe(vehicle, alive)
 
-    def _observe(self, vehicle: VehicleView, alive: set[str]) -> ModeState | None:
+    def _observe(self, vehicle: VehicleReadiness, alive: set[str]) -> ModeState | None:
         mode = self.state.mode
         if mode is OperatingMode.pilot:
             return None
