@@ -75,7 +75,7 @@ class ControlPlane:
         if tele is None or age > self.telemetry_stale_s:
             return VehicleReadiness()
         return VehicleReadiness(link_up=tele.link.value == "up", armed=tele.armed, depth_m=tele.depth_m,
-                           heading_deg=tele.heading_deg)
+                                heading_deg=tele.heading_deg)
 
     def alive_names(self) -> set[str]:
         return {a["service"] for a in self.backend.alive()}
@@ -103,29 +103,49 @@ def _encodable(value: Any) -> bool:
 
 
 def create_app(plane: ControlPlane) -> FastAPI:
+    """The API app: routes for state, vehicle commands, pilot input, the telemetry stream and
+    the console, then the backend's own routes."""
     app = FastAPI(title="Trepang control plane", version="1",
                   description="Modes, arming, pilot input, telemetry and health of one Trepang vehicle. "
                               "Mutating calls need `Authorization: Bearer <token>`.")
-    bearer = HTTPBearer(auto_error=False)
+    app.add_exception_handler(RequestValidationError, _invalid_body)
+    require_token = _token_check(plane)
+    _add_state_routes(app, plane, require_token)
+    _add_vehicle_routes(app, plane, require_token)
+    _add_pilot_routes(app, plane, require_token)
+    _add_telemetry_stream(app, plane)
+    _add_console(app)
+    plane.backend.extra_routes(app, require_token)
+    return app
 
-    @app.exception_handler(RequestValidationError)
-    async def invalid_body(_request: Request, exc: RequestValidationError) -> JSONResponse:
-        # FastAPI's own handler echoes the input, and a NaN in it cannot be encoded
-        # as JSON (it would turn a 422 into a 500): echo it as text instead.
-        errors = []
-        for error in exc.errors():
-            error = dict(error)
-            for field in ("input", "ctx"):
-                if field in error and not _encodable(error[field]):
-                    error[field] = repr(error[field])
-            errors.append(error)
-        return JSONResponse(status_code=422, content={"detail": jsonable_encoder(errors)})
+
+async def _invalid_body(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    # FastAPI's own handler echoes the input, and a NaN in it cannot be encoded
+    # as JSON (it would turn a 422 into a 500): echo it as text instead.
+    errors = []
+    for error in exc.errors():
+        error = dict(error)
+        for field in ("input", "ctx"):
+            if field in error and not _encodable(error[field]):
+                error[field] = repr(error[field])
+        errors.append(error)
+    return JSONResponse(status_code=422, content={"detail": jsonable_encoder(errors)})
+
+
+def _token_check(plane: ControlPlane):
+    """The dependency that guards mutating routes: 401 without the bearer token."""
+    bearer = HTTPBearer(auto_error=False)
 
     def require_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
         if creds is None or creds.scheme.lower() != "bearer" or not token_matches(plane.token, creds.credentials):
             raise HTTPException(status_code=401, detail="missing or wrong bearer token: send "
                                 "'Authorization: Bearer <token>' (the token is in the state directory)",
                                 headers={"WWW-Authenticate": "Bearer"})
+    return require_token
+
+
+def _add_state_routes(app: FastAPI, plane: ControlPlane, require_token) -> None:
+    """GET /status, GET and PUT /mode."""
 
     @app.get(f"{API}/status", summary="mode, arming, vehicle link, service health, dropped bad messages")
     def status() -> dict[str, Any]:
@@ -160,31 +180,64 @@ def create_app(plane: ControlPlane) -> FastAPI:
         plane.backend.publish_mode(state)
         return state
 
-    def vehicle(request: VehicleRequest) -> VehicleReply:
-        try:
-            reply = plane.backend.vehicle_request(request)
-        except VehicleUnavailable as exc:
-            raise HTTPException(status_code=504 if exc.timeout else 503, detail=str(exc)) from exc
-        if not reply.ok:
-            raise HTTPException(status_code=409, detail=f"vehicle refused {request.action}: {reply.result}"
-                                + (f" ({reply.message})" if reply.message else ""))
-        return reply
+
+def _vehicle_call(plane: ControlPlane, request: VehicleRequest) -> VehicleReply:
+    """A request to the gateway: 503/504 when it is not there or silent, 409 when the vehicle refuses."""
+    try:
+        reply = plane.backend.vehicle_request(request)
+    except VehicleUnavailable as exc:
+        raise HTTPException(status_code=504 if exc.timeout else 503, detail=str(exc)) from exc
+    if not reply.ok:
+        raise HTTPException(status_code=409, detail=f"vehicle refused {request.action}: {reply.result}"
+                            + (f" ({reply.message})" if reply.message else ""))
+    return reply
+
+
+def _add_vehicle_routes(app: FastAPI, plane: ControlPlane, require_token) -> None:
+    """POST /arm and /disarm."""
 
     @app.post(f"{API}/arm", response_model=VehicleReply, dependencies=[Depends(require_token)],
               summary="arm the vehicle's thrusters")
     def arm() -> VehicleReply:
-        return vehicle(VehicleRequest(action="arm"))
+        return _vehicle_call(plane, VehicleRequest(action="arm"))
 
     @app.post(f"{API}/disarm", response_model=VehicleReply, dependencies=[Depends(require_token)],
               summary="disarm the vehicle; always returns control to the pilot")
     def disarm() -> VehicleReply:
         state = plane.modes.request(ModeRequest(mode="pilot"), plane.vehicle_readiness(), plane.alive_names())
         plane.backend.publish_mode(state)
-        return vehicle(VehicleRequest(action="disarm"))
+        return _vehicle_call(plane, VehicleRequest(action="disarm"))
+
+
+def _publish_pilot(plane: ControlPlane, command: PilotInput) -> None:
+    plane.backend.publish_pilot(Command(**command.model_dump(), source=CommandSource.pilot))
+
+
+async def _authenticate_ws(ws: WebSocket, plane: ControlPlane) -> bool:
+    """The Authorization header, or a first text message {"token": "..."}; an unauthenticated
+    socket is told why and closed (4401)."""
+    header = ws.headers.get("authorization", "")
+    if header.lower().startswith("bearer ") and token_matches(plane.token, header[7:].strip()):
+        return True
+    first = await asyncio.wait_for(ws.receive_text(), timeout=5.0)
+    try:
+        authed = token_matches(plane.token, json.loads(first).get("token"))
+    except (ValueError, AttributeError):
+        authed = False
+    if not authed:
+        await ws.send_json({"error": "unauthorized: send {\"token\": ...} first"})
+        await ws.close(code=4401)
+        return False
+    await ws.send_json({"ok": True, "authenticated": True})
+    return True
+
+
+def _add_pilot_routes(app: FastAPI, plane: ControlPlane, require_token) -> None:
+    """PUT /pilot (one command) and the /pilot/ws stream."""
 
     @app.put(f"{API}/pilot", dependencies=[Depends(require_token)], summary="one pilot command")
     def put_pilot(command: PilotInput) -> dict[str, Any]:
-        plane.backend.publish_pilot(Command(**command.model_dump(), source=CommandSource.pilot))
+        _publish_pilot(plane, command)
         return {"ok": True}
 
     @app.websocket(f"{API}/pilot/ws")
@@ -193,20 +246,9 @@ def create_app(plane: ControlPlane) -> FastAPI:
         Authorization header, or with a first text message {"token": "..."} (browsers
         cannot set headers on a WebSocket; a token in the URL would end up in logs)."""
         await ws.accept()
-        header = ws.headers.get("authorization", "")
-        authed = header.lower().startswith("bearer ") and token_matches(plane.token, header[7:].strip())
         try:
-            if not authed:
-                first = await asyncio.wait_for(ws.receive_text(), timeout=5.0)
-                try:
-                    authed = token_matches(plane.token, json.loads(first).get("token"))
-                except (ValueError, AttributeError):
-                    authed = False
-                if not authed:
-                    await ws.send_json({"error": "unauthorized: send {\"token\": ...} first"})
-                    await ws.close(code=4401)
-                    return
-                await ws.send_json({"ok": True, "authenticated": True})
+            if not await _authenticate_ws(ws, plane):
+                return
             while True:
                 text = await ws.receive_text()
                 try:
@@ -215,10 +257,12 @@ def create_app(plane: ControlPlane) -> FastAPI:
                     plane.backend.count_drop("api/pilot/ws", str(exc.errors()[0]["msg"]))
                     await ws.send_json({"error": exc.errors(include_url=False, include_input=False)[0]})
                     continue
-                plane.backend.publish_pilot(Command(**command.model_dump(), source=CommandSource.pilot))
+                _publish_pilot(plane, command)
         except (WebSocketDisconnect, asyncio.TimeoutError):
             return
 
+
+def _add_telemetry_stream(app: FastAPI, plane: ControlPlane) -> None:
     @app.websocket(f"{API}/telemetry")
     async def telemetry_ws(ws: WebSocket) -> None:
         """Telemetry as it arrives (at most 50 Hz), JSON of the Telemetry model."""
@@ -234,11 +278,10 @@ def create_app(plane: ControlPlane) -> FastAPI:
         except (WebSocketDisconnect, RuntimeError):
             return
 
+
+def _add_console(app: FastAPI) -> None:
     console = Path(__file__).with_name("console.html")
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
     def index() -> str:
         return console.read_text() if console.exists() else "<h1>Trepang</h1><a href='/docs'>API</a>"
-
-    plane.backend.extra_routes(app, require_token)
-    return app
