@@ -100,6 +100,7 @@ NET_ALBEDO = 0.55    # greyish twine
 # this far (median range): there forward scattering's range blur and the veil leave no detail
 # finer than two pixels (our reading of "blur grows with range"); nearer, full resolution.
 FAR_HALF_RES_MIN_RANGE_M = 3.0
+GRID_STEP_PX = 16   # the light is computed on rays this many pixels apart, then upsampled
 # The camera's highlight knee: where the lamps would light plain sand brighter than KNEE grey
 # levels, the exposure is lowered locally (per 16-px cell of the light field) so that sand
 # approaches CEILING instead of clipping, as a camera's tone curve compresses highlights.
@@ -126,6 +127,34 @@ def highlight_knee(gain: np.ndarray, offset: np.ndarray, sand_bgr) -> tuple[np.n
     return gain * scale[:, None], offset * scale[:, None]
 
 _SCALLOP = [(150, 190, 235), (120, 160, 230), (200, 215, 240), (110, 140, 210)]
+
+
+@dataclass(frozen=True)
+class _GridRays:
+    """The coarse grid of rays the light is computed on, in the world frame."""
+
+    step: int                 # pixels between grid rays
+    gw: int                   # grid columns
+    gh: int                   # grid rows
+    floor: float              # the seabed's depth, m
+    dirs: np.ndarray          # (N, 3) unit directions
+    dz: np.ndarray            # (N,) their down component
+    hit: np.ndarray           # (N,) the ray meets the seabed
+    rng_m: np.ndarray         # (N,) range to the seabed (1 km when it misses)
+    cos_axis: np.ndarray      # (N,) cosine to the optical axis (the lamp's beam)
+    vignette: np.ndarray      # (N,) lens falloff
+
+
+@dataclass(frozen=True)
+class _LightFields:
+    """The grid's light fields as uint8 images, ready to upsample onto the floor texture."""
+
+    gain_u8: np.ndarray       # (gh, gw, 3) gain in 1/64 steps
+    offset_u8: np.ndarray     # (gh, gw, 3) veil, 8-bit levels
+    range_rows: np.ndarray    # (gh, gw) range to the seabed, NaN where it is not seen
+    floor: float
+    split: int                # first image row of the near band
+    g_split: int              # its grid row
 
 
 class Renderer:
@@ -417,39 +446,58 @@ class Renderer:
 
     def render(self, camera: Camera, r_wc: np.ndarray, centre: np.ndarray, time_s: float,
                vehicle_depth: float, style: WaterStyle | None = None) -> np.ndarray:
+        """One BGR frame of the scene seen by ``camera`` at ``centre`` with rotation ``r_wc``.
+
+        The light is computed on a coarse grid of rays (every ``GRID_STEP_PX`` pixels): per ray a
+        gain on the seabed's colour and an additive veil (the image-formation model of the module
+        docstring); the textured floor is then warped into the image and lit with the upsampled
+        fields, the net walls composited over it, and the sensor's snow, noise and blur added."""
         s = style or self.style
+        rays = self._cast_grid_rays(camera, r_wc, centre, GRID_STEP_PX)
+        gain, offset, cone, veil_field = self._floor_light(rays, centre, time_s, vehicle_depth, s, camera)
+        net = self._net_fields(rays.dirs, rays.dz, centre, rays.rng_m, rays.hit, np.asarray(s.beta), cone,
+                               rays.vignette, veil_field, s, rays.floor) if self.quality == "full" else None
+        self.last_gain = gain.reshape(rays.gh, rays.gw, 3)
+        self.last_step = rays.step
+        if net is not None:
+            gain, offset = self._dim_behind_net(gain, offset, net)
+        gain, offset = highlight_knee(gain, offset, self.border)
+        img = self._compose_floor(camera, r_wc, centre, rays, gain, offset)
         c = camera.config
-        w, h = c.width, c.height
+        if net is not None:
+            img = self._composite_net(img, net, camera, r_wc, centre, (rays.gh, rays.gw), (c.width, c.height))
+        img = self._sensor_effects(img, camera, r_wc, centre, s)
+        self._frame += 1
+        return img
+
+    def _cast_grid_rays(self, camera: Camera, r_wc: np.ndarray, centre: np.ndarray, step: int) -> _GridRays:
+        """The grid rays in the world frame and where they meet the seabed (1 km when they do not)."""
+        c = camera.config
         floor = self.scene.floor_depth_m
-        step = 16
         dirs_cam, extra = self._grid(camera, step)
-        gw, gh = len(np.arange(step / 2, w, step)), len(np.arange(step / 2, h, step))
+        gw, gh = len(np.arange(step / 2, c.width, step)), len(np.arange(step / 2, c.height, step))
         dirs = dirs_cam @ r_wc.T
         dz = dirs[:, 2]
         height = floor - centre[2]
         hit = (dz > 1e-3) & (height > 0)
         rng_m = np.where(hit, height / np.maximum(dz, 1e-3), 1e3)
         rng_m = np.minimum(rng_m, 1e3)
+        return _GridRays(step, gw, gh, floor, dirs, dz, hit, rng_m, extra[:, 0], extra[:, 1])
+
+    def _floor_light(self, rays: _GridRays, centre: np.ndarray, time_s: float, vehicle_depth: float,
+                     s: WaterStyle, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per grid ray: the gain on the seabed's colour (daylight and lamp, attenuated both ways),
+        the additive veil (0..255), the lamp's beam profile and the veiling-light field."""
+        rng_m, dz = rays.rng_m, rays.dz
         beta = np.asarray(s.beta)
         trans = np.exp(-rng_m[:, None] * beta[None, :])                    # (N, 3)
-        depth_here = max(0.0, floor)
-        day = np.asarray(s.daylight) * np.exp(-np.asarray(s.daylight_k) * depth_here)
-        ambient = np.broadcast_to(day, trans.shape).copy()
-        caustic_strength = s.caustics * math.exp(-depth_here / 2.5)
-        if caustic_strength > 0.01 and self.quality == "full":
-            px = centre[0] + rng_m * dirs[:, 0]
-            py = centre[1] + rng_m * dirs[:, 1]
-            k = 2 * np.pi / 0.35
-            wave = (np.sin(k * px + 1.3 * time_s) + np.sin(k * 0.83 * py - 1.1 * time_s)
-                    + np.sin(k * 0.61 * (px + py) + 0.7 * time_s))
-            caustic = np.maximum(wave, 0.0) ** 2 / 4.5
-            ambient *= (1.0 + caustic_strength * (caustic - 0.35))[:, None]
-        vignette = extra[:, 1]
-        cone = self._cone(camera, step, extra[:, 0], s.lamp_cone_deg)
+        ambient = self._ambient_light(rays, trans, centre, time_s, s)
+        vignette = rays.vignette
+        cone = self._cone(camera, rays.step, rays.cos_axis, s.lamp_cone_deg)
         lamp = s.lamp * cone / np.maximum(rng_m, 0.3) ** 2
         lamp_rgb = lamp[:, None] * np.asarray(s.lamp_color)[None, :] * trans   # out-leg attenuation
         gain = (ambient + lamp_rgb) * trans * (vignette * s.exposure)[:, None]
-        gain[~hit] = 0.0
+        gain[~rays.hit] = 0.0
         veil = np.asarray(s.veil)
         # veiling light brighter towards the surface (rays looking up see the sunlit water)
         up = np.clip(-dz, 0.0, 1.0)
@@ -457,64 +505,56 @@ class Renderer:
         haze = 1.0 - trans
         lamp_haze = (s.lamp * 0.06 * cone)[:, None] * (1.0 - np.exp(-np.minimum(rng_m, 4.0)[:, None] * beta))
         offset = (veil_field * haze + lamp_haze) * 255.0 * (vignette * s.exposure)[:, None]
-        net = self._net_fields(dirs, dz, centre, rng_m, hit, beta, cone, vignette, veil_field, s, floor) \
-            if self.quality == "full" else None
-        self.last_gain = gain.reshape(gh, gw, 3)
-        self.last_step = step
-        if net is not None:
-            # behind the open mesh the longer path's veiling light dims the far seabed: a smooth
-            # blend towards the wall's veil, folded into the floor's own fields on the grid
-            # (one full-resolution pass fewer than blending the image)
-            dim = 0.35 * net[0].astype(np.float64)
-            gain = gain * (1.0 - dim)[:, None]
-            offset = offset * (1.0 - dim)[:, None] + np.clip(net[3], 0, 255) * dim[:, None]
-        gain, offset = highlight_knee(gain, offset, self.border)
+        return gain, offset, cone, veil_field
+
+    def _ambient_light(self, rays: _GridRays, trans: np.ndarray, centre: np.ndarray, time_s: float,
+                       s: WaterStyle) -> np.ndarray:
+        """Daylight at the seabed's depth, with moving caustics in shallow water ("full" quality)."""
+        depth_here = max(0.0, rays.floor)
+        day = np.asarray(s.daylight) * np.exp(-np.asarray(s.daylight_k) * depth_here)
+        ambient = np.broadcast_to(day, trans.shape).copy()
+        caustic_strength = s.caustics * math.exp(-depth_here / 2.5)
+        if caustic_strength > 0.01 and self.quality == "full":
+            px = centre[0] + rays.rng_m * rays.dirs[:, 0]
+            py = centre[1] + rays.rng_m * rays.dirs[:, 1]
+            k = 2 * np.pi / 0.35
+            wave = (np.sin(k * px + 1.3 * time_s) + np.sin(k * 0.83 * py - 1.1 * time_s)
+                    + np.sin(k * 0.61 * (px + py) + 0.7 * time_s))
+            caustic = np.maximum(wave, 0.0) ** 2 / 4.5
+            ambient *= (1.0 + caustic_strength * (caustic - 0.35))[:, None]
+        return ambient
+
+    @staticmethod
+    def _dim_behind_net(gain: np.ndarray, offset: np.ndarray, net) -> tuple[np.ndarray, np.ndarray]:
+        """Behind the open mesh the longer path's veiling light dims the far seabed: a smooth
+        blend towards the wall's veil, folded into the floor's own fields on the grid (one
+        full-resolution pass fewer than blending the image)."""
+        dim = 0.35 * net[0].astype(np.float64)
+        gain = gain * (1.0 - dim)[:, None]
+        offset = offset * (1.0 - dim)[:, None] + np.clip(net[3], 0, 255) * dim[:, None]
+        return gain, offset
+
+    def _compose_floor(self, camera: Camera, r_wc: np.ndarray, centre: np.ndarray, rays: _GridRays,
+                       gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        """The lit seabed image: the floor texture times the upsampled gain plus the veil."""
+        c = camera.config
+        w, h, step, gw, gh = c.width, c.height, rays.step, rays.gw, rays.gh
         # fields to uint8 (gain in 1/64 steps, up to 4x), composed with the floor texture band by band
         gain_u8 = np.clip(gain * 64.0, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
         offset_u8 = np.clip(offset, 0, 255).astype(np.uint8).reshape(gh, gw, 3)
-        range_rows = np.where(hit, rng_m, np.nan).reshape(gh, gw)
+        range_rows = np.where(rays.hit, rays.rng_m, np.nan).reshape(gh, gw)
         img = np.empty((h, w, 3), np.uint8)
         split = h // 2
         g_split = split // step
         banded = (self.quality == "full" and gw * step == w and gh * step == h and split % step == 0
                   and w % 2 == 0 and split % 2 == 0 and 1 <= g_split < gh)
+        fields = _LightFields(gain_u8, offset_u8, range_rows, rays.floor, split, g_split)
         if banded:
-            # near (lower) half at full resolution; far (upper) half composed at half resolution and
-            # upsampled: at its range the water's forward scattering (a point spread growing with
-            # range) and the veil leave no detail finer than two pixels, and a quarter of the pixels
-            # read a quarter of the texels. Each band upsamples only its own grid rows (plus one
-            # each side), which reproduces the whole-image cv2.resize mapping exactly.
-            near_rows = slice(g_split - 1, gh)
-            n_pad = step                                  # output rows of the extra grid row above
-            near_h = (gh - g_split + 1) * step
-            gain_near = cv2.resize(gain_u8[near_rows], (w, near_h), interpolation=cv2.INTER_LINEAR)[n_pad:]
-            offset_near = cv2.resize(offset_u8[near_rows], (w, near_h), interpolation=cv2.INTER_LINEAR)[n_pad:]
-            tex = self._floor_band(camera, r_wc, centre, floor, range_rows, split, h, 1, cv2.INTER_LINEAR)
-            near = img[split:]
-            cv2.multiply(tex, gain_near, near, scale=1.0 / 64.0)
-            cv2.add(near, offset_near, near)
-            far_rows = slice(0, g_split + 1)
-            far_seen = range_rows[:g_split][np.isfinite(range_rows[:g_split])]
-            if far_seen.size == 0 or float(np.median(far_seen)) >= FAR_HALF_RES_MIN_RANGE_M:
-                far_h = (g_split + 1) * step // 2         # half-resolution rows of those grid rows
-                gain_far = cv2.resize(gain_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)
-                offset_far = cv2.resize(offset_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)
-                small = self._floor_band(camera, r_wc, centre, floor, range_rows, 0, split, 2, cv2.INTER_LINEAR)
-                small = cv2.multiply(small, np.ascontiguousarray(gain_far[:split // 2]), scale=1.0 / 64.0)
-                cv2.add(small, np.ascontiguousarray(offset_far[:split // 2]), small)
-                cv2.resize(small, (w, split), dst=img[:split], interpolation=cv2.INTER_LINEAR)
-            else:
-                # the upper half is near too (a down camera, a steep tilt, the vehicle low over the
-                # seabed): no range blur to lean on, full resolution
-                far_h = (g_split + 1) * step
-                gain_far = cv2.resize(gain_u8[far_rows], (w, far_h), interpolation=cv2.INTER_LINEAR)[:split]
-                offset_far = cv2.resize(offset_u8[far_rows], (w, far_h), interpolation=cv2.INTER_LINEAR)[:split]
-                tex = self._floor_band(camera, r_wc, centre, floor, range_rows, 0, split, 1, cv2.INTER_LINEAR)
-                far = img[:split]
-                cv2.multiply(tex, np.ascontiguousarray(gain_far), far, scale=1.0 / 64.0)
-                cv2.add(far, np.ascontiguousarray(offset_far), far)
+            self._compose_near_band(img, camera, r_wc, centre, fields, step)
+            self._compose_far_band(img, camera, r_wc, centre, fields, step)
         else:
             # any image size, and "fast" quality: whole-image fields; the far band by nearest lookup
+            floor = rays.floor
             gain_img = cv2.resize(gain_u8, (w, h), interpolation=cv2.INTER_LINEAR)
             offset_img = cv2.resize(offset_u8, (w, h), interpolation=cv2.INTER_LINEAR)
             tex = np.empty((h, w, 3), np.uint8)
@@ -522,31 +562,81 @@ class Renderer:
             tex[split:] = self._floor_band(camera, r_wc, centre, floor, range_rows, split, h, 1, cv2.INTER_LINEAR)
             cv2.multiply(tex, gain_img, img, scale=1.0 / 64.0)
             cv2.add(img, offset_img, img)
-        if net is not None:
-            img = self._composite_net(img, net, camera, r_wc, centre, (gh, gw), (w, h))
-        if self.quality == "full":
-            self._marine_snow(img, camera, r_wc, centre, s)
-            if s.noise > 0:
-                # signed Gaussian noise as two saturating uint8 passes from a precomputed bank
-                oy, ox = (int(x) for x in self.rng.integers(0, 64, 2))
-                if h <= 512 and w <= 640:
-                    pos = self._noise_pos[oy:oy + h, ox:ox + w]
-                    neg = self._noise_neg[oy:oy + h, ox:ox + w]
-                else:
-                    n = self.rng.standard_normal((h, w, 3)) * 2.5
-                    pos, neg = np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)
-                scale = s.noise / 2.5
-                if abs(scale - 1.0) > 0.05:
-                    pos = cv2.convertScaleAbs(pos, alpha=scale)
-                    neg = cv2.convertScaleAbs(neg, alpha=scale)
-                cv2.add(img, pos, img)
-                cv2.subtract(img, neg, img)
-        out = img
-        if self.quality == "full" and s.blur > 1.0:
+        return img
+
+    def _compose_near_band(self, img: np.ndarray, camera: Camera, r_wc: np.ndarray, centre: np.ndarray,
+                           f: _LightFields, step: int) -> None:
+        """The near (lower) half at full resolution. Each band upsamples only its own grid rows
+        (plus one each side), which reproduces the whole-image cv2.resize mapping exactly."""
+        w, h = camera.config.width, camera.config.height
+        gh = f.gain_u8.shape[0]
+        near_rows = slice(f.g_split - 1, gh)
+        n_pad = step                                  # output rows of the extra grid row above
+        near_h = (gh - f.g_split + 1) * step
+        gain_near = cv2.resize(f.gain_u8[near_rows], (w, near_h), interpolation=cv2.INTER_LINEAR)[n_pad:]
+        offset_near = cv2.resize(f.offset_u8[near_rows], (w, near_h), interpolation=cv2.INTER_LINEAR)[n_pad:]
+        tex = self._floor_band(camera, r_wc, centre, f.floor, f.range_rows, f.split, h, 1, cv2.INTER_LINEAR)
+        near = img[f.split:]
+        cv2.multiply(tex, gain_near, near, scale=1.0 / 64.0)
+        cv2.add(near, offset_near, near)
+
+    def _compose_far_band(self, img: np.ndarray, camera: Camera, r_wc: np.ndarray, centre: np.ndarray,
+                          f: _LightFields, step: int) -> None:
+        """The far (upper) half, composed at half resolution and upsampled: at its range the
+        water's forward scattering (a point spread growing with range) and the veil leave no
+        detail finer than two pixels, and a quarter of the pixels read a quarter of the texels.
+        When the upper half is near too (a down camera, a steep tilt, the vehicle low over the
+        seabed) there is no range blur to lean on: full resolution."""
+        w = camera.config.width
+        split, g_split = f.split, f.g_split
+        far_rows = slice(0, g_split + 1)
+        far_seen = f.range_rows[:g_split][np.isfinite(f.range_rows[:g_split])]
+        if far_seen.size == 0 or float(np.median(far_seen)) >= FAR_HALF_RES_MIN_RANGE_M:
+            far_h = (g_split + 1) * step // 2         # half-resolution rows of those grid rows
+            gain_far = cv2.resize(f.gain_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)
+            offset_far = cv2.resize(f.offset_u8[far_rows], (w // 2, far_h), interpolation=cv2.INTER_LINEAR)
+            small = self._floor_band(camera, r_wc, centre, f.floor, f.range_rows, 0, split, 2, cv2.INTER_LINEAR)
+            small = cv2.multiply(small, np.ascontiguousarray(gain_far[:split // 2]), scale=1.0 / 64.0)
+            cv2.add(small, np.ascontiguousarray(offset_far[:split // 2]), small)
+            cv2.resize(small, (w, split), dst=img[:split], interpolation=cv2.INTER_LINEAR)
+        else:
+            far_h = (g_split + 1) * step
+            gain_far = cv2.resize(f.gain_u8[far_rows], (w, far_h), interpolation=cv2.INTER_LINEAR)[:split]
+            offset_far = cv2.resize(f.offset_u8[far_rows], (w, far_h), interpolation=cv2.INTER_LINEAR)[:split]
+            tex = self._floor_band(camera, r_wc, centre, f.floor, f.range_rows, 0, split, 1, cv2.INTER_LINEAR)
+            far = img[:split]
+            cv2.multiply(tex, np.ascontiguousarray(gain_far), far, scale=1.0 / 64.0)
+            cv2.add(far, np.ascontiguousarray(offset_far), far)
+
+    def _sensor_effects(self, img: np.ndarray, camera: Camera, r_wc: np.ndarray, centre: np.ndarray,
+                        s: WaterStyle) -> np.ndarray:
+        """Marine snow, sensor noise and the optional blur ("full" quality only)."""
+        if self.quality != "full":
+            return img
+        self._marine_snow(img, camera, r_wc, centre, s)
+        if s.noise > 0:
+            self._add_noise(img, s.noise)
+        if s.blur > 1.0:
             # strong forward scattering / defocus; mild blur comes from the texture level bias
-            out = cv2.GaussianBlur(out, (3, 3), s.blur - 0.5)
-        self._frame += 1
-        return out
+            img = cv2.GaussianBlur(img, (3, 3), s.blur - 0.5)
+        return img
+
+    def _add_noise(self, img: np.ndarray, noise: float) -> None:
+        """Signed Gaussian noise as two saturating uint8 passes from a precomputed bank."""
+        h, w = img.shape[:2]
+        oy, ox = (int(x) for x in self.rng.integers(0, 64, 2))
+        if h <= 512 and w <= 640:
+            pos = self._noise_pos[oy:oy + h, ox:ox + w]
+            neg = self._noise_neg[oy:oy + h, ox:ox + w]
+        else:
+            n = self.rng.standard_normal((h, w, 3)) * 2.5
+            pos, neg = np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)
+        scale = noise / 2.5
+        if abs(scale - 1.0) > 0.05:
+            pos = cv2.convertScaleAbs(pos, alpha=scale)
+            neg = cv2.convertScaleAbs(neg, alpha=scale)
+        cv2.add(img, pos, img)
+        cv2.subtract(img, neg, img)
 
     def _floor_band(self, camera: Camera, r_wc: np.ndarray, centre: np.ndarray, floor: float,
                     range_rows: np.ndarray, y0: int, y1: int, scale: int, interp: int) -> np.ndarray:
