@@ -390,9 +390,40 @@ def _features(image_size: tuple[int, int], has_gaze: bool) -> dict[str, Any]:
 
 
 def export(paths: Iterable[Path | str], out: Path | str, options: ExportOptions | None = None) -> dict[str, Any]:
-    """Write the dataset; returns its meta/info.json content."""
+    """Write the dataset; returns its meta/info.json content.
+
+    Pass 1 reads everything but the images and aligns the frames; the episodes are split and
+    written (frame tables, raw gaze); pass 2 copies the camera frames the frames use."""
     options = options or ExportOptions()
     out = Path(out)
+    paths = _check_inputs(paths, out, options)
+    episodes, frames, all_streams = _collect_episodes(paths, options)
+    if not episodes:
+        raise _nothing_to_export(all_streams, options)
+    image_size = next(s.image_size for s in all_streams if s.image_size)
+    has_gaze = any("gaze" in f for f in frames)
+    order, test = _split_episodes(len(episodes), options)
+    (out / "meta").mkdir(parents=True, exist_ok=True)
+    written = _write_episodes(out, episodes, frames, order, test, has_gaze, options)
+    _copy_images(out, all_streams, written.image_jobs, options)
+    info = _info(options, all_streams, written.total_frames, len(episodes), len(test),
+                 _features(image_size, has_gaze), has_gaze)
+    _write_meta(out, info, written.episode_rows, _stats(written.numeric), options)
+    return info
+
+
+@dataclass
+class _Written:
+    """What writing the episodes leaves for the images and the metadata."""
+
+    numeric: dict[str, list[np.ndarray]] = field(default_factory=dict)   # per feature, for stats.json
+    episode_rows: list[dict[str, Any]] = field(default_factory=list)     # episodes.jsonl
+    image_jobs: dict[int, dict[int, list[tuple[int, int]]]] = field(default_factory=dict)
+    total_frames: int = 0
+
+
+def _check_inputs(paths: Iterable[Path | str], out: Path, options: ExportOptions) -> list[Path]:
+    """The recordings as paths; the output folder emptied (``overwrite``) or refused if not empty."""
     if out.exists() and any(out.iterdir()):
         if not options.overwrite:
             raise ExportError(f"{out} exists and is not empty; choose another directory or pass --overwrite")
@@ -400,6 +431,13 @@ def export(paths: Iterable[Path | str], out: Path | str, options: ExportOptions 
     paths = [Path(p) for p in paths]
     if not paths:
         raise ExportError("no recordings given")
+    return paths
+
+
+def _collect_episodes(paths: list[Path], options: ExportOptions
+                      ) -> tuple[list[Episode], list[dict[str, Any]], list[Streams]]:
+    """Pass 1: every recording's streams, its episodes and their aligned frames (episodes
+    without a usable frame are left out)."""
     try:
         groups = _group_recordings(paths)
     except RecordingReadError as exc:
@@ -418,18 +456,22 @@ def export(paths: Iterable[Path | str], out: Path | str, options: ExportOptions 
             if len(f["ticks"]):
                 episodes.append(episode)
                 frames.append(f)
-    if not episodes:
-        reasons = []
-        for s in all_streams:
-            missing = [n for n, v in (("camera/" + options.camera, s.image_t), ("vehicle/telemetry depth", s.depth_t),
-                                      ("cmd/pilot", s.action_t)) if not v]
-            reasons.append(f"{s.name}: " + (f"no {', '.join(missing)}" if missing else "no complete frames in any episode"))
-        raise ExportError("nothing to export: " + "; ".join(reasons))
-    image_size = next(s.image_size for s in all_streams if s.image_size)
-    has_gaze = any("gaze" in f for f in frames)
+    return episodes, frames, all_streams
 
-    # Split by episode, then number train episodes first (LeRobot "start:end" splits).
-    n = len(episodes)
+
+def _nothing_to_export(all_streams: list[Streams], options: ExportOptions) -> ExportError:
+    """The error that says, per recording, which stream was missing."""
+    reasons = []
+    for s in all_streams:
+        missing = [n for n, v in (("camera/" + options.camera, s.image_t), ("vehicle/telemetry depth", s.depth_t),
+                                  ("cmd/pilot", s.action_t)) if not v]
+        reasons.append(f"{s.name}: " + (f"no {', '.join(missing)}" if missing else "no complete frames in any episode"))
+    return ExportError("nothing to export: " + "; ".join(reasons))
+
+
+def _split_episodes(n: int, options: ExportOptions) -> tuple[list[int], set[int]]:
+    """The episodes' output order (train first, for LeRobot "start:end" splits) and the test set:
+    ``test_fraction`` of them by a seeded permutation, at least one when there are two or more."""
     n_test = int(round(n * options.test_fraction))
     if options.test_fraction > 0 and n >= 2:
         n_test = min(max(n_test, 1), n - 1)
@@ -438,35 +480,19 @@ def export(paths: Iterable[Path | str], out: Path | str, options: ExportOptions 
     perm = np.random.default_rng(options.seed).permutation(n)
     test = set(int(i) for i in perm[:n_test])
     order = [i for i in range(n) if i not in test] + [i for i in range(n) if i in test]
+    return order, test
 
-    (out / "meta").mkdir(parents=True, exist_ok=True)
-    features = _features(image_size, has_gaze)
-    numeric: dict[str, list[np.ndarray]] = {}
-    episode_rows = []
-    global_index = 0
-    image_jobs: dict[int, dict[int, list[tuple[int, int]]]] = {}
+
+def _write_episodes(out: Path, episodes: list[Episode], frames: list[dict[str, Any]], order: list[int],
+                    test: set[int], has_gaze: bool, options: ExportOptions) -> _Written:
+    """Each episode's frame table and raw gaze, numbered in ``order``; the images it needs are
+    noted for pass 2."""
+    written = _Written()
     for new_index, old in enumerate(order):
         episode, f = episodes[old], frames[old]
         episode.index, episode.split = new_index, "test" if old in test else "train"
-        length = len(f["ticks"])
-        arrays = {
-            "index": np.arange(global_index, global_index + length, dtype=np.int64),
-            "episode_index": np.full(length, new_index, dtype=np.int64),
-            "frame_index": np.arange(length, dtype=np.int64),
-            "timestamp": ((f["ticks"] - f["ticks"][0]) / 1e9).astype(np.float32),
-            "task_index": np.zeros(length, dtype=np.int64),
-            "observation.depth": f["depth"],
-            "action": f["action"].astype(np.float32),
-            "action.pump": f["pump"].astype(np.float32),
-            "phase": f["phase"].astype(np.int64),
-            "observation.stamp_ns": f["ticks"].astype(np.int64),
-            "observation.image_stamp_ns": f["image_stamp"],
-            "next.done": np.arange(length) == length - 1,
-        }
-        if has_gaze:
-            arrays["observation.gaze"] = f.get("gaze", np.zeros((length, 2), np.float32))
-            arrays["observation.gaze_valid"] = f.get("gaze_valid", np.zeros((length, 1), np.float32))
-        global_index += length
+        arrays = _episode_arrays(f, new_index, written.total_frames, has_gaze)
+        written.total_frames += len(f["ticks"])
         path = ds.data_path(out, new_index)
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, **arrays)
@@ -476,23 +502,57 @@ def export(paths: Iterable[Path | str], out: Path | str, options: ExportOptions 
             np.savez(gpath, **f["gaze_raw"])
         for name in ("observation.depth", "observation.gaze", "action", "action.pump"):
             if name in arrays:
-                numeric.setdefault(name, []).append(arrays[name])
-        jobs = image_jobs.setdefault(id(episode.streams), {})
+                written.numeric.setdefault(name, []).append(arrays[name])
+        jobs = written.image_jobs.setdefault(id(episode.streams), {})
         for frame_index, image_index in enumerate(f["image_index"]):
             jobs.setdefault(int(image_index), []).append((new_index, frame_index))
-        phase_counts = {name: int((f["phase"] == i).sum()) for i, name in enumerate(ds.PHASES)}
-        s = episode.streams
-        episode_rows.append({
-            "episode_index": new_index, "tasks": [options.task], "length": length, "split": episode.split,
-            "success": episode.success, "source": [str(p) for p in s.paths], "vehicle": s.vehicle,
-            "start_ns": int(episode.start_ns), "end_ns": int(episode.end_ns),
-            "start_s": round((episode.start_ns - s.start_ns) / 1e9, 3),
-            "end_s": round((episode.end_ns - s.start_ns) / 1e9, 3),
-            "phase_source": f["source"], "phase_frames": phase_counts, "skipped_ticks": f["skipped"],
-            "gaze_samples": int(len(f["gaze_raw"]["log_time_ns"])) if "gaze_raw" in f else 0,
-        })
+        written.episode_rows.append(_episode_row(episode, f, options))
+    return written
 
-    # Pass 2: the camera frames, bytes as recorded.
+
+def _episode_arrays(f: dict[str, Any], episode_index: int, first_index: int, has_gaze: bool
+                    ) -> dict[str, np.ndarray]:
+    """One episode's frame table, one array per feature (LeRobot's bookkeeping columns included)."""
+    length = len(f["ticks"])
+    arrays = {
+        "index": np.arange(first_index, first_index + length, dtype=np.int64),
+        "episode_index": np.full(length, episode_index, dtype=np.int64),
+        "frame_index": np.arange(length, dtype=np.int64),
+        "timestamp": ((f["ticks"] - f["ticks"][0]) / 1e9).astype(np.float32),
+        "task_index": np.zeros(length, dtype=np.int64),
+        "observation.depth": f["depth"],
+        "action": f["action"].astype(np.float32),
+        "action.pump": f["pump"].astype(np.float32),
+        "phase": f["phase"].astype(np.int64),
+        "observation.stamp_ns": f["ticks"].astype(np.int64),
+        "observation.image_stamp_ns": f["image_stamp"],
+        "next.done": np.arange(length) == length - 1,
+    }
+    if has_gaze:
+        arrays["observation.gaze"] = f.get("gaze", np.zeros((length, 2), np.float32))
+        arrays["observation.gaze_valid"] = f.get("gaze_valid", np.zeros((length, 1), np.float32))
+    return arrays
+
+
+def _episode_row(episode: Episode, f: dict[str, Any], options: ExportOptions) -> dict[str, Any]:
+    """The episode's line in meta/episodes.jsonl."""
+    s = episode.streams
+    return {
+        "episode_index": episode.index, "tasks": [options.task], "length": len(f["ticks"]), "split": episode.split,
+        "success": episode.success, "source": [str(p) for p in s.paths], "vehicle": s.vehicle,
+        "start_ns": int(episode.start_ns), "end_ns": int(episode.end_ns),
+        "start_s": round((episode.start_ns - s.start_ns) / 1e9, 3),
+        "end_s": round((episode.end_ns - s.start_ns) / 1e9, 3),
+        "phase_source": f["source"],
+        "phase_frames": {name: int((f["phase"] == i).sum()) for i, name in enumerate(ds.PHASES)},
+        "skipped_ticks": f["skipped"],
+        "gaze_samples": int(len(f["gaze_raw"]["log_time_ns"])) if "gaze_raw" in f else 0,
+    }
+
+
+def _copy_images(out: Path, all_streams: list[Streams], image_jobs: dict[int, dict[int, list[tuple[int, int]]]],
+                 options: ExportOptions) -> None:
+    """Pass 2: the camera frames the dataset's frames use, bytes as recorded."""
     for streams in all_streams:
         jobs = image_jobs.get(id(streams))
         if not jobs:
@@ -513,20 +573,29 @@ def export(paths: Iterable[Path | str], out: Path | str, options: ExportOptions 
                     target.parent.mkdir(parents=True, exist_ok=True)
                     target.write_bytes(jpeg)
 
+
+def _stats(numeric: dict[str, list[np.ndarray]]) -> dict[str, Any]:
+    """meta/stats.json: mean, std, min, max and count of each numeric feature, per component."""
     stats = {}
     for name, parts in numeric.items():
         values = np.concatenate(parts).astype(np.float64)
         stats[name] = {"mean": values.mean(0).tolist(), "std": values.std(0).tolist(),
                        "min": values.min(0).tolist(), "max": values.max(0).tolist(), "count": [len(values)]}
+    return stats
+
+
+def _info(options: ExportOptions, all_streams: list[Streams], total_frames: int, n: int, n_test: int,
+          features: dict[str, Any], has_gaze: bool) -> dict[str, Any]:
+    """meta/info.json."""
     n_train = n - n_test
-    info = {
+    return {
         "format": ds.FORMAT,
         "format_version": ds.FORMAT_VERSION,
         "codebase_version": ds.LEROBOT_LAYOUT,
         "robot_type": "bluerov2",
         "fps": options.fps,
         "total_episodes": n,
-        "total_frames": global_index,
+        "total_frames": total_frames,
         "total_tasks": 1,
         "total_chunks": (n - 1) // ds.CHUNK_SIZE + 1,
         "chunks_size": ds.CHUNK_SIZE,
@@ -546,8 +615,11 @@ def export(paths: Iterable[Path | str], out: Path | str, options: ExportOptions 
                     "test_fraction": options.test_fraction, "seed": options.seed, "camera": options.camera,
                     "keep_incomplete": options.keep_incomplete, "labels": str(options.labels or "")},
     }
+
+
+def _write_meta(out: Path, info: dict[str, Any], episode_rows: list[dict[str, Any]], stats: dict[str, Any],
+                options: ExportOptions) -> None:
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     (out / "meta" / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in episode_rows))
     (out / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": options.task}) + "\n")
     (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
-    return info
