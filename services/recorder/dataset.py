@@ -1,4 +1,4 @@
-"""The demonstration dataset format (version 1) and its loader.
+"""The demonstration dataset format (version 2) and its loader.
 
 Layout (LeRobot's v2 dataset layout where it fits; see ``docs/recorder.md``)::
 
@@ -13,6 +13,11 @@ Layout (LeRobot's v2 dataset layout where it fits; see ``docs/recorder.md``)::
 Differences from LeRobot, on purpose: frame tables are ``.npz`` (NumPy) rather
 than Parquet (no Arrow dependency in the stack), and images are the recorded
 JPEG bytes as they came from the camera (no re-encoding, no video).
+
+Versions: 2 stores ``action`` in the stack's axis order, surge, sway, heave, yaw (as
+:class:`shared.schemas.Command` and the controllers); version 1 stored it in the paper's
+joystick order, surge, sway, yaw, heave. ``meta/info.json`` names the order on disk
+(``features.action.names``) and :func:`load_episode` returns both in the current order.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from typing import Any
 import numpy as np
 
 FORMAT = "trepang-demonstrations"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 LEROBOT_LAYOUT = "v2.1"
 CHUNK_SIZE = 1000
 
@@ -36,7 +41,10 @@ IMAGE_PATH = "images/{image_key}/episode_{episode_index:06d}/frame_{frame_index:
 GAZE_PATH = "gaze/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.npz"
 
 IMAGE_KEY = "observation.image"
-ACTION_NAMES = ["surge", "sway", "yaw", "heave"]  # paper 000 II.B: J1 longitudinal, J2 lateral, J3 yaw, J4 up/down
+# The stack's axis order (shared.schemas.Command, the controllers). Paper 000 II.B numbers the
+# joystick J1 longitudinal, J2 lateral, J3 yaw, J4 up/down: version 1 datasets kept that order.
+ACTION_NAMES = ["surge", "sway", "heave", "yaw"]
+ACTION_NAMES_V1 = ["surge", "sway", "yaw", "heave"]
 
 
 class DatasetError(RuntimeError):
@@ -82,14 +90,33 @@ def split_range(info: dict[str, Any], split: str) -> range:
     return range(start, end)
 
 
-def load_episode(root: Path | str, episode_index: int) -> dict[str, np.ndarray]:
-    """Every feature of one episode as arrays (frames along axis 0), plus ``image_paths``."""
+def action_columns(info: dict[str, Any]) -> list[int] | None:
+    """The on-disk ``action`` columns in :data:`ACTION_NAMES` order, from the dataset's own
+    description (version 1 datasets: the paper's order); None when they already are."""
+    names = info.get("features", {}).get("action", {}).get("names")
+    if names is None:
+        names = ACTION_NAMES_V1 if int(info.get("format_version", 1)) < 2 else ACTION_NAMES
+    names = list(names)
+    if names == ACTION_NAMES:
+        return None
+    if sorted(names) != sorted(ACTION_NAMES):
+        raise DatasetError(f"action axes {names} are not {ACTION_NAMES} in some order")
+    return [names.index(name) for name in ACTION_NAMES]
+
+
+def load_episode(root: Path | str, episode_index: int, info: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
+    """Every feature of one episode as arrays (frames along axis 0), plus ``image_paths``;
+    ``action`` in :data:`ACTION_NAMES` order whatever the dataset's version. ``info`` is the
+    dataset's meta/info.json (read when not given)."""
     root = Path(root)
+    columns = action_columns(info if info is not None else read_info(root))
     path = data_path(root, episode_index)
     if not path.exists():
         raise DatasetError(f"episode {episode_index} has no data file {path}")
     with np.load(path) as data:
         episode = {key: data[key] for key in data.files}
+    if columns is not None and "action" in episode:
+        episode["action"] = episode["action"][:, columns]
     episode["image_paths"] = np.array([str(image_path(root, episode_index, int(i)))
                                        for i in episode["frame_index"]])
     return episode
@@ -110,7 +137,7 @@ def iter_frames(root: Path | str, split: str = "train", decode_images: bool = Fa
     needs speed should load whole episodes with :func:`load_episode`."""
     info = read_info(root)
     for episode_index in split_range(info, split):
-        episode = load_episode(root, episode_index)
+        episode = load_episode(root, episode_index, info)
         paths = episode.pop("image_paths")
         for i in range(len(paths)):
             frame = {key: value[i] for key, value in episode.items()}

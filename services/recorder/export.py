@@ -10,7 +10,8 @@ the same from Trepang recordings:
 Streams used (of one vehicle): ``camera/forward`` (or ``down``) -> ``observation.image``;
 ``vehicle/telemetry.depth_m`` -> ``observation.depth``; ``gaze/sample`` ->
 ``observation.gaze`` (+ ``observation.gaze_valid``); ``cmd/pilot`` ->
-``action`` = [surge, sway, yaw, heave] (the paper's J order) and ``action.pump``.
+``action`` = [surge, sway, heave, yaw] (the stack's axis order, as ``Command``: the paper's
+J1, J2, J4, J3) and ``action.pump``.
 
 Alignment (interpretation of "aligned temporally with a reference frequency of
 33 Hz"): frames are ticks every 1/fps s on one clock, the recorder's arrival
@@ -180,7 +181,7 @@ def gather(paths: list[Path], options: ExportOptions) -> Streams:
             elif stream == "cmd/pilot":
                 cmd = Command.model_validate_json(message.data)
                 streams.action_t.append(t)
-                streams.action_v.append((cmd.surge, cmd.sway, cmd.yaw, cmd.heave, 1.0 if cmd.pump else 0.0))
+                streams.action_v.append((cmd.surge, cmd.sway, cmd.heave, cmd.yaw, 1.0 if cmd.pump else 0.0))
             elif stream == "gaze/sample":
                 g = GazeSample.model_validate_json(message.data)
                 streams.gaze_t.append(t)
@@ -331,7 +332,8 @@ def _frames(episode: Episode, options: ExportOptions) -> dict[str, Any]:
     act_idx, act_ok = _latest(s.action_t, ticks, options.max_action_age_s)
     gaze_idx, gaze_ok = _latest(s.gaze_t, ticks, options.max_gaze_age_s)
     actions = np.asarray(s.action_v, dtype=np.float32).reshape(-1, 5)
-    heave = np.where(act_ok, actions[np.clip(act_idx, 0, None), 3] if len(actions) else 0.0, 0.0)
+    heave = np.where(act_ok, actions[np.clip(act_idx, 0, None), ds.ACTION_NAMES.index("heave")]
+                     if len(actions) else 0.0, 0.0)
     phase, source = phases_for(episode, ticks, heave, options)
     wanted = np.isin(phase, [ds.PHASE_INDEX[p] for p in options.phases])
     keep = img_ok & dep_ok & act_ok & wanted
@@ -372,7 +374,7 @@ def _features(image_size: tuple[int, int], has_gaze: bool) -> dict[str, Any]:
         features["observation.gaze_valid"] = {"dtype": "float32", "shape": [1], "names": ["valid"]}
     features.update({
         "action": {"dtype": "float32", "shape": [4], "names": ds.ACTION_NAMES,
-                   "info": "pilot joystick command in [-1, 1] (paper 000: J1..J4)"},
+                   "info": "pilot joystick command in [-1, 1], axes as named (paper 000: J1, J2, J4, J3)"},
         "action.pump": {"dtype": "float32", "shape": [1], "names": ["pump"]},
         "phase": {"dtype": "int64", "shape": [1], "names": list(ds.PHASES)},
         "observation.stamp_ns": {"dtype": "int64", "shape": [1], "names": None,

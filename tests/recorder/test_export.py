@@ -113,3 +113,30 @@ def test_no_capture_is_one_unsuccessful_episode_and_errors_are_clear(tmp_path, j
     assert len(frames) == episode["length"] and frames[0]["observation.image"].shape == (120, 160, 3)
     assert frames[-1]["next.done"] and frames[0]["action"].shape == (4,)
     assert list(ds.iter_frames(tmp_path / "ds", "test")) == []
+
+
+def test_action_axes_are_surge_sway_heave_yaw_and_version_1_datasets_read_the_same(tmp_path, jpeg):
+    rec = write(tmp_path / "d.mcap", jpeg, gaze=False)          # surge 0.5; heave -0.5 after 4 s; no yaw
+    info = export([rec], tmp_path / "ds", ExportOptions(progress=False, test_fraction=0.0))
+    assert info["format_version"] == 2 and info["features"]["action"]["names"] == ["surge", "sway", "heave", "yaw"]
+    path = ds.data_path(tmp_path / "ds", 0)
+    with np.load(path) as data:
+        arrays = {key: data[key] for key in data.files}
+    on_disk = arrays["action"]
+    assert np.all(on_disk[:, 0] == 0.5) and np.all(on_disk[:, 3] == 0.0)
+    assert on_disk[:, 2].min() == -0.5 and on_disk[:, 2].max() == 0.0
+    current = ds.load_episode(tmp_path / "ds", 0)["action"]
+    assert np.array_equal(current, on_disk)
+    # the same dataset as version 1 wrote it: the paper's J order on disk, named so in info.json
+    info_path = tmp_path / "ds" / "meta" / "info.json"
+    old = json.loads(info_path.read_text())
+    old["format_version"] = 1
+    old["features"]["action"]["names"] = ["surge", "sway", "yaw", "heave"]
+    info_path.write_text(json.dumps(old))
+    np.savez(path, **{**arrays, "action": on_disk[:, [0, 1, 3, 2]]})
+    assert np.array_equal(ds.load_episode(tmp_path / "ds", 0)["action"], current)
+    assert np.array_equal(next(ds.iter_frames(tmp_path / "ds"))["action"], current[0])
+    old["features"]["action"]["names"] = ["surge", "sway", "yaw", "throttle"]
+    info_path.write_text(json.dumps(old))
+    with pytest.raises(ds.DatasetError, match="action axes"):
+        ds.load_episode(tmp_path / "ds", 0)

@@ -230,7 +230,7 @@ def test_export_makes_a_dataset_with_episodes_phases_and_split(live, tmp_path):
     for name in ("observation.image", "observation.depth", "observation.gaze", "action", "phase"):
         assert name in info["features"]
     assert info["features"]["observation.image"]["shape"] == [480, 640, 3]
-    assert info["features"]["action"]["names"] == ["surge", "sway", "yaw", "heave"]
+    assert info["features"]["action"]["names"] == ["surge", "sway", "heave", "yaw"]
     episodes = ds.read_episodes(out_dir)
     assert [e["split"] for e in episodes] == ["train", "train", "test"]
     recorded_jpegs = {m.wire()[0] for m in reader.iter_messages([live["file"]], topics=["trepang/*/camera/*"])}
@@ -249,8 +249,8 @@ def test_export_makes_a_dataset_with_episodes_phases_and_split(live, tmp_path):
         agree += int((np.array(ds.PHASES)[phases] == expected).sum())
         total += n
         # the script: yaw while searching, surge while approaching, heave down while landing
-        assert episode["action"][phases == 0, 2].mean() > 0.3 and episode["action"][phases == 1, 0].mean() > 0.4
-        assert episode["action"][phases == 2, 3].mean() < -0.4
+        assert episode["action"][phases == 0, 3].mean() > 0.3 and episode["action"][phases == 1, 0].mean() > 0.4
+        assert episode["action"][phases == 2, 2].mean() < -0.4
         assert episode["observation.depth"][phases == 2].max() > 2.3
         for path in episode["image_paths"][:: max(1, n // 5)]:
             assert Path(path).read_bytes() in recorded_jpegs
