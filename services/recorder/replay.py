@@ -84,23 +84,25 @@ def _reader(paths: list[Path], out: "queue.Queue", stop: threading.Event, errors
                 item = (message.key, message.log_time, *message.wire())
             except Exception:
                 item = (message.key, message.log_time, None, None)
-            while not stop.is_set():
-                try:
-                    out.put(item, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
+            _put_unless_stopped(out, item, stop)
             if stop.is_set():
                 return
     except Exception as exc:  # surfaced by replay()
         errors.append(exc)
     finally:
-        while not stop.is_set():
-            try:
-                out.put(_END, timeout=0.1)
-                return
-            except queue.Full:
-                continue
+        _put_unless_stopped(out, _END, stop)
+
+
+def _put_unless_stopped(out: "queue.Queue", item, stop: threading.Event) -> bool:
+    """Put ``item`` on the bounded queue, waiting for room, unless ``stop`` is set first (the
+    consumer is gone: a blocking put would never return); True if it was put."""
+    while not stop.is_set():
+        try:
+            out.put(item, timeout=0.1)
+            return True
+        except queue.Full:
+            continue
+    return False
 
 
 def _wait_until(target_ns: int, stop: threading.Event) -> None:
