@@ -17,6 +17,16 @@ several identical processes share one camera stream (see :mod:`.sharing`).
   are the crop's size and ``crop`` echoes the request. Every instance serves
   crop requests; Zenoh delivers a query to one or all of them, and the
   requester takes the first reply.
+* **Crops preempt frames**: the worker takes waiting crops before the pending
+  frame, so a crop waits at most for the inference in progress (gaze tasking
+  waits on the reply; the servo only ever wants the newest frame, which stays in
+  its mailbox and is overwritten by a newer one as before).
+* A bad crop request is refused at once with an error reply, before it takes
+  the worker, and counted (``bad_crops``): no JPEG, a JPEG that does not
+  decode, an empty crop box, a box that reaches outside the frame (negative
+  corners, or beyond the size of the frame ``image_seq`` names when this
+  process saw it, else of the newest frame seen), or a JPEG whose size is not
+  the box's.
 * Device: CUDA when present (``device=auto``), else CPU. On CUDA the worker runs
   the pending frame and the waiting crop requests as one batch (up to ``max_batch``).
 * Bad input never stops it: an undecodable JPEG is dropped and counted on the
@@ -66,13 +76,42 @@ class DetectorSettings(ServiceSettings):
     share_frames: bool = Field(True, description="share the camera stream with the other detector processes")
     max_batch: int = Field(8, ge=1, le=64, description="frames + crops per forward pass on CUDA")
     crop_timeout_s: float = Field(3.0, gt=0.0, description="how long a crop request may wait for the worker")
+    max_crops_waiting: int = Field(16, ge=1, description="crop requests queued for the worker; more are refused "
+                                   "as busy at once")
     reload_check_s: float = Field(2.0, gt=0.0, description="how often to check the checkpoint file for changes")
+
+
+# Frame sizes remembered by seq, to check a crop request against the frame it names.
+FRAME_SIZES_KEPT = 256
+# A crop JPEG may differ from its box by this much: boxes are floats, crops whole pixels.
+CROP_SIZE_TOLERANCE_PX = 1.0
+
+
+class CropRequestError(ValueError):
+    """A crop request that cannot be served as asked (the reply says why)."""
+
+
+def check_crop(crop: BoundingBox, image_shape: tuple[int, ...], frame_size: tuple[int, int] | None) -> None:
+    """Refuse a crop box that is empty, reaches outside the frame (``frame_size`` = (width, height)
+    when known) or disagrees with the size of its decoded JPEG (``image_shape``, rows first)."""
+    w, h = crop.x_max - crop.x_min, crop.y_max - crop.y_min
+    if not (w > 0 and h > 0):
+        raise CropRequestError(f"empty crop box {crop.x_min:g},{crop.y_min:g} - {crop.x_max:g},{crop.y_max:g}")
+    if crop.x_min < 0 or crop.y_min < 0:
+        raise CropRequestError(f"crop box starts outside the frame at ({crop.x_min:g}, {crop.y_min:g})")
+    if frame_size is not None and (crop.x_max > frame_size[0] + CROP_SIZE_TOLERANCE_PX
+                                   or crop.y_max > frame_size[1] + CROP_SIZE_TOLERANCE_PX):
+        raise CropRequestError(f"crop box ends at ({crop.x_max:g}, {crop.y_max:g}), outside the "
+                               f"{frame_size[0]}x{frame_size[1]} frame")
+    rows, cols = image_shape[:2]
+    if abs(cols - w) > CROP_SIZE_TOLERANCE_PX or abs(rows - h) > CROP_SIZE_TOLERANCE_PX:
+        raise CropRequestError(f"crop JPEG is {cols}x{rows} px but its box is {w:g}x{h:g}")
 
 
 @dataclass
 class _CropJob:
     request: DetectRequest
-    blob: bytes | None
+    image: np.ndarray
     done: threading.Event = field(default_factory=threading.Event)
     reply: Detections | None = None
     error: str | None = None
@@ -98,6 +137,8 @@ class DetectorService(Service):
         self._cond = threading.Condition()
         self._pending: tuple[ImageHeader, bytes, float] | None = None
         self._crops: collections.deque[_CropJob] = collections.deque()
+        self._frame_sizes: collections.OrderedDict[int, tuple[int, int]] = collections.OrderedDict()
+        self._last_frame_size: tuple[int, int] | None = None
         self.counts = collections.Counter()
         self._latencies: collections.deque[float] = collections.deque(maxlen=200)
         self._done_times: collections.deque[float] = collections.deque(maxlen=200)
@@ -108,7 +149,7 @@ class DetectorService(Service):
         self.bus.subscribe(topics.CAMERA_FORWARD, self._on_frame)
         # the crop handler waits for the inference worker (up to crop_timeout_s): answered from
         # two bus worker threads, never on Zenoh's callback thread (frames keep arriving meanwhile)
-        self.bus.serve(topics.DETECT_CROP, self._on_crop, workers=2, max_waiting=16)
+        self.bus.serve(topics.DETECT_CROP, self._on_crop, workers=2, max_waiting=s.max_crops_waiting)
 
     # ------------------------------------------------------------------ model
     def _load_model(self, initial: bool = False) -> None:
@@ -157,6 +198,7 @@ class DetectorService(Service):
 
     def _on_frame(self, header: ImageHeader, data: bytes) -> None:
         self.counts["received"] += 1
+        self._remember_size(header)
         if not self.sharing.owns(header.seq):
             self.counts["not_mine"] += 1
             return
@@ -166,21 +208,47 @@ class DetectorService(Service):
             self._pending = (header, data, time.monotonic())
             self._cond.notify()
 
+    def _remember_size(self, header: ImageHeader) -> None:
+        """Every frame's size by seq (also the frames another process takes: a crop may name any)."""
+        size = (header.width, header.height)
+        with self._cond:
+            self._last_frame_size = size
+            self._frame_sizes[header.seq] = size
+            while len(self._frame_sizes) > FRAME_SIZES_KEPT:
+                self._frame_sizes.popitem(last=False)
+
+    def _frame_size(self, image_seq: int) -> tuple[int, int] | None:
+        with self._cond:
+            return self._frame_sizes.get(image_seq, self._last_frame_size)
+
     def _on_crop(self, request: DetectRequest, blob: bytes | None) -> Detections:
+        """A bus worker thread: check and decode the crop here (a bad one is refused without
+        waiting for the model), then queue it ahead of the frames and wait for the worker."""
         if self.detector is None:
             raise RuntimeError(f"detector has no usable model: {self.model_error}")
-        if not blob:
-            raise ValueError("crop request without the JPEG crop as attachment")
-        job = _CropJob(request, blob)
+        try:
+            if not blob:
+                raise CropRequestError("crop request without the JPEG crop as attachment")
+            try:
+                image = decode_jpeg_rgb(blob)
+            except ValueError as exc:
+                raise CropRequestError(f"bad crop image: {exc}") from exc
+            check_crop(request.crop, image.shape, self._frame_size(request.image_seq))
+        except CropRequestError:
+            self.counts["bad_crops"] += 1
+            raise
+        job = _CropJob(request, image)
         with self._cond:
-            if len(self._crops) >= 16:
-                raise RuntimeError("detector busy: 16 crop requests already waiting")
+            if len(self._crops) >= self.settings.max_crops_waiting:
+                self.counts["crops_busy"] += 1
+                raise RuntimeError(f"detector busy: {len(self._crops)} crop requests already waiting")
             self._crops.append(job)
             self._cond.notify()
         if not job.done.wait(self.settings.crop_timeout_s):
+            self.counts["crops_timed_out"] += 1
             raise TimeoutError(f"crop not processed within {self.settings.crop_timeout_s:.1f} s")
         if job.error:
-            raise ValueError(job.error)
+            raise RuntimeError(job.error)
         return job.reply
 
     # ------------------------------------------------------------------ worker
@@ -190,11 +258,7 @@ class DetectorService(Service):
             with self._cond:
                 if self._pending is None and not self._crops:
                     self._cond.wait(0.1)
-                frame, self._pending = self._pending, None
-                limit = self.settings.max_batch if self._on_cuda() else 1
-                crops = []
-                while self._crops and len(crops) + (1 if frame else 0) < max(1, limit):
-                    crops.append(self._crops.popleft())
+                frame, crops = self._next_batch()
             if frame is not None or crops:
                 try:
                     self._process(frame, crops)
@@ -207,6 +271,19 @@ class DetectorService(Service):
             if time.monotonic() >= next_reload:
                 self._check_reload()
                 next_reload = time.monotonic() + self.settings.reload_check_s
+
+    def _next_batch(self) -> tuple[tuple[ImageHeader, bytes, float] | None, list[_CropJob]]:
+        """What the next forward pass runs (call holding ``_cond``): the waiting crops first, up to
+        the batch size (1 on CPU), then the pending frame if there is room. A frame left behind
+        stays in its mailbox, where a newer frame replaces it (drop-oldest, counted)."""
+        limit = self.settings.max_batch if self._on_cuda() else 1
+        crops = []
+        while self._crops and len(crops) < limit:
+            crops.append(self._crops.popleft())
+        frame = None
+        if len(crops) < limit:
+            frame, self._pending = self._pending, None
+        return frame, crops
 
     def _on_cuda(self) -> bool:
         return self.detector is not None and self.detector.device.type == "cuda"
@@ -227,13 +304,8 @@ class DetectorService(Service):
                     self.counts["bad_frames"] += 1
                     self.bus.count_drop(self._camera_key, f"frame seq {header.seq}: {exc}")
         for job in crops:
-            try:
-                images.append(decode_jpeg_rgb(job.blob or b""))
-                kinds.append(("crop", job))
-            except ValueError as exc:
-                self.counts["bad_crops"] += 1
-                job.error = f"bad crop image: {exc}"
-                job.done.set()
+            images.append(job.image)
+            kinds.append(("crop", job))
         if not images or detector is None:
             for job in crops:
                 if not job.done.is_set():

@@ -125,7 +125,23 @@ def test_service_end_to_end_frames_crops_and_corrupt_jpeg(spawn, make_bus, tiny_
     assert boxes.size and box_iou(s.boxes[:1], boxes).max() > 0.5
     with pytest.raises(BusError, match="undecodable|bad crop"):
         bus.request(topics.DETECT_CROP, req, blob=b"garbage", timeout_s=10)
+    # refused at once, with the reason: no JPEG, an empty box, a box outside the 160x128 frame, a
+    # JPEG that is not the box's size
+    bad = [(req, b"", "without the JPEG"),
+           (_crop_request(1, 30, 20, 30, 60), jpeg.tobytes(), "empty crop box"),
+           (_crop_request(1, -5, 0, crop.shape[1] - 5, crop.shape[0]), jpeg.tobytes(), "outside the frame"),
+           (_crop_request(1, 170 - crop.shape[1], 0, 170, crop.shape[0]), jpeg.tobytes(), "outside the 160x128"),
+           (_crop_request(1, 0, 0, crop.shape[1] + 9, crop.shape[0]), jpeg.tobytes(), "but its box is")]
+    for bad_req, blob, reason in bad:
+        with pytest.raises(BusError, match=reason):
+            bus.request(topics.DETECT_CROP, bad_req, blob=blob, timeout_s=10)
+    wait_until(lambda: any(st.detail.get("bad_crops") == 1 + len(bad) for st in watch.stats.values()), 10,
+               message=f"{1 + len(bad)} bad crops counted")
     assert proc.poll() is None
+
+
+def _crop_request(image_seq, x0, y0, x1, y1):
+    return DetectRequest(image_seq=image_seq, crop=BoundingBox(x_min=x0, y_min=y0, x_max=x1, y_max=y1, label="crop"))
 
 
 def test_wrong_classes_checkpoint_is_a_clear_error_and_the_service_keeps_running(
