@@ -41,3 +41,6 @@ bench-sim: $(STAMP)
 
 bench-detector: $(STAMP)
 	@$(PY) bench/detector.py
+
+bench-crop: $(STAMP)
+	@$(PY) bench/crop.py
