@@ -36,6 +36,8 @@ def _eval(args: argparse.Namespace) -> int:
         print(f"detector eval: {exc}", file=sys.stderr)
         return 2
     print(markdown_tables(result, result["arch"]))
+    print(f"map50 {result['map50']:.4f} (difficult ignored), map50_all {result['map50_all']:.4f} (difficult scored; "
+          f"{result['boxes']['difficult']} of {result['boxes']['total']} boxes difficult)")
     print(f"counting error (eq. 24, boxes per frame): {result['counting']['error']:.4f}")
     online = result.get("counting_online")
     if online:

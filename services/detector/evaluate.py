@@ -23,7 +23,7 @@ import numpy as np
 
 from services.detector.data import VOCDataset
 from services.detector.metrics import (ImageDet, ImageGT, count_tracks_history, counting_error,
-                                       distinct_organisms_history, evaluate, sequence_counts)
+                                       distinct_organisms_history, evaluate, score_difficult, sequence_counts)
 
 COUNT_SCORE_THRESHOLD = 0.5
 
@@ -62,12 +62,20 @@ def detect_dataset(predict_batch, dataset: VOCDataset, batch_size: int = 1, prog
 def summarize(gts: Sequence[ImageGT], dets: Sequence[ImageDet], classes: Sequence[str],
               latencies: Sequence[float] = (), count_threshold: float = COUNT_SCORE_THRESHOLD,
               sequence_fps: float | None = None) -> dict:
-    """The metrics. Eq. 24 two ways: ``counting`` sums boxes per frame (any split; on
+    """The metrics. mAP twice: ``iou`` (and ``map50``, the headline) with ``difficult`` boxes ignored
+    as VOC does, ``iou_all`` (and ``map50_all``) with them scored like any other box; same
+    detections, per class and per size bin in both. Eq. 24 two ways: ``counting`` sums boxes per frame (any split; on
     independent stills it is the only reading there is), and for a video (``sequence_fps``)
     ``counting_online`` counts distinct organisms: g_i from the labels' identities
     (:func:`distinct_organisms`), t_i by tracking the detections (:func:`count_tracks`), which
     is what the paper's online contest (Table 3: 9 urchins found of 14) counted."""
     result = evaluate(gts, dets, classes)
+    scored = evaluate(score_difficult(gts), dets, classes)
+    result["iou_all"] = scored["iou"]
+    result["map50"] = result["iou"]["0.5"]["mAP"]
+    result["map50_all"] = scored["iou"]["0.5"]["mAP"]
+    hard = [np.asarray(gt.difficult, bool) for gt in gts if gt.difficult is not None]
+    result["boxes"] = {"total": int(sum(len(gt.labels) for gt in gts)), "difficult": int(sum(h.sum() for h in hard))}
     n = len(classes)
     if sequence_fps is not None and len(gts):
         g_run = distinct_organisms_history(gts, n)
@@ -97,19 +105,37 @@ def _fmt(x: float) -> str:
     return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}"
 
 
+def _table_rows(iou: dict, classes: Sequence[str], name: str) -> tuple[str, str]:
+    i5, i7 = iou["0.5"], iou["0.7"]
+    per_class = (f"| {name} | {_fmt(i5['mAP'])} / {_fmt(i7['mAP'])} | "
+                 + " | ".join(f"{_fmt(i5['AP'][c])} / {_fmt(i7['AP'][c])}" for c in classes) + " |")
+    per_size = (f"| {name} | " + " | ".join(f"{_fmt(i5['size'][b])} / {_fmt(i7['size'][b])}"
+                                            for b in ("small", "medium", "large")) + " |")
+    return per_class, per_size
+
+
 def markdown_tables(result: dict, name: str) -> str:
+    """Table 1 (per class) and Table 2 (per size); with ``iou_all`` a second row in each, the
+    difficult boxes scored."""
     classes = result["classes"]
-    i5, i7 = result["iou"]["0.5"], result["iou"]["0.7"]
+    rows = [_table_rows(result["iou"], classes, name)]
+    if "iou_all" in result:
+        rows.append(_table_rows(result["iou_all"], classes, f"{name}, difficult scored"))
     lines = [f"| model | mAP@0.5 / 0.7 | " + " | ".join(f"{c} AP@0.5 / 0.7" for c in classes) + " |",
-             "|---|---|" + "---|" * len(classes),
-             f"| {name} | {_fmt(i5['mAP'])} / {_fmt(i7['mAP'])} | "
-             + " | ".join(f"{_fmt(i5['AP'][c])} / {_fmt(i7['AP'][c])}" for c in classes) + " |",
-             "",
+             "|---|---|" + "---|" * len(classes), *(r[0] for r in rows), "",
              "| model | small mAP@0.5 / 0.7 | medium | large |",
-             "|---|---|---|---|",
-             f"| {name} | " + " | ".join(f"{_fmt(i5['size'][b])} / {_fmt(i7['size'][b])}"
-                                      for b in ("small", "medium", "large")) + " |"]
+             "|---|---|---|---|", *(r[1] for r in rows)]
     return "\n".join(lines)
+
+
+def _headline(result: dict) -> list[str]:
+    if "map50_all" not in result:
+        return []
+    boxes = result.get("boxes", {})
+    return [f"**map50 {_fmt(result['map50'])}** (difficult boxes ignored, as VOC), **map50_all "
+            f"{_fmt(result['map50_all'])}** (difficult boxes scored too); {boxes.get('difficult', 0)} of "
+            f"{boxes.get('total', 0)} boxes are difficult (under 10 px on the shorter side, or rendered with too "
+            "little contrast: see `trepang detector difficult-sheet`).", ""]
 
 
 def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | None = None,
@@ -188,6 +214,7 @@ def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | N
     lat = result.get("latency_ms", {})
     text = [f"# Detector evaluation: {name}", "",
             f"{result['images']} images. VOC AP (all-point), IoU 0.5 / 0.7, in percent as the paper's tables.", "",
+            *_headline(result),
             markdown_tables(result, name), "",
             "Object sizes: small area < 28^2 px, medium 28^2-49^2, large >= 49^2 (original frame pixels); "
             f"ground-truth objects per bin at IoU 0.5: {result['iou']['0.5']['size_n_gt']}.", "",

@@ -146,6 +146,12 @@ def _nanmean(values: list[float]) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def score_difficult(gts: Sequence[ImageGT]) -> list[ImageGT]:
+    """The same ground truth with every ``difficult`` box scored like any other (a miss is a
+    false negative, a hit a true positive): the COCO reading, which has no difficult flag."""
+    return [ImageGT(gt.boxes, gt.labels, None, gt.object_ids) for gt in gts]
+
+
 def evaluate(gts: Sequence[ImageGT], dets: Sequence[ImageDet], classes: Sequence[str],
              iou_thresholds: Sequence[float] = (0.5, 0.7)) -> dict:
     """The paper's Table 1 and Table 2 on one set of images.
@@ -153,6 +159,7 @@ def evaluate(gts: Sequence[ImageGT], dets: Sequence[ImageDet], classes: Sequence
     Returns ``{"iou": {"0.5": {"mAP", "AP": {class: ap}, "size": {bin: mAP}, "n_gt": {...}}, ...}}``
     plus the precision-recall curves in ``"pr"`` (for the report's plot). A class
     (or size bin) without ground truth has AP NaN and is left out of the mean.
+    ``difficult`` boxes are ignored (VOC); :func:`score_difficult` first scores them.
     """
     result: dict = {"classes": list(classes), "iou": {}, "pr": {}}
     for thr in iou_thresholds:

@@ -115,3 +115,32 @@ def test_distinct_organisms_come_from_identities_seen_at_least_once_clearly():
            ImageGT(np.zeros((2, 4)), np.array([1, 2]), np.array([False, False]), np.array([9, 10]))]
     # 7 counted once; 8 only ever difficult; -1 has no identity; 9 and 10 once each
     assert distinct_organisms(gts, 3).tolist() == [1, 1, 1]
+
+
+def test_map50_all_scores_the_difficult_boxes_that_map50_ignores(tmp_path):
+    """Two classes, one image: class a's difficult box is missed, class b's is found. Ignored (VOC):
+    both classes are perfect. Scored: a finds 1 of 2 (AP 0.5), b 2 of 2 (AP 1)."""
+    import json
+
+    from services.detector.evaluate import summarize, write_report
+
+    gt = ImageGT(np.array([[0, 0, 20, 20], [40, 40, 48, 48], [100, 100, 130, 130], [200, 200, 230, 230]], float),
+                 np.array([0, 0, 1, 1]), np.array([False, True, False, True]))
+    det = ImageDet(np.array([[0, 0, 20, 20], [100, 100, 130, 130], [200, 200, 230, 230]], float),
+                   np.array([0.9, 0.8, 0.7]), np.array([0, 1, 1]))
+    result = summarize([gt], [det], ["a", "b"])
+    assert result["map50"] == 1.0 and result["iou"]["0.5"]["AP"] == {"a": 1.0, "b": 1.0}
+    assert result["map50_all"] == pytest.approx(0.75)
+    assert result["iou_all"]["0.5"]["AP"] == {"a": pytest.approx(0.5), "b": 1.0}
+    assert result["iou_all"]["0.5"]["n_gt"] == {"a": 2, "b": 2} and result["iou"]["0.5"]["n_gt"] == {"a": 1, "b": 1}
+    # per size: a's boxes are small (400 and 64 px^2), b's medium (900)
+    assert result["iou"]["0.5"]["size"]["small"] == 1.0
+    assert result["iou_all"]["0.5"]["size"]["small"] == pytest.approx(0.5)
+    assert result["iou"]["0.5"]["size"]["medium"] == result["iou_all"]["0.5"]["size"]["medium"] == 1.0
+    assert result["boxes"] == {"total": 4, "difficult": 2}
+    write_report(tmp_path, result, "hand-made")
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["map50"] == 1.0 and saved["map50_all"] == pytest.approx(0.75)
+    assert saved["iou_all"]["0.5"]["AP"]["a"] == pytest.approx(0.5)
+    report = (tmp_path / "report.md").read_text()
+    assert "map50_all 75.00" in report and "hand-made, difficult scored | 75.00" in report
