@@ -65,6 +65,21 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _difficult_sheet(args: argparse.Namespace) -> int:
+    from services.detector.data import DatasetError
+    from services.detector.difficult_sheet import write_sheet
+
+    try:
+        out, rows = write_sheet(Path(args.data), Path(args.out), args.per_row)
+    except (DatasetError, OSError) as exc:
+        print(f"detector difficult-sheet: {exc}", file=sys.stderr)
+        return 2
+    for row in rows:
+        print(f"{row.title}: {len(row.examples)} examples")
+    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} kB)")
+    return 0
+
+
 def _dataset(args: argparse.Namespace) -> int:
     """The synthetic set comes from the simulator's own export (`trepang sim dataset`)."""
     from shared.cli import main as trepang
@@ -91,7 +106,7 @@ def register(sub) -> None:
         description="The organism detector of paper 002: R-FCN, improved R-FCN (deformable conv, deformable "
                     "PS-RoI pooling, 64^2..512^2 anchors) and the real-time CenterNet default. "
                     "See docs/detector.md.")
-    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,export,dataset}", required=True)
+    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,export,dataset,difficult-sheet}", required=True)
 
     tr = inner.add_parser("train", help="train a detector from a config (progress bar, periodic eval, resume)",
                           description="Train on a PASCAL VOC folder. Checkpoints (last.pt, best.pt) carry their "
@@ -121,6 +136,15 @@ def register(sub) -> None:
     ex.add_argument("--out", required=True, help="output .pt")
     ex.add_argument("--float32", action="store_true", help="keep float32 weights")
     ex.set_defaults(func=_export)
+
+    sh = inner.add_parser("difficult-sheet", help="contact sheet of boxes just either side of the difficult line",
+                          description="Crops of organisms just under and just over the `difficult` line (size "
+                                      "and rendered contrast), each labelled with its size and contrast, from a "
+                                      "`trepang sim dataset` folder: for judging the criterion by eye.")
+    sh.add_argument("--data", required=True, type=Path, help="VOC folder written by `trepang sim dataset`")
+    sh.add_argument("--out", required=True, type=Path, help="the sheet (.jpg)")
+    sh.add_argument("--per-row", type=int, default=8, help="examples per row (default 8)")
+    sh.set_defaults(func=_difficult_sheet)
 
     ds = inner.add_parser("dataset", help="make the synthetic VOC set with the simulator (`trepang sim dataset`)",
                           description="Render the synthetic training set with the simulator's export.")
