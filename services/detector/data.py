@@ -227,6 +227,10 @@ class VOCDataset:
     seed: int = 0
     skipped: collections.Counter = field(default_factory=collections.Counter)
     colour_jitter: bool = True     # False: the training pipeline jitters after downscaling
+    # With augmentation: train on the difficult boxes too (as positives) instead of leaving them out.
+    # Left out they are not ignored but background for a heatmap model, which then learns to stay
+    # silent on small and faint organisms: what `map50_all` scores.
+    train_difficult: bool = False
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -259,9 +263,9 @@ class VOCDataset:
         image = load_rgb(self.image_path(index))
         boxes, labels, difficult = ann.boxes, ann.labels, ann.difficult
         if self.augment_cfg is not None:
-            # Difficult objects are not trained on (VOC convention); dropping them first
-            # keeps the augmentation's box bookkeeping simple.
-            keep = ~difficult
+            # Difficult objects are not trained on (VOC convention) unless train_difficult; dropping
+            # them first keeps the augmentation's box bookkeeping simple.
+            keep = np.ones(len(difficult), bool) if self.train_difficult else ~difficult
             image, boxes, labels = augment(image, boxes[keep], labels[keep], self.augment_cfg, self._rng,
                                            self.colour_jitter)
             difficult = np.zeros(len(boxes), bool)

@@ -69,6 +69,7 @@ class TrainConfig:
     eval_limit: int = 200              # validation images per periodic evaluation
     max_minutes: float = 0.0           # 0 = no limit; the cosine schedule then runs on elapsed time
     train_limit: int = 0               # use only the first N training images (0 = all)
+    train_difficult: bool = False      # train on `difficult` boxes too (VOCDataset.train_difficult)
     train_crop: list[int] | None = None  # [w, h]: train on random crops of the scaled frames (objects keep
                                          # their test-time scale; far cheaper steps on a CPU)
     workers: int = 0
@@ -358,7 +359,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     if not cfg.data:
         raise ValueError("no training data: give --data VOC_DIR (make one with `trepang detector dataset`)")
     augment_cfg = AugmentConfig(**cfg.augment)
-    train_voc = VOCDataset(Path(cfg.data), cfg.train_split, tuple(model_cfg.classes), augment_cfg, cfg.seed)
+    train_voc = VOCDataset(Path(cfg.data), cfg.train_split, tuple(model_cfg.classes), augment_cfg, cfg.seed,
+                           train_difficult=cfg.train_difficult)
     if cfg.train_limit and len(train_voc) > cfg.train_limit:
         train_voc.ids = train_voc.ids[: cfg.train_limit]
         train_voc.annotations = train_voc.annotations[: cfg.train_limit]
@@ -485,6 +487,7 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
             record["val_mAP50"] = last_eval["iou"]["0.5"]["mAP"]
             record["val_mAP70"] = last_eval["iou"]["0.7"]["mAP"]
             record["val_small50"] = last_eval["iou"]["0.5"]["size"]["small"]
+            record["val_mAP50_all"] = last_eval["map50_all"]      # difficult boxes scored too
             m = record["val_mAP50"]
             if not math.isnan(m) and m > best:
                 best = m
@@ -493,7 +496,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
             else:
                 history.append(record)
             tqdm.write(f"epoch {epoch + 1}: loss {record.get('loss_total', 0):.3f}  val mAP@0.5 "
-                       f"{record['val_mAP50']:.3f}  mAP@0.7 {record['val_mAP70']:.3f}  (best {best:.3f})",
+                       f"{record['val_mAP50']:.3f}  mAP@0.7 {record['val_mAP70']:.3f}  all {record['val_mAP50_all']:.3f}  "
+                       f"(best {best:.3f})",
                        file=sys.stderr)
         else:
             history.append(record)

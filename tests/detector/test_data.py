@@ -2,6 +2,7 @@
 
 import random
 
+import cv2
 import numpy as np
 import pytest
 
@@ -76,3 +77,23 @@ def test_augmentation_keeps_boxes_inside_and_matching():
             x0, y0, x1, y1 = b[0].astype(int)
             inside = out[y0 + 2:y1 - 2, x0 + 2:x1 - 2].mean()
             assert inside > out.mean()
+
+
+def test_difficult_boxes_are_left_out_of_training_unless_asked_for(tmp_path):
+    from services.detector.data import AugmentConfig, VOCDataset
+
+    root = tmp_path / "voc"
+    (root / "ImageSets" / "Main").mkdir(parents=True)
+    (root / "JPEGImages").mkdir()
+    (root / "Annotations").mkdir()
+    cv2.imwrite(str(root / "JPEGImages" / "a.jpg"), np.full((64, 64, 3), 90, np.uint8))
+    objects = "".join(f"<object><name>scallop</name><difficult>{d}</difficult><bndbox><xmin>{x}</xmin><ymin>10</ymin>"
+                      f"<xmax>{x + 19}</xmax><ymax>29</ymax></bndbox></object>" for d, x in ((0, 5), (1, 35)))
+    (root / "Annotations" / "a.xml").write_text(f"<annotation><filename>a.jpg</filename><size><width>64</width>"
+                                                f"<height>64</height></size>{objects}</annotation>")
+    (root / "ImageSets" / "Main" / "train.txt").write_text("a\n")
+    plain = AugmentConfig(brightness=0, contrast=0, gamma=0, crop_prob=0, hflip=False)
+    assert len(VOCDataset(root, "train", augment_cfg=plain)[0].boxes) == 1
+    kept = VOCDataset(root, "train", augment_cfg=plain, train_difficult=True)[0]
+    assert len(kept.boxes) == 2 and not kept.difficult.any()
+    assert VOCDataset(root, "train")[0].difficult.tolist() == [False, True]    # evaluation keeps the flag

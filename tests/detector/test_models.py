@@ -140,3 +140,51 @@ def test_faster_rcnn_reference_trains_and_answers_in_the_common_format(tmp_path)
     assert set(out) == {"boxes", "scores", "labels"}
     assert out["boxes"].shape[1] == 4 and (out["labels"] >= 0).all() and (out["labels"] < 3).all()
     assert (out["boxes"][:, 2] <= 160.5).all() and (out["boxes"][:, 3] <= 128.5).all()   # not rescaled
+
+
+@pytest.mark.parametrize("stride", [4, 2])
+def test_centernet_heads_at_stride_4_or_2_decode_their_own_targets(stride):
+    """Targets encoded at the head's stride and fed back as perfect predictions decode to the same
+    boxes, at stride 4 and at the stride-2 head for small organisms (a 6x9 px urchin)."""
+    from services.detector.models.centernet import CenterNet
+
+    model = CenterNet(3, (8, 8, 8, 8), head_channels=8, head_stride=stride, score_threshold=0.5).eval()
+    images = torch.zeros(1, 3, 64, 96)
+    heat_logits, size, offset = model.heatmap(model.features(images)), None, None
+    assert heat_logits.shape[-2:] == (64 // stride, 96 // stride)
+    boxes = torch.tensor([[10.0, 20.0, 16.0, 29.0], [40.0, 8.0, 80.0, 30.0]])
+    heat, batch_i, index, size_t, offset_t = model.encode_targets([{"boxes": boxes, "labels": torch.tensor([1, 0])}],
+                                                                  heat_logits.shape[-2:], torch.device("cpu"))
+    h, w = heat.shape[-2:]
+    size = torch.zeros(1, 2, h * w)
+    offset = torch.zeros(1, 2, h * w)
+    size[0, :, index] = size_t.T
+    offset[0, :, index] = offset_t.T
+    logits = torch.where(heat >= 1.0, torch.tensor(8.0), torch.tensor(-8.0))
+    out = model.decode(logits, size.reshape(1, 2, h, w), offset.reshape(1, 2, h, w))[0]
+    order = torch.argsort(out["labels"], descending=True)
+    assert out["labels"][order].tolist() == [1, 0]
+    assert torch.allclose(out["boxes"][order], boxes, atol=1e-4)
+
+
+def test_stride_2_head_grows_from_a_stride_4_model_and_starts_from_its_features():
+    """`lat0` is the only new weight and starts at zero: the stride-2 features are the stride-4
+    model's, upsampled, until training opens it."""
+    from services.detector.train import _added_branches
+
+    cfg4 = ModelConfig(arch="centernet", input_scale=1.0, widths=[8, 8, 16, 16], head_channels=8)
+    m4 = build_model(cfg4).eval()
+    m2 = build_model(ModelConfig(**{**cfg4.to_dict(), "head_stride": 2})).eval()
+    result = m2.load_state_dict(m4.state_dict(), strict=False)
+    assert sorted(result.missing_keys) == ["lat0.0.bias", "lat0.0.weight"] and not result.unexpected_keys
+    assert _added_branches(m2, list(result.missing_keys)) == ["lat0."]
+    x = torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        c1 = m4.backbone(x)[0]
+        p4 = m4.lat3(m4.backbone(x)[2])
+        p4 = F.interpolate(p4, size=m4.backbone(x)[1].shape[-2:]) + m4.lat2(m4.backbone(x)[1])
+        p4 = F.interpolate(p4, size=c1.shape[-2:]) + m4.lat1(c1)
+        up = F.interpolate(p4, scale_factor=2)
+        assert torch.allclose(m2.features(x), m2.smooth(up), atol=1e-5)
+    with pytest.raises(ValueError, match="head_stride"):
+        build_model(ModelConfig(**{**cfg4.to_dict(), "head_stride": 8}))

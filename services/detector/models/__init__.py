@@ -38,6 +38,7 @@ class ModelConfig:
     blocks: list[int] = field(default_factory=lambda: [1, 1, 1])           # CenterNet residual blocks per stage
     head_channels: int = 64
     box_head_channels: int = 0         # CenterNet: a 3x3 box branch of this width (0: the 1x1 heads alone)
+    head_stride: int = 4               # CenterNet: output stride of the heads, 4 or 2 (small objects)
     score_threshold: float = 0.05
     max_detections: int = 100
     anchor_sizes: list[int] | None = None   # R-FCN: None = the arch's (128..512 plain, 64..512 improved)
@@ -97,7 +98,7 @@ def build_model(cfg: ModelConfig) -> nn.Module:
         from services.detector.models.centernet import CenterNet
 
         return CenterNet(n, tuple(cfg.widths), cfg.head_channels, cfg.score_threshold, cfg.max_detections,
-                         tuple(cfg.blocks), cfg.box_head_channels)
+                         tuple(cfg.blocks), cfg.box_head_channels, cfg.head_stride)
     if cfg.arch in ("rfcn", "rfcn_improved"):
         from services.detector.models.rfcn import IMPROVED_ANCHORS, PLAIN_ANCHORS, RFCN
 

@@ -14,6 +14,13 @@ per output cell,
   a 10-pixel urchin as the big error it is, and converges faster on small sets;
 * the sub-cell centre offset (L1).
 
+The head runs at stride 4 (CenterNet's) or, with ``head_stride=2``, at stride 2: the
+top-down path goes one level further, adding the stem's features through ``lat0``. A
+10 px urchin is 2.5 cells at stride 4 and 5 at stride 2, so its peak and box are no
+longer squeezed into one or two cells (the small, difficult boxes ``map50_all``
+scores). It costs the head's convolutions 4x; ``lat0`` starts at zero, so a stride-4
+checkpoint grown into it with ``train --init`` starts from its own features, upsampled.
+
 Decoding keeps 3x3 local maxima of the heatmap (the network's NMS), the top
 ``max_detections`` of them above ``score_threshold``, then a class-wise box NMS at
 IoU ``nms_iou`` (0.5): an elongated sea cucumber lying diagonally can raise
@@ -80,12 +87,13 @@ def gaussian_radius(height: float, width: float, min_overlap: float = 0.7) -> fl
 
 
 class CenterNet(nn.Module):
-    stride = 4
-
     def __init__(self, num_classes: int, widths: tuple[int, int, int, int] = (24, 48, 96, 160),
                  head_channels: int = 64, score_threshold: float = 0.05, max_detections: int = 100,
-                 blocks: tuple[int, int, int] = (1, 1, 1), box_head_channels: int = 0) -> None:
+                 blocks: tuple[int, int, int] = (1, 1, 1), box_head_channels: int = 0, head_stride: int = 4) -> None:
         super().__init__()
+        if head_stride not in (2, 4):
+            raise ValueError(f"head_stride must be 2 or 4, not {head_stride}")
+        self.stride = head_stride
         self.num_classes = num_classes
         self.score_threshold = score_threshold
         self.max_detections = max_detections
@@ -96,6 +104,12 @@ class CenterNet(nn.Module):
         self.lat3 = nn.Conv2d(w3, h, 1)
         self.lat2 = nn.Conv2d(w2, h, 1)
         self.lat1 = nn.Conv2d(w1, h, 1)
+        # stride-2 head: the stem's features join the top-down path (zero at first: see the docstring)
+        self.lat0 = None
+        if head_stride == 2:
+            self.lat0 = nn.Sequential(nn.Conv2d(widths[0], h, 1))
+            nn.init.zeros_(self.lat0[-1].weight)
+            nn.init.zeros_(self.lat0[-1].bias)
         self.smooth = conv_bn(h, h)
         self.heatmap = nn.Sequential(conv_bn(h, h), nn.Conv2d(h, num_classes, 1))
         # size and offset read the shared stride-4 features through a 1x1 conv (cheaper than
@@ -120,13 +134,21 @@ class CenterNet(nn.Module):
         branches = {f"{name}.body": m.body for name, m in self.named_modules() if isinstance(m, Residual)}
         if self.box_branch is not None:
             branches["box_branch"] = self.box_branch
+        if self.lat0 is not None:
+            branches["lat0"] = self.lat0
         return branches
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
-        c1, c2, c3 = self.backbone(images)
+        bb = self.backbone
+        c0 = bb.stem(images)
+        c1 = bb.stage1(c0)
+        c2 = bb.stage2(c1)
+        c3 = bb.stage3(c2)
         p = self.lat3(c3)
         p = F.interpolate(p, size=c2.shape[-2:], mode="nearest") + self.lat2(c2)
         p = F.interpolate(p, size=c1.shape[-2:], mode="nearest") + self.lat1(c1)
+        if self.lat0 is not None:
+            p = F.interpolate(p, size=c0.shape[-2:], mode="nearest") + self.lat0(c0)
         return self.smooth(p)
 
     def forward(self, images: torch.Tensor, targets: list[dict] | None = None):
