@@ -80,6 +80,24 @@ def _difficult_sheet(args: argparse.Namespace) -> int:
     return 0
 
 
+def _curve(args: argparse.Namespace) -> int:
+    from services.detector.curves import plot_learning_curve, read_log
+
+    try:
+        runs = [(Path(log).parent.name, read_log(Path(log)), args.step_offset) for log in args.log]
+        points = json.loads(Path(args.points).read_text()) if args.points else []
+        out = plot_learning_curve(runs, Path(args.out), points)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(f"detector curve: {exc}", file=sys.stderr)
+        return 2
+    for name, records, offset in runs:
+        for r in records:
+            print(f"{name} step {r['step'] + offset}: val map50 {r['val_mAP50']:.4f}"
+                  + (f", map50_all {r['val_mAP50_all']:.4f}" if r.get("val_mAP50_all") is not None else ""))
+    print(f"wrote {out}")
+    return 0
+
+
 def _dataset(args: argparse.Namespace) -> int:
     """The synthetic set comes from the simulator's own export (`trepang sim dataset`)."""
     from shared.cli import main as trepang
@@ -106,7 +124,7 @@ def register(sub) -> None:
         description="The organism detector of paper 002: R-FCN, improved R-FCN (deformable conv, deformable "
                     "PS-RoI pooling, 64^2..512^2 anchors) and the real-time CenterNet default. "
                     "See docs/detector.md.")
-    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,export,dataset,difficult-sheet}", required=True)
+    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,export,dataset,difficult-sheet,curve}", required=True)
 
     tr = inner.add_parser("train", help="train a detector from a config (progress bar, periodic eval, resume)",
                           description="Train on a PASCAL VOC folder. Checkpoints (last.pt, best.pt) carry their "
@@ -145,6 +163,17 @@ def register(sub) -> None:
     sh.add_argument("--out", required=True, type=Path, help="the sheet (.jpg)")
     sh.add_argument("--per-row", type=int, default=8, help="examples per row (default 8)")
     sh.set_defaults(func=_difficult_sheet)
+
+    cu = inner.add_parser("curve", help="learning curve (validation map50 / map50_all) of training logs",
+                          description="Plot validation map50 (and map50_all) against steps from log.jsonl files "
+                                      "(`train` also writes learning_curve.png itself).")
+    cu.add_argument("--log", action="append", required=True, help="a run's log.jsonl (repeatable)")
+    cu.add_argument("--out", required=True, type=Path, help="the plot (.png)")
+    cu.add_argument("--step-offset", type=int, default=0,
+                    help="add to the logs' steps (the step of the checkpoint a run started from)")
+    cu.add_argument("--points", type=Path, help='JSON list of measured points: [{"label", "step", "map50", '
+                                                '"map50_all"?}] (earlier runs without logs)')
+    cu.set_defaults(func=_curve)
 
     ds = inner.add_parser("dataset", help="make the synthetic VOC set with the simulator (`trepang sim dataset`)",
                           description="Render the synthetic training set with the simulator's export.")

@@ -509,12 +509,24 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
             break
     if log_file is not None:
         log_file.close()
+        _write_learning_curve(out)
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
     return {"best_mAP50": best, "epochs_done": epoch + 1 if cfg.epochs else 0, "steps": step,
             "minutes": (time.monotonic() - t0) / 60, "stopped_by_time": stopped_early,
             "best": str(out / "best.pt"), "last": str(out / "last.pt"), "history": history}
+
+
+def _write_learning_curve(out: Path) -> None:
+    """learning_curve.png from the run's log.jsonl (all of it: a resumed run's too). A plot that
+    fails is a warning, never a failed training."""
+    from services.detector.curves import plot_learning_curve, read_log
+
+    try:
+        plot_learning_curve([(out.name, read_log(out / "log.jsonl"), 0)], out / "learning_curve.png")
+    except Exception as exc:  # matplotlib missing or broken: the checkpoints are what matter
+        print(f"train: no learning_curve.png: {type(exc).__name__}: {exc}", file=sys.stderr)
 
 
 def from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:

@@ -1,6 +1,7 @@
 """The training recipe: a small model overfits 10 images, checkpoints carry what they need, resume works."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -230,3 +231,23 @@ def test_training_with_a_weight_average_ships_the_average_and_resumes_both(tiny_
     cfg.epochs = 3
     train(model, cfg, resume=tmp_path / "last.pt", progress=False)
     assert load_checkpoint(tmp_path / "last.pt")["ema_updates"] == 6
+
+
+def test_training_writes_its_learning_curve_and_the_curve_command_draws_runs(tiny_run, tmp_path):
+    import json as _json
+
+    from services.detector.curves import read_log
+    from shared.cli import main as trepang
+
+    run = Path(tiny_run["best"]).parent
+    assert (run / "learning_curve.png").stat().st_size > 1000
+    records = read_log(run / "log.jsonl")
+    assert records and all("val_mAP50_all" in r for r in records)
+    points = tmp_path / "points.json"
+    points.write_text(_json.dumps([{"label": "earlier", "step": 0, "map50": 0.2},
+                                   {"label": "earlier", "step": 10, "map50": 0.4, "map50_all": 0.3}]))
+    out = tmp_path / "curve.png"
+    assert trepang(["detector", "curve", "--log", str(run / "log.jsonl"), "--points", str(points),
+                    "--step-offset", "10", "--out", str(out)]) == 0
+    assert out.stat().st_size > 1000
+    assert trepang(["detector", "curve", "--log", str(tmp_path / "missing.jsonl"), "--out", str(out)]) == 2
