@@ -251,3 +251,27 @@ def test_training_writes_its_learning_curve_and_the_curve_command_draws_runs(tin
                     "--step-offset", "10", "--out", str(out)]) == 0
     assert out.stat().st_size > 1000
     assert trepang(["detector", "curve", "--log", str(tmp_path / "missing.jsonl"), "--out", str(out)]) == 2
+
+
+def test_every_shipped_config_loads_and_the_gpu_stride_2_recipe_runs_end_to_end(tiny_voc, tmp_path):
+    """The configs in services/detector/configs/ parse and build; the stride-2 GPU recipe trains
+    (here two epochs of the tiny set on the CPU, its batch and crop shrunk to fit) and writes
+    best.pt and its learning curve."""
+    from services.detector.models import build_model
+    from services.detector.train import load_config
+
+    configs = sorted((Path(__file__).resolve().parents[2] / "services/detector/configs").glob("*.toml"))
+    assert any(p.name == "realtime_stride2_gpu.toml" for p in configs)
+    for path in configs:
+        model_cfg, _ = load_config(path)
+        if model_cfg.arch == "centernet":
+            build_model(model_cfg)
+    model_cfg, cfg = load_config(configs[[p.name for p in configs].index("realtime_stride2_gpu.toml")])
+    assert model_cfg.head_stride == 2 and cfg.train_difficult and cfg.device == "auto"
+    cfg.data, cfg.out = str(tiny_voc), str(tmp_path / "stride2")
+    cfg.epochs, cfg.batch_size, cfg.workers, cfg.threads, cfg.eval_every = 2, 5, 0, 1, 1
+    cfg.train_crop, cfg.warmup_steps, cfg.max_minutes = [128, 96], 2, 0
+    summary = train(model_cfg, cfg, progress=False)
+    assert summary["steps"] == 4
+    assert (tmp_path / "stride2" / "best.pt").exists() and (tmp_path / "stride2" / "learning_curve.png").exists()
+    assert load_checkpoint(tmp_path / "stride2" / "best.pt")["model"]["head_stride"] == 2
