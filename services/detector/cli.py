@@ -84,9 +84,13 @@ def _curve(args: argparse.Namespace) -> int:
     from services.detector.curves import plot_learning_curve, read_log
 
     try:
-        runs = [(Path(log).parent.name, read_log(Path(log)), args.step_offset) for log in args.log]
+        labels = list(args.label or [])
+        if len(labels) > len(args.log):
+            raise ValueError(f"{len(labels)} --label for {len(args.log)} --log")
+        labels += [Path(log).parent.name for log in args.log[len(labels):]]
+        runs = [(label, read_log(Path(log)), args.step_offset) for label, log in zip(labels, args.log)]
         points = json.loads(Path(args.points).read_text()) if args.points else []
-        out = plot_learning_curve(runs, Path(args.out), points)
+        out = plot_learning_curve(runs, Path(args.out), points, targets=args.target or ())
     except (OSError, ValueError, KeyError, TypeError) as exc:
         print(f"detector curve: {exc}", file=sys.stderr)
         return 2
@@ -168,7 +172,9 @@ def register(sub) -> None:
                           description="Plot validation map50 (and map50_all) against steps from log.jsonl files "
                                       "(`train` also writes learning_curve.png itself).")
     cu.add_argument("--log", action="append", required=True, help="a run's log.jsonl (repeatable)")
+    cu.add_argument("--label", action="append", help="a name for each --log, in order (default: its folder)")
     cu.add_argument("--out", required=True, type=Path, help="the plot (.png)")
+    cu.add_argument("--target", type=float, action="append", help="draw a target level (repeatable)")
     cu.add_argument("--step-offset", type=int, default=0,
                     help="add to the logs' steps (the step of the checkpoint a run started from)")
     cu.add_argument("--points", type=Path, help='JSON list of measured points: [{"label", "step", "map50", '

@@ -29,9 +29,9 @@ def read_log(path: Path) -> list[dict]:
 
 
 def plot_learning_curve(runs: Sequence[tuple[str, list[dict], int]], out: Path, points: Sequence[dict] = (),
-                        title: str = "validation mAP@0.5") -> Path:
+                        title: str = "mAP@0.5 against training steps", targets: Sequence[float] = ()) -> Path:
     """``runs``: (label, validation records, step offset). Solid: map50 (difficult ignored);
-    dashed: map50_all (difficult scored), where the records have it."""
+    dashed: map50_all (difficult scored), where the records have it. ``targets``: grey lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -47,7 +47,7 @@ def plot_learning_curve(runs: Sequence[tuple[str, list[dict], int]], out: Path, 
             ax.plot(steps, [r.get("val_mAP50_all", float("nan")) for r in records], ls="--", marker=".",
                     color=line.get_color(), label=f"{label}: map50_all")
     groups: dict[str, list[dict]] = {}
-    for p in points:
+    for p in sorted(points, key=lambda p: p["step"]):
         groups.setdefault(p["label"], []).append(p)
     markers = iter("osD^v<>")
     for label, pts in groups.items():
@@ -58,6 +58,9 @@ def plot_learning_curve(runs: Sequence[tuple[str, list[dict], int]], out: Path, 
         if alls:
             ax.plot([p["step"] for p in alls], [p["map50_all"] for p in alls], ls="none", marker=marker,
                     mfc="none", color=line.get_color(), label=f"{label}: map50_all")
+    for target in targets:
+        ax.axhline(target, color="0.5", lw=0.8, ls="--")
+        ax.text(ax.get_xlim()[0], target + 0.01, f"target {target:g}", fontsize=7, color="0.4")
     ax.set_xlabel("training steps (batches of 16)")
     ax.set_ylabel("mAP@0.5")
     ax.set_ylim(0, 1)
