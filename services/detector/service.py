@@ -108,7 +108,7 @@ def check_crop(crop: BoundingBox, image_shape: tuple[int, ...], frame_size: tupl
         raise CropRequestError(f"crop JPEG is {cols}x{rows} px but its box is {w:g}x{h:g}")
 
 
-@dataclass
+@dataclass(eq=False)          # compared by identity (it holds an image array)
 class _CropJob:
     request: DetectRequest
     image: np.ndarray
@@ -245,6 +245,9 @@ class DetectorService(Service):
             self._crops.append(job)
             self._cond.notify()
         if not job.done.wait(self.settings.crop_timeout_s):
+            with self._cond:          # nobody waits for it any more: do not spend an inference on it
+                if job in self._crops:
+                    self._crops.remove(job)
             self.counts["crops_timed_out"] += 1
             raise TimeoutError(f"crop not processed within {self.settings.crop_timeout_s:.1f} s")
         if job.error:
