@@ -185,7 +185,13 @@ def test_processes_share_the_stream_no_frame_twice_none_lost(spawn, make_bus, ti
     count = 5 * processes
     frames = _frames(tiny_voc, count)
     _publish(pub, frames, hz=6)
-    wait_until(lambda: len(watch.detections) >= count, 30, message=f"{count} detections")
+    try:
+        wait_until(lambda: len(watch.detections) >= count, 30, message=f"{count} detections")
+    except AssertionError as exc:
+        seen = sorted(d.image_seq for d in watch.detections)
+        detail = {i: {k: s.detail.get(k) for k in ("received", "processed", "not_mine", "dropped_stale", "members")}
+                  for i, s in watch.stats.items()}
+        raise AssertionError(f"{exc}; detections of seqs {seen}; detector stats {detail}") from None
     time.sleep(0.5)
     seqs = [d.image_seq for d in watch.detections]
     assert sorted(seqs) == list(range(count)), "a frame was processed twice or not at all"
