@@ -134,8 +134,8 @@ def _headline(result: dict) -> list[str]:
     boxes = result.get("boxes", {})
     return [f"**map50 {_fmt(result['map50'])}** (difficult boxes ignored, as VOC), **map50_all "
             f"{_fmt(result['map50_all'])}** (difficult boxes scored too); {boxes.get('difficult', 0)} of "
-            f"{boxes.get('total', 0)} boxes are difficult (under 10 px on the shorter side, or rendered with too "
-            "little contrast: see `trepang detector difficult-sheet`).", ""]
+            f"{boxes.get('total', 0)} boxes are difficult (in the simulator's export: under 10 px on the shorter "
+            "side, or rendered with too little contrast; `trepang detector difficult-sheet` shows the line).", ""]
 
 
 def write_report(out_dir: Path, result: dict, name: str, dataset: VOCDataset | None = None,
