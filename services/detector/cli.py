@@ -36,6 +36,8 @@ def _eval(args: argparse.Namespace) -> int:
         print(f"detector eval: {exc}", file=sys.stderr)
         return 2
     print(markdown_tables(result, result["arch"]))
+    print(f"map50 {result['map50']:.4f} (difficult ignored), map50_all {result['map50_all']:.4f} (difficult scored; "
+          f"{result['boxes']['difficult']} of {result['boxes']['total']} boxes difficult)")
     print(f"counting error (eq. 24, boxes per frame): {result['counting']['error']:.4f}")
     online = result.get("counting_online")
     if online:
@@ -60,6 +62,43 @@ def _export(args: argparse.Namespace) -> int:
     save_checkpoint(Path(args.out), model, cfg, keep, half=not args.float32)
     size = Path(args.out).stat().st_size / 2**20
     print(f"wrote {args.out} ({size:.1f} MiB, {cfg.arch}, classes {cfg.classes})")
+    return 0
+
+
+def _difficult_sheet(args: argparse.Namespace) -> int:
+    from services.detector.data import DatasetError
+    from services.detector.difficult_sheet import write_sheet
+
+    try:
+        out, rows = write_sheet(Path(args.data), Path(args.out), args.per_row)
+    except (DatasetError, OSError) as exc:
+        print(f"detector difficult-sheet: {exc}", file=sys.stderr)
+        return 2
+    for row in rows:
+        print(f"{row.title}: {len(row.examples)} examples")
+    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} kB)")
+    return 0
+
+
+def _curve(args: argparse.Namespace) -> int:
+    from services.detector.curves import plot_learning_curve, read_log
+
+    try:
+        labels = list(args.label or [])
+        if len(labels) > len(args.log):
+            raise ValueError(f"{len(labels)} --label for {len(args.log)} --log")
+        labels += [Path(log).parent.name for log in args.log[len(labels):]]
+        runs = [(label, read_log(Path(log)), args.step_offset) for label, log in zip(labels, args.log)]
+        points = json.loads(Path(args.points).read_text()) if args.points else []
+        out = plot_learning_curve(runs, Path(args.out), points, targets=args.target or ())
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(f"detector curve: {exc}", file=sys.stderr)
+        return 2
+    for name, records, offset in runs:
+        for r in records:
+            print(f"{name} step {r['step'] + offset}: val map50 {r['val_mAP50']:.4f}"
+                  + (f", map50_all {r['val_mAP50_all']:.4f}" if r.get("val_mAP50_all") is not None else ""))
+    print(f"wrote {out}")
     return 0
 
 
@@ -89,7 +128,7 @@ def register(sub) -> None:
         description="The organism detector of paper 002: R-FCN, improved R-FCN (deformable conv, deformable "
                     "PS-RoI pooling, 64^2..512^2 anchors) and the real-time CenterNet default. "
                     "See docs/detector.md.")
-    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,export,dataset}", required=True)
+    inner = parser.add_subparsers(dest="detector_command", metavar="{train,eval,export,dataset,difficult-sheet,curve}", required=True)
 
     tr = inner.add_parser("train", help="train a detector from a config (progress bar, periodic eval, resume)",
                           description="Train on a PASCAL VOC folder. Checkpoints (last.pt, best.pt) carry their "
@@ -119,6 +158,28 @@ def register(sub) -> None:
     ex.add_argument("--out", required=True, help="output .pt")
     ex.add_argument("--float32", action="store_true", help="keep float32 weights")
     ex.set_defaults(func=_export)
+
+    sh = inner.add_parser("difficult-sheet", help="contact sheet of boxes just either side of the difficult line",
+                          description="Crops of organisms just under and just over the `difficult` line (size "
+                                      "and rendered contrast), each labelled with its size and contrast, from a "
+                                      "`trepang sim dataset` folder: for judging the criterion by eye.")
+    sh.add_argument("--data", required=True, type=Path, help="VOC folder written by `trepang sim dataset`")
+    sh.add_argument("--out", required=True, type=Path, help="the sheet (.jpg)")
+    sh.add_argument("--per-row", type=int, default=8, help="examples per row (default 8)")
+    sh.set_defaults(func=_difficult_sheet)
+
+    cu = inner.add_parser("curve", help="learning curve (validation map50 / map50_all) of training logs",
+                          description="Plot validation map50 (and map50_all) against steps from log.jsonl files "
+                                      "(`train` also writes learning_curve.png itself).")
+    cu.add_argument("--log", action="append", required=True, help="a run's log.jsonl (repeatable)")
+    cu.add_argument("--label", action="append", help="a name for each --log, in order (default: its folder)")
+    cu.add_argument("--out", required=True, type=Path, help="the plot (.png)")
+    cu.add_argument("--target", type=float, action="append", help="draw a target level (repeatable)")
+    cu.add_argument("--step-offset", type=int, default=0,
+                    help="add to the logs' steps (the step of the checkpoint a run started from)")
+    cu.add_argument("--points", type=Path, help='JSON list of measured points: [{"label", "step", "map50", '
+                                                '"map50_all"?}] (earlier runs without logs)')
+    cu.set_defaults(func=_curve)
 
     ds = inner.add_parser("dataset", help="make the synthetic VOC set with the simulator (`trepang sim dataset`)",
                           description="Render the synthetic training set with the simulator's export.")

@@ -69,6 +69,7 @@ class TrainConfig:
     eval_limit: int = 200              # validation images per periodic evaluation
     max_minutes: float = 0.0           # 0 = no limit; the cosine schedule then runs on elapsed time
     train_limit: int = 0               # use only the first N training images (0 = all)
+    train_difficult: bool = False      # train on `difficult` boxes too (VOCDataset.train_difficult)
     train_crop: list[int] | None = None  # [w, h]: train on random crops of the scaled frames (objects keep
                                          # their test-time scale; far cheaper steps on a CPU)
     workers: int = 0
@@ -358,7 +359,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
     if not cfg.data:
         raise ValueError("no training data: give --data VOC_DIR (make one with `trepang detector dataset`)")
     augment_cfg = AugmentConfig(**cfg.augment)
-    train_voc = VOCDataset(Path(cfg.data), cfg.train_split, tuple(model_cfg.classes), augment_cfg, cfg.seed)
+    train_voc = VOCDataset(Path(cfg.data), cfg.train_split, tuple(model_cfg.classes), augment_cfg, cfg.seed,
+                           train_difficult=cfg.train_difficult)
     if cfg.train_limit and len(train_voc) > cfg.train_limit:
         train_voc.ids = train_voc.ids[: cfg.train_limit]
         train_voc.annotations = train_voc.annotations[: cfg.train_limit]
@@ -485,6 +487,7 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
             record["val_mAP50"] = last_eval["iou"]["0.5"]["mAP"]
             record["val_mAP70"] = last_eval["iou"]["0.7"]["mAP"]
             record["val_small50"] = last_eval["iou"]["0.5"]["size"]["small"]
+            record["val_mAP50_all"] = last_eval["map50_all"]      # difficult boxes scored too
             m = record["val_mAP50"]
             if not math.isnan(m) and m > best:
                 best = m
@@ -493,7 +496,8 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
             else:
                 history.append(record)
             tqdm.write(f"epoch {epoch + 1}: loss {record.get('loss_total', 0):.3f}  val mAP@0.5 "
-                       f"{record['val_mAP50']:.3f}  mAP@0.7 {record['val_mAP70']:.3f}  (best {best:.3f})",
+                       f"{record['val_mAP50']:.3f}  mAP@0.7 {record['val_mAP70']:.3f}  all {record['val_mAP50_all']:.3f}  "
+                       f"(best {best:.3f})",
                        file=sys.stderr)
         else:
             history.append(record)
@@ -505,12 +509,24 @@ def train(model_cfg: ModelConfig, cfg: TrainConfig, resume: Path | None = None, 
             break
     if log_file is not None:
         log_file.close()
+        _write_learning_curve(out)
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
     return {"best_mAP50": best, "epochs_done": epoch + 1 if cfg.epochs else 0, "steps": step,
             "minutes": (time.monotonic() - t0) / 60, "stopped_by_time": stopped_early,
             "best": str(out / "best.pt"), "last": str(out / "last.pt"), "history": history}
+
+
+def _write_learning_curve(out: Path) -> None:
+    """learning_curve.png from the run's log.jsonl (all of it: a resumed run's too). A plot that
+    fails is a warning, never a failed training."""
+    from services.detector.curves import plot_learning_curve, read_log
+
+    try:
+        plot_learning_curve([(out.name, read_log(out / "log.jsonl"), 0)], out / "learning_curve.png")
+    except Exception as exc:  # matplotlib missing or broken: the checkpoints are what matter
+        print(f"train: no learning_curve.png: {type(exc).__name__}: {exc}", file=sys.stderr)
 
 
 def from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:
