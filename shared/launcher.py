@@ -13,6 +13,13 @@ control loops keep their rate in simulated time; their timeouts and dt already c
 the vehicle clock (DESIGN.md "Clocks"). Where the CPU cannot keep up the simulator runs
 slower than K and the stack with it: a run gets slower, never different.
 
+Lockstep: when it starts both the simulator and a detector, the launcher turns the
+simulator's lockstep on (``TREPANG_SIMULATOR_LOCKSTEP``): the simulated world never runs more
+than a fraction of a second ahead of the detector's answers to its frames, so a detector
+that cannot keep up (a loaded machine, a high ``--speedup``) slows the world down instead
+of feeding the servo stale detections. ``lockstep=False`` (``trepang up --no-lockstep``)
+leaves it off; a ``TREPANG_SIMULATOR_LOCKSTEP`` already in the environment is kept.
+
 Supervision: each service's :class:`~shared.registry.RestartPolicy` (backoff
 doubling from 0.5 s to 10 s, reset after 30 s of stable running). Children get
 PR_SET_PDEATHSIG so they die with the launcher even if it is killed with -9;
@@ -83,7 +90,7 @@ class Launcher:
     def __init__(self, specs: Iterable[ServiceSpec], router_endpoint: str | None = None,
                  start_router: bool = True, env: dict[str, str] | None = None,
                  output: IO[str] | None = None, vehicle: str = "rov1", quiet: bool = False,
-                 speedup: float | None = None) -> None:
+                 speedup: float | None = None, lockstep: bool | None = None) -> None:
         self.router_endpoint = router_endpoint or f"tcp/127.0.0.1:{7447}"
         self.start_router = start_router
         self.vehicle = vehicle
@@ -98,6 +105,8 @@ class Launcher:
         })
         if speedup is not None:
             self.env.update(speedup_env(speedup))
+        specs = list(specs)
+        self.env.update(lockstep_env([s.name for s in specs], lockstep, self.env))
         self.env.update(env or {})
         self.children: list[Child] = []
         if start_router:
@@ -252,6 +261,20 @@ def speedup_env(speedup: float) -> dict[str, str]:
     return {"TREPANG_SPEEDUP": str(speedup), "TREPANG_SIMULATOR_SPEEDUP": str(speedup)}
 
 
+LOCKSTEP_ENV = "TREPANG_SIMULATOR_LOCKSTEP"
+
+
+def lockstep_env(names: list[str], lockstep: bool | None, environ: dict[str, str]) -> dict[str, str]:
+    """The simulator's lockstep setting for a stack of the services ``names``: ``lockstep``
+    when given; else on when the stack has both the simulator and the detector, unless the
+    environment already says."""
+    if lockstep is not None:
+        return {LOCKSTEP_ENV: "true" if lockstep else "false"}
+    if LOCKSTEP_ENV in environ or not {"simulator", "detector"} <= set(names):
+        return {}
+    return {LOCKSTEP_ENV: "true"}
+
+
 def select(specs: dict[str, ServiceSpec], only: list[str] | None, without: list[str] | None) -> list[ServiceSpec]:
     for name in (only or []) + (without or []):
         if name not in specs:
@@ -281,11 +304,13 @@ def up(args) -> int:
     port = free_port() if args.router_port == 0 else args.router_port
     endpoint = args.router or f"tcp/127.0.0.1:{port}"
     launcher = Launcher(chosen, endpoint, start_router=args.router is None, vehicle=args.vehicle,
-                        quiet=args.quiet, speedup=args.speedup)
+                        quiet=args.quiet, speedup=args.speedup, lockstep=args.lockstep)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    launcher.say(f"[up] router {endpoint}; services: {', '.join(s.name for s in chosen) or '(none)'}")
+    launcher.say(f"[up] router {endpoint}; services: {', '.join(s.name for s in chosen) or '(none)'}"
+                 + ("; simulator in lockstep with the detector" if launcher.env.get(LOCKSTEP_ENV) == "true"
+                    and "simulator" in {s.name for s in chosen} else ""))
     launcher.start()
     try:
         while not stop.wait(args.status_interval):
@@ -298,6 +323,8 @@ def up(args) -> int:
 
 
 def add_parser(sub) -> None:
+    import argparse
+
     parser = sub.add_parser("up", help="start the stack as supervised processes on loopback",
                             description="Start the Zenoh router and the services, restart crashed ones with "
                                         "backoff, print each one's state, RSS and CPU; Ctrl-C stops everything.")
@@ -311,4 +338,7 @@ def add_parser(sub) -> None:
     parser.add_argument("--speedup", type=_speedup, metavar="K",
                         help="run the simulator and every service's loop K times faster than real time "
                              "(0: as fast as the CPU allows); timeouts count simulated seconds")
+    parser.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
+                        help="hold the simulated world to the detector's pace (default: on when both the "
+                             "simulator and a detector are started; --no-lockstep: off)")
     parser.set_defaults(func=up)

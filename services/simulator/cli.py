@@ -17,7 +17,8 @@ def _run_sim(args: argparse.Namespace) -> int:
         if value is not None:
             argv += [flag, str(value)]
     for flag, value in (("--start-depth", args.start_depth), ("--seabed-depth", args.seabed_depth),
-                        ("--cage-size", args.cage_size)):
+                        ("--cage-size", args.cage_size), ("--lockstep-lead", args.lockstep_lead),
+                        ("--lockstep-timeout", args.lockstep_timeout)):
         if value is not None:
             argv += [flag, str(value)]
     for endpoint in args.mavlink or []:
@@ -28,7 +29,8 @@ def _run_sim(args: argparse.Namespace) -> int:
         argv += ["--refuse-mode", mode]
     for flag, on in (("--no-camera", args.no_camera), ("--down-camera", args.down_camera),
                      ("--no-currents", args.no_currents), ("--pushes", args.pushes), ("--no-bus", args.no_bus),
-                     ("--no-boot-banner", args.no_boot_banner), ("--no-dvl", args.no_dvl)):
+                     ("--no-boot-banner", args.no_boot_banner), ("--no-dvl", args.no_dvl),
+                     ("--lockstep", args.lockstep)):
         if on:
             argv.append(flag)
     return service.main(argv)

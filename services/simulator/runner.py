@@ -11,6 +11,14 @@ handled between physics steps, never in the middle of one.
 If the CPU cannot keep up, simulated time falls behind the target; the loop does not
 try to catch up by more than 0.5 s at once (it re-bases its clock and counts the lag).
 
+Lockstep (``lockstep=True``, :mod:`.lockstep`): the world also never runs more than
+``lockstep_lead_s`` of simulated time ahead of the newest frame its consumer (the detector)
+has answered; the bus service feeds the answers to :meth:`SimulatorRunner.answered`. While
+it waits the loop keeps serving MAVLink (nothing is sent: no simulated time passes), and
+afterwards it re-bases its pace instead of racing to catch up. So a slow detector makes the
+world slower, never staler. A consumer silent for ``lockstep_timeout_s`` of wall time lets
+the world free-run until it answers again.
+
 Outputs go to a :class:`Sinks` object (the bus service gives one that publishes; tests
 and ``--no-bus`` may give none): camera frames (JPEG) with their truth boxes, truth at
 the frame rate (10 Hz without a camera), capture events, and contact events (the hull hit a
@@ -30,11 +38,13 @@ import numpy as np
 from shared.schemas import BoundingBox, CaptureEvent, SimContact, SimTruth
 from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER, ArduSubLink, LinkConfig
 from services.simulator.camera import CameraConfig
+from services.simulator.lockstep import Lockstep, LockstepConfig
 from services.simulator.scene import SceneConfig
 from services.simulator.transport import DEFAULT_ENDPOINT, Endpoint, Transports
 from services.simulator.world import World, WorldConfig
 
 log = logging.getLogger("trepang.simulator")
+LOCKSTEP_POLL_S = 0.005   # while the world waits for its consumer, MAVLink is read this often (wall s)
 cv2.setNumThreads(1)  # the simulator is specified (and benchmarked) on one core
 
 
@@ -69,6 +79,10 @@ class RunnerOptions:
     origin_delay_s: float = 5.0              # altitude reads 0 until then; < 0: until the GCS sets the origin
     prearm_failure: str = ""                 # a failing pre-arm check: arming refused ("" = arms)
     refuse_modes: list[str] = field(default_factory=list)   # flyable modes refused anyway
+    # lockstep with the consumer of the camera frames (see lockstep.py)
+    lockstep: bool = False
+    lockstep_lead_s: float = 0.15            # simulated s ahead of the newest answered frame, at most
+    lockstep_timeout_s: float = 2.0          # wall s without an answer: free-run
 
 
 class Sinks:
@@ -117,6 +131,14 @@ class SimulatorRunner:
         self.transports = Transports(endpoints, banner=o.boot_banner.encode("ascii", "replace"))
         self.link = ArduSubLink(self.world, self.transports, LinkConfig(
             boot_critical_s=o.boot_critical_s, origin_delay_s=None if o.origin_delay_s < 0 else o.origin_delay_s))
+        self.lockstep: Lockstep | None = None
+        if o.lockstep:
+            config = LockstepConfig(o.lockstep_lead_s, o.lockstep_timeout_s)   # raises on bad values
+            if o.camera and self.sinks.wants_frames:
+                self.lockstep = Lockstep(config, on_state=self._lockstep_state)
+            else:
+                log.warning("lockstep is off: it paces the world on the answers to its camera frames, "
+                            "and this simulator publishes none")
         self.frames = 0
         self.lag_events = 0
         self.wall_started = 0.0
@@ -143,7 +165,24 @@ class SimulatorRunner:
             "mavlink_clients": len(self.transports.connections()),
             "mavlink": self._counters(),
             "lag_events": self.lag_events,
+            "lockstep": self.lockstep.stats() if self.lockstep else None,
         }
+
+    def answered(self, image_stamp_ns: int) -> None:
+        """A consumer answered the frame stamped ``image_stamp_ns`` (the world's stamp clock);
+        called from a bus thread."""
+        if self.lockstep is not None:
+            self.lockstep.answered((image_stamp_ns - self.world.config.epoch_ns) / 1e9)
+
+    def _lockstep_state(self, old: str, new: str) -> None:
+        o = self.options
+        if new == "locked":
+            log.info("lockstep: %s; the world runs at most %g s (simulated) ahead of the answered frames",
+                     "frames answered" if old.startswith("waiting") else "answers are back",
+                     o.lockstep_lead_s)
+        else:
+            log.warning("lockstep: no answer to the camera frames for %g s; the world free-runs until "
+                        "answers come again", o.lockstep_timeout_s)
 
     def _counters(self) -> dict:
         # read from the stats thread while the loop may add a key: retry on the rare race
@@ -165,10 +204,22 @@ class SimulatorRunner:
         next_truth = 0.0
         self.wall_started = wall0 = time.monotonic()
         sim0 = world.time_s
+        paused = False
+        if self.lockstep is not None:
+            log.info("lockstep: the world free-runs until its camera frames are answered")
         try:
             while not stop.is_set():
                 if max_sim_s is not None and world.time_s >= max_sim_s:
                     return
+                if self.lockstep is not None:
+                    if not self.lockstep.wait(world.time_s + dt, LOCKSTEP_POLL_S):
+                        paused = True
+                        for conn, msg in self.transports.poll(0.0):   # keep reading the wire
+                            self.link.handle(conn, msg)
+                        continue
+                    if paused:   # resume at the set pace from here, do not race to catch up
+                        paused = False
+                        wall0, sim0 = time.monotonic(), world.time_s
                 if o.speedup > 0:
                     target = wall0 + (world.time_s + dt - sim0) / o.speedup
                     now = time.monotonic()
@@ -213,6 +264,8 @@ class SimulatorRunner:
         stamp = world.stamp_ns
         image, boxes = world.render("forward")
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, o.jpeg_quality])
+        if self.lockstep is not None:   # before it is out: the answer may come back at once
+            self.lockstep.published(world.time_s)
         seq = self.sinks.frame("forward", stamp, jpeg.tobytes(), image.shape[1], image.shape[0], boxes)
         if world.down_camera is not None:
             down, down_boxes = world.render("down")

@@ -6,6 +6,10 @@ only: no service may use it for control), organism captures on ``capture/event``
 each new contact of the hull with a net wall or the seabed on ``sim/contact``.
 The vehicle itself is controlled only over MAVLink, like a real ArduSub.
 
+With ``lockstep`` it reads the answers to its frames (``detector/detections`` by default,
+their ``image_stamp_ns``) and never runs more than ``lockstep_lead_s`` of simulated time
+ahead of the newest one (see :mod:`.lockstep`).
+
 Run: ``python -m services.simulator.service [simulator options] [service options]``
 or ``trepang sim ...``. ``--no-bus`` runs the MAVLink vehicle without Zenoh.
 """
@@ -82,6 +86,28 @@ class SimulatorSettings(ServiceSettings):
         "flyable ArduSub modes this vehicle refuses (COMMAND_ACK MAV_RESULT_FAILED), e.g. [\"ALT_HOLD\"] "
         "as ArduSub without a depth sensor"))
 
+    lockstep: bool = Field(False, description=(
+        "pace the world on the consumer of its camera frames: never more than lockstep_lead_s of simulated "
+        "time ahead of the newest frame answered on lockstep_topic (as ArduPilot SITL's lockstep); "
+        "`trepang up` turns it on when it starts a detector"))
+    lockstep_lead_s: float = Field(0.15, gt=0.0, le=10.0, description=(
+        "simulated seconds the world may run ahead of the newest answered frame"))
+    lockstep_timeout_s: float = Field(2.0, gt=0.0, le=60.0, description=(
+        "wall seconds without an answer after which the world free-runs (a crashed or restarting "
+        "detector must not freeze it); it locks again when answers return"))
+    lockstep_topic: str = Field(topics.DETECTIONS.name, description=(
+        "the topic whose messages answer frames: a JSON topic with image_stamp_ns (the frame's stamp)"))
+
+    @field_validator("lockstep_topic")
+    @classmethod
+    def _answers_frames(cls, value: str) -> str:
+        answer_topics = [t.name for t in topics.ALL_TOPICS
+                         if t.kind == "json" and not t.per_service and "image_stamp_ns" in t.model.model_fields]
+        if value not in answer_topics:
+            raise ValueError(f"lockstep_topic {value!r} does not answer camera frames; "
+                             f"topics that do: {', '.join(answer_topics)}")
+        return value
+
     @field_validator("refuse_modes")
     @classmethod
     def _known_modes(cls, value: list[str]) -> list[str]:
@@ -140,7 +166,8 @@ def options_from_settings(s: SimulatorSettings) -> RunnerOptions:
                          start_depth_m=s.start_depth_m, seabed_depth_m=s.seabed_depth_m, cage_size_m=s.cage_size_m,
                          boot_banner=s.boot_banner, boot_critical_s=s.boot_critical_s,
                          origin_delay_s=s.origin_delay_s, prearm_failure=s.prearm_failure,
-                         refuse_modes=list(s.refuse_modes), dvl=s.dvl)
+                         refuse_modes=list(s.refuse_modes), dvl=s.dvl, lockstep=s.lockstep,
+                         lockstep_lead_s=s.lockstep_lead_s, lockstep_timeout_s=s.lockstep_timeout_s)
 
 
 class SimulatorService(Service):
@@ -152,6 +179,13 @@ class SimulatorService(Service):
 
     def start(self) -> None:
         self.runner = SimulatorRunner(options_from_settings(self.settings), BusSinks(self))
+        if self.runner.lockstep is not None:
+            topic = next(t for t in topics.ALL_TOPICS if t.name == self.settings.lockstep_topic)
+            self.bus.subscribe(topic, self._on_answer)
+
+    def _on_answer(self, answer: Any) -> None:
+        if getattr(answer, "crop", None) is None:   # a crop's answer is not the frame's
+            self.runner.answered(answer.image_stamp_ns)
 
     def run(self, stop: threading.Event) -> None:
         self.runner.run(stop)
@@ -199,6 +233,13 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
                    help="refuse arming with 'PreArm: TEXT' (COMMAND_ACK FAILED) until ARMING_CHECK is set to 0")
     g.add_argument("--refuse-mode", action="append", metavar="MODE", choices=list(FLYABLE_MODES),
                    help="refuse this flyable mode (COMMAND_ACK FAILED), repeatable; e.g. ALT_HOLD")
+    g.add_argument("--lockstep", action="store_true",
+                   help="never run more than the lead ahead of the detector's answers to the frames "
+                        "(free-run while it is silent)")
+    g.add_argument("--lockstep-lead", type=float, metavar="S",
+                   help="simulated seconds the world may run ahead of the newest answered frame (default 0.15)")
+    g.add_argument("--lockstep-timeout", type=float, metavar="S",
+                   help="wall seconds without an answer before the world free-runs (default 2)")
     g.add_argument("--no-bus", action="store_true",
                    help="run the MAVLink vehicle alone, without Zenoh (no frames, truth or capture events published)")
 
@@ -246,6 +287,12 @@ def env_from_args(args: argparse.Namespace) -> dict[str, str]:
         env[prefix + "ORIGIN_DELAY_S"] = str(args.origin_delay)
     if args.prearm_failure is not None:
         env[prefix + "PREARM_FAILURE"] = args.prearm_failure
+    if args.lockstep:
+        env[prefix + "LOCKSTEP"] = "true"
+    if args.lockstep_lead is not None:
+        env[prefix + "LOCKSTEP_LEAD_S"] = str(args.lockstep_lead)
+    if args.lockstep_timeout is not None:
+        env[prefix + "LOCKSTEP_TIMEOUT_S"] = str(args.lockstep_timeout)
     if args.refuse_mode:
         env[prefix + "REFUSE_MODES"] = json.dumps(args.refuse_mode)
     return env
