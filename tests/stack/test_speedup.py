@@ -5,7 +5,13 @@ fuzzy servo as real processes, started by the launcher with ``speedup`` as ``tre
 --speedup K`` does; the same scene seed both times. The mission's limit and the capture
 time count simulated seconds (the telemetry's vehicle clock), so the two runs are compared
 on simulated time: close, not equal (the processes are asynchronous, and where the CPU
-cannot keep up the simulator runs slower than K)."""
+cannot keep up the simulator runs slower than K).
+
+The launcher starts the simulator in lockstep with the detector: where the detector cannot
+answer the frames as fast as the world makes them (a loaded machine, K = 4 on two cores), the
+world waits for it instead of running on with stale detections. So the x4 run is faster on
+the wall clock only as far as the detector allows; what K itself must change is the pace of
+the world while it is not waiting, and that is what the test compares."""
 
 from __future__ import annotations
 
@@ -56,6 +62,8 @@ def capture_once(router_endpoint: str, vehicle: str, tmp_path, speedup: float) -
     bus = open_bus(BusSettings(connect=[router_endpoint]), vehicle, "speedup-test")
     clock = VehicleClock()
     bus.subscribe(topics.TELEMETRY, lambda tele: clock.observe(tele.vehicle_time_s))
+    sim_stats: list[dict] = []
+    bus.subscribe(topics.STATS, lambda s: sim_stats.append(s.detail) if s.service == "simulator" else None)
     base = f"http://127.0.0.1:{port}"
 
     def sim_now() -> float:
@@ -77,10 +85,18 @@ def capture_once(router_endpoint: str, vehicle: str, tmp_path, speedup: float) -
         wait_until(ready, 120, 0.5, message="vehicle link and the detector + servo alive")
         assert api.post("/api/v1/arm").status_code == 200
         wall0, sim0 = time.monotonic(), sim_now()
+        wait_until(lambda: sim_stats, 10, message="the simulator's stats")
+        stats0 = sim_stats[-1]
         result = run_capture_mission(base, token, bus, timeout_s=LIMIT_S, min_captures=1, clock=sim_now,
                                      say=lambda text: print(f"[x{speedup:g}] {text}", flush=True))
         result["wall_s"] = time.monotonic() - wall0
         result["real_time_factor"] = (sim_now() - sim0) / result["wall_s"]
+        stats1 = sim_stats[-1]
+        assert stats1["lockstep"] is not None, "the launcher starts the simulator in lockstep with the detector"
+        waited = stats1["lockstep"]["wait_s"] - stats0["lockstep"]["wait_s"]
+        # the world's pace while it was not waiting for the detector (stats at 1 Hz: about 1 s either way)
+        result["free_pace"] = (stats1["sim_time_s"] - stats0["sim_time_s"]) / max(result["wall_s"] - waited, 1e-3)
+        result["lockstep"] = stats1["lockstep"]
         return result
     finally:
         try:
@@ -100,10 +116,11 @@ def test_a_stack_at_speedup_4_captures_like_one_at_1(router_endpoint, tmp_path, 
     print(f"\nseed {SEED}: first capture after {at1['captures'][0]['t_s'] if at1['captures'] else None} s "
           f"(simulated) at x1 ({at1['wall_s']:.0f} s wall, x{at1['real_time_factor']:.2f}); "
           f"{at4['captures'][0]['t_s'] if at4['captures'] else None} s at x4 "
-          f"({at4['wall_s']:.0f} s wall, x{at4['real_time_factor']:.2f})")
+          f"({at4['wall_s']:.0f} s wall, x{at4['real_time_factor']:.2f}); pace while not waiting for the "
+          f"detector x{at1['free_pace']:.2f} and x{at4['free_pace']:.2f}; lockstep {at1['lockstep']} / {at4['lockstep']}")
     assert at1["success"], at1
     assert at4["success"], at4
     t1, t4 = at1["captures"][0]["t_s"], at4["captures"][0]["t_s"]
     assert abs(t4 - t1) <= max(20.0, 0.5 * t1), f"first capture at {t1} s (x1) and {t4} s (x4), simulated"
-    # it did run faster on the wall clock (by less than 4 where the CPU could not keep up)
-    assert at4["real_time_factor"] > 1.3 * at1["real_time_factor"]
+    # K = 4 did make the world run faster (by less than 4 where the CPU could not keep up)
+    assert at4["free_pace"] > 1.3 * at1["free_pace"], (at1["free_pace"], at4["free_pace"])
