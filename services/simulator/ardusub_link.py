@@ -2,7 +2,8 @@
 
 Matches ArduSub 4.x as a ground station sees it (system 1, component 1, MAVLink 2):
 
-* HEARTBEAT at 1 Hz: type 12 (MAV_TYPE_SUBMARINE), autopilot 3 (ARDUPILOTMEGA),
+* HEARTBEAT at 1 Hz (and, while the world is held in lockstep, at least every wall second:
+  :meth:`ArduSubLink.keep_alive`): type 12 (MAV_TYPE_SUBMARINE), autopilot 3 (ARDUPILOTMEGA),
   base_mode = CUSTOM_MODE_ENABLED | MANUAL_INPUT_ENABLED | STABILIZE_ENABLED (| SAFETY_ARMED),
   custom_mode = ArduSub's mode number, system_status STANDBY (3) disarmed / ACTIVE (4) armed.
 * Streams at ArduSub's default SRx rates: ATTITUDE and VFR_HUD 10 Hz, GLOBAL_POSITION_INT
@@ -62,6 +63,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections import Counter
 from dataclasses import dataclass
 
@@ -160,6 +162,7 @@ class ArduSubLink:
             "ARMING_CHECK": 1.0 if world.autopilot.config.arming_check else 0.0,
         }
         self.energy_used_wh = 0.0
+        self.heartbeat_sent_host = -math.inf   # host monotonic time of the last HEARTBEAT sent
         self.origin_set_s: float | None = None
         if self.config.origin_delay_s is not None and self.config.origin_delay_s <= 0:
             self.origin_set_s = 0.0   # no delay: the origin is there from boot (no announcement)
@@ -433,6 +436,23 @@ class ArduSubLink:
                 msg = self._build(name)
                 for conn in conns:
                     conn.send(msg)
+                if name == "HEARTBEAT":
+                    self.heartbeat_sent_host = time.monotonic()
+
+    def keep_alive(self, quiet_s: float = 1.0) -> bool:
+        """While the world is held (lockstep) no simulated time passes and no stream is due; the
+        autopilot's software still runs, so it keeps the wire alive with a HEARTBEAT once the
+        last one is ``quiet_s`` of host time old: a ground station must not take a paused world
+        for a lost link. Nothing that carries time is sent. True if one was sent."""
+        conns = self.transports.connections()
+        if not conns or time.monotonic() - self.heartbeat_sent_host < quiet_s:
+            return False
+        msg = self._build("HEARTBEAT")
+        for conn in conns:
+            conn.send(msg)
+        self.heartbeat_sent_host = time.monotonic()
+        self.counters["keepalive_heartbeats"] += 1
+        return True
 
     def account_energy(self, dt: float) -> None:
         thrust = self.world.vehicle.commands

@@ -14,8 +14,8 @@ try to catch up by more than 0.5 s at once (it re-bases its clock and counts the
 Lockstep (``lockstep=True``, :mod:`.lockstep`): the world also never runs more than
 ``lockstep_lead_s`` of simulated time ahead of the newest frame its consumer (the detector)
 has answered; the bus service feeds the answers to :meth:`SimulatorRunner.answered`. While
-it waits the loop keeps serving MAVLink (nothing is sent: no simulated time passes), and
-afterwards it re-bases its pace instead of racing to catch up. So a slow detector makes the
+it waits the loop keeps serving MAVLink (no stream is due: no simulated time passes; only a
+HEARTBEAT each wall second keeps the link alive), and afterwards it re-bases its pace instead of racing to catch up. So a slow detector makes the
 world slower, never staler. A consumer silent for ``lockstep_timeout_s`` of wall time lets
 the world free-run until it answers again.
 
@@ -216,6 +216,7 @@ class SimulatorRunner:
                         paused = True
                         for conn, msg in self.transports.poll(0.0):   # keep reading the wire
                             self.link.handle(conn, msg)
+                        self.link.keep_alive()
                         continue
                     if paused:   # resume at the set pace from here, do not race to catch up
                         paused = False

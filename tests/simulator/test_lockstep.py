@@ -9,17 +9,21 @@ receives (the declared input of lockstep), stops, and starts again.
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 
+os.environ.setdefault("MAVLINK20", "1")  # noqa: E402
+
 import pytest
+from pymavlink import mavutil
 
 from services.simulator.lockstep import FREE_RUNNING, LOCKED, WAITING_FOR_CONSUMER, Lockstep, LockstepConfig
 from services.simulator.runner import RunnerOptions, Sinks, SimulatorRunner
 from shared import topics
 from shared.launcher import free_port, lockstep_env
 from shared.schemas import Detections
-from tests.helpers import wait_until
+from tests.helpers import wait_port, wait_until
 
 
 class HostClock:
@@ -180,12 +184,27 @@ def test_the_simulator_waits_for_its_consumer_and_free_runs_when_it_goes_silent(
     consumer = Consumer(bus)
     stats: list[dict] = []
     bus.subscribe(topics.STATS, lambda s: stats.append(s.detail) if s.service == "simulator" else None)
-    sim = spawn(["services.simulator.service", "--mavlink", f"tcp:127.0.0.1:{free_port()}", "--seed", "2",
+    port = free_port()
+    sim = spawn(["services.simulator.service", "--mavlink", f"tcp:127.0.0.1:{port}", "--seed", "2",
                  "--camera-hz", "10", "--speedup", "2", "--lockstep", "--lockstep-lead", str(LEAD_S),
                  "--lockstep-timeout", str(TIMEOUT_S)],
                 env={"TREPANG_SIMULATOR_CAMERA_WIDTH": "160", "TREPANG_SIMULATOR_CAMERA_HEIGHT": "120"},
                 name="simulator")
     wait_until(lambda: len(consumer.frames) >= 5, 60, message="frames from the simulator")
+    wait_port("127.0.0.1", port, timeout=30)
+    heartbeats: list[float] = []
+    link = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=255, source_component=190)
+    reading = threading.Event()
+    reading.set()
+
+    def read_heartbeats() -> None:
+        while reading.is_set():
+            msg = link.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+            if msg is not None:
+                heartbeats.append(time.monotonic())
+
+    reader = threading.Thread(target=read_heartbeats, daemon=True)
+    reader.start()
     # Nobody has answered yet: the world runs.
     assert wait_until(lambda: stats and stats[-1]["lockstep"]["state"] == WAITING_FOR_CONSUMER, 10,
                       message="the simulator's stats")
@@ -211,6 +230,9 @@ def test_the_simulator_waits_for_its_consumer_and_free_runs_when_it_goes_silent(
     wait_until(lambda: consumer.frames_beyond(held_at + LEAD_S + 1.0), 30, message="the world to free-run")
     first_late = consumer.frames_beyond(held_at + LEAD_S)[0]
     assert first_late[1] >= stopped_at + TIMEOUT_S, "released before the timeout"
+    # while held no simulated time passed, yet the vehicle kept its link alive: a HEARTBEAT a wall second
+    held = [t for t in heartbeats if stopped_at + 0.5 <= t <= first_late[1]]
+    assert len(held) >= 2, (held, stopped_at, first_late)
     wait_until(lambda: stats[-1]["lockstep"]["state"] == FREE_RUNNING, 10, message="stats to say free-running")
     assert stats[-1]["lockstep"]["free_runs"] == 1      # the short silence did not count
     assert stats[-1]["lockstep"]["longest_pause_s"] >= TIMEOUT_S - 0.5   # the pause began once it reached the lead
@@ -219,5 +241,8 @@ def test_the_simulator_waits_for_its_consumer_and_free_runs_when_it_goes_silent(
     consumer.answer_for(1.0)
     wait_until(lambda: stats[-1]["lockstep"]["state"] == LOCKED, 10, message="lockstep to lock again")
     assert sim.poll() is None
+    reading.clear()
+    reader.join(timeout=2)
+    link.close()
     log = sim.log_path.read_text()
     assert log.count("the world free-runs until answers come again") == 1, log[-3000:]
