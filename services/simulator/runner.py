@@ -15,8 +15,8 @@ Lockstep (``lockstep=True``, :mod:`.lockstep`): the world also never runs more t
 ``lockstep_lead_s`` of simulated time ahead of the newest frame its consumer (the detector)
 has answered; the bus service feeds the answers to :meth:`SimulatorRunner.answered`. While
 it waits the loop keeps serving MAVLink (no stream is due: no simulated time passes; only a
-HEARTBEAT each wall second keeps the link alive), and afterwards it re-bases its pace instead of racing to catch up. So a slow detector makes the
-world slower, never staler. A consumer silent for ``lockstep_timeout_s`` of wall time lets
+HEARTBEAT each wall second keeps the link alive), and afterwards it re-bases its pace
+instead of racing to catch up. So a slow detector makes the world slower, never staler. A consumer silent for ``lockstep_timeout_s`` of wall time lets
 the world free-run until it answers again.
 
 Outputs go to a :class:`Sinks` object (the bus service gives one that publishes; tests
@@ -212,11 +212,8 @@ class SimulatorRunner:
                 if max_sim_s is not None and world.time_s >= max_sim_s:
                     return
                 if self.lockstep is not None:
-                    if not self.lockstep.wait(world.time_s + dt, LOCKSTEP_POLL_S):
+                    if self._held(world.time_s + dt):
                         paused = True
-                        for conn, msg in self.transports.poll(0.0):   # keep reading the wire
-                            self.link.handle(conn, msg)
-                        self.link.keep_alive()
                         continue
                     if paused:   # resume at the set pace from here, do not race to catch up
                         paused = False
@@ -257,6 +254,16 @@ class SimulatorRunner:
                     self.sinks.truth(self._truth(None, []))
         finally:
             self.close()
+
+    def _held(self, next_time_s: float) -> bool:
+        """Whether lockstep holds the world before ``next_time_s``, after waiting a little for
+        an answer; while held the wire is read and kept alive."""
+        if self.lockstep.wait(next_time_s, LOCKSTEP_POLL_S):
+            return False
+        for conn, msg in self.transports.poll(0.0):
+            self.link.handle(conn, msg)
+        self.link.keep_alive()
+        return True
 
     def _emit_frames(self) -> None:
         o = self.options
