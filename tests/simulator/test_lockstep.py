@@ -246,3 +246,20 @@ def test_the_simulator_waits_for_its_consumer_and_free_runs_when_it_goes_silent(
     link.close()
     log = sim.log_path.read_text()
     assert log.count("the world free-runs until answers come again") == 1, log[-3000:]
+
+
+def test_the_sim_flags_and_settings():
+    import argparse
+
+    from services.simulator.service import SimulatorSettings, add_sim_arguments, env_from_args
+
+    parser = argparse.ArgumentParser()
+    add_sim_arguments(parser)
+    env = env_from_args(parser.parse_args(["--lockstep", "--lockstep-lead", "0.2", "--lockstep-timeout", "1.5"]))
+    assert env == {"TREPANG_SIMULATOR_LOCKSTEP": "true", "TREPANG_SIMULATOR_LOCKSTEP_LEAD_S": "0.2",
+                   "TREPANG_SIMULATOR_LOCKSTEP_TIMEOUT_S": "1.5"}
+    assert SimulatorSettings().lockstep is False
+    with pytest.raises(ValueError, match="does not answer camera frames"):
+        SimulatorSettings(lockstep_topic="vehicle/telemetry")
+    with pytest.raises(ValueError):
+        SimulatorSettings(lockstep_lead_s=0.0)
