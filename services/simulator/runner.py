@@ -142,6 +142,7 @@ class SimulatorRunner:
         self.frames = 0
         self.lag_events = 0
         self.wall_started = 0.0
+        self._last_stats = (time.monotonic(), 0.0)   # (wall, simulated) at the previous stats
         self.render_s = 0.0
         log.info("simulated BlueROV2 (%s frame) at depth %.2f m over a %.2f m seabed in a %g m cage; MAVLink on %s",
                  o.frame, self.world.pose.depth, self.world.scene.floor_depth_m, self.world.scene.config.cage_size_m,
@@ -152,10 +153,15 @@ class SimulatorRunner:
         return self.transports.bound
 
     def stats(self) -> dict:
-        elapsed = time.monotonic() - self.wall_started if self.wall_started else 0.0
+        now, sim_now = time.monotonic(), self.world.time_s
+        elapsed = now - self.wall_started if self.wall_started else 0.0
+        wall_last, sim_last = self._last_stats
+        self._last_stats = (now, sim_now)
+        recent = (sim_now - sim_last) / (now - wall_last) if self.wall_started and now > wall_last else 0.0
         return {
-            "sim_time_s": round(self.world.time_s, 3),
-            "real_time_factor": round(self.world.time_s / elapsed, 3) if elapsed > 0 else 0.0,
+            "sim_time_s": round(sim_now, 3),
+            "real_time_factor": round(sim_now / elapsed, 3) if elapsed > 0 else 0.0,
+            "real_time_factor_recent": round(recent, 3),   # since the previous stats
             "frames": self.frames,
             "remaining": self.world.remaining,
             "captured": self.world.captured_total,

@@ -235,6 +235,7 @@ def test_the_simulator_waits_for_its_consumer_and_free_runs_when_it_goes_silent(
     assert len(held) >= 2, (held, stopped_at, first_late)
     wait_until(lambda: stats[-1]["lockstep"]["state"] == FREE_RUNNING, 10, message="stats to say free-running")
     assert stats[-1]["lockstep"]["free_runs"] == 1      # the short silence did not count
+    assert stats[-1]["real_time_factor_recent"] > 0.2   # the pace it achieved, free-running
     assert stats[-1]["lockstep"]["longest_pause_s"] >= TIMEOUT_S - 0.5   # the pause began once it reached the lead
 
     # Answers return: it locks again.
