@@ -22,7 +22,7 @@ from services.simulator.lockstep import FREE_RUNNING, LOCKED, WAITING_FOR_CONSUM
 from services.simulator.runner import RunnerOptions, Sinks, SimulatorRunner
 from shared import topics
 from shared.launcher import free_port, lockstep_env
-from shared.schemas import Detections
+from shared.schemas import Command, Detections
 from tests.helpers import wait_port, wait_until
 
 
@@ -264,3 +264,68 @@ def test_the_sim_flags_and_settings():
         SimulatorSettings(lockstep_topic="vehicle/telemetry")
     with pytest.raises(ValueError):
         SimulatorSettings(lockstep_lead_s=0.0)
+
+
+@pytest.mark.timeout(120)
+def test_a_short_hold_trips_no_failsafe_a_long_one_does(spawn, make_bus):
+    """The gateway bounds a command's age by 1 s of host time; a controller on the vehicle
+    clock (as the fuzzy servo) sends nothing while the world is held. A hold of a few hundred
+    ms must leave the vehicle under command; a hold past the bound puts it in neutral (safe)."""
+    bus = make_bus("lockstep-test")
+    consumer = Consumer(bus)
+    port = free_port()
+    sim = spawn(["services.simulator.service", "--mavlink", f"tcp:127.0.0.1:{port}", "--seed", "2",
+                 "--camera-hz", "10", "--lockstep", "--lockstep-lead", str(LEAD_S), "--lockstep-timeout", "5"],
+                env={"TREPANG_SIMULATOR_CAMERA_WIDTH": "160", "TREPANG_SIMULATOR_CAMERA_HEIGHT": "120"},
+                name="simulator")
+    spawn(["services.vehicle_gateway.service"], env={"TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{port}"},
+          name="gateway")
+    pilot = bus.publisher(topics.CMD_PILOT)
+    failsafes: list[tuple[float, str]] = []
+    clock = {"vehicle_s": None}
+
+    def on_telemetry(tele) -> None:
+        if tele.failsafe:
+            failsafes.append((time.monotonic(), tele.failsafe))
+        if tele.vehicle_time_s is not None and (clock["vehicle_s"] is None or tele.vehicle_time_s > clock["vehicle_s"]):
+            clock["vehicle_s"] = tele.vehicle_time_s      # a controller steps on the vehicle clock only
+            pilot.put(Command(surge=0.2))
+
+    bus.subscribe(topics.TELEMETRY, on_telemetry)
+    answering = threading.Event()
+    answering.set()
+    done = threading.Event()
+
+    def answer() -> None:
+        while not done.is_set():
+            if answering.is_set():
+                consumer.answer_for(0.05)
+            else:
+                time.sleep(0.01)
+
+    worker = threading.Thread(target=answer, daemon=True)
+    worker.start()
+    try:
+        wait_until(lambda: clock["vehicle_s"] is not None and consumer.answered_s > 0, 60,
+                   message="telemetry from the gateway and frames answered")
+        time.sleep(1.5)                                   # under command, locked
+
+        def hold(seconds: float) -> list[str]:
+            answering.clear()
+            started = time.monotonic()
+            time.sleep(0.1)                               # the answer in flight, if any, is out
+            held_at = consumer.answered_s
+            time.sleep(seconds - 0.1)
+            assert not consumer.frames_beyond(held_at + LEAD_S), "the world was not held"
+            answering.set()
+            time.sleep(1.5)
+            return [kind for at, kind in failsafes if at >= started]
+
+        assert hold(0.3) == []
+        assert "pilot_silent" in hold(1.8)               # past the 1 s host bound: neutral
+        assert hold(0.3) == []                           # and back under command after it
+    finally:
+        done.set()
+        worker.join(timeout=2)
+    assert sim.poll() is None
+    assert "Lost manual control" not in sim.log_path.read_text()   # the autopilot's 3 s failsafe: simulated time
