@@ -276,10 +276,10 @@ class SimulatorRunner:
         world = self.world
         started = time.perf_counter()
         stamp = world.stamp_ns
+        if self.lockstep is not None:   # before the frame is out: its answer may come back at once
+            self.lockstep.published(world.time_s)
         image, boxes = world.render("forward")
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, o.jpeg_quality])
-        if self.lockstep is not None:   # before it is out: the answer may come back at once
-            self.lockstep.published(world.time_s)
         seq = self.sinks.frame("forward", stamp, jpeg.tobytes(), image.shape[1], image.shape[0], boxes)
         if world.down_camera is not None:
             down, down_boxes = world.render("down")
