@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 
@@ -23,12 +24,17 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def default_eval_dir(root: Path = Path("runs")) -> Path:
+    """A fresh ``runs/detector-eval-<time>/``: reports are artifacts, never files inside the package."""
+    return root / time.strftime("detector-eval-%Y%m%d-%H%M%S")
+
+
 def _eval(args: argparse.Namespace) -> int:
     from services.detector.data import DatasetError
     from services.detector.evaluate import markdown_tables, run_eval
     from services.detector.inference import CheckpointError
 
-    out = Path(args.report) if args.report else Path(args.model).with_suffix("").parent / f"report_{args.split}"
+    out = Path(args.report) if args.report else default_eval_dir()
     try:
         result = run_eval(Path(args.model), Path(args.data), args.split, args.device, out, args.json,
                           args.batch_size, not args.no_progress, args.limit)
@@ -144,7 +150,7 @@ def register(sub) -> None:
     ev.add_argument("--data", required=True, help="PASCAL VOC folder")
     ev.add_argument("--split", default="test", help="split name in ImageSets/Main (default test; 'all')")
     ev.add_argument("--json", type=Path, help="also write the metrics to this JSON file")
-    ev.add_argument("--report", type=Path, help="report folder (default: beside the checkpoint)")
+    ev.add_argument("--report", type=Path, help="report folder (default: runs/detector-eval-<time>/)")
     ev.add_argument("--device", default="auto")
     ev.add_argument("--batch-size", type=int, default=1)
     ev.add_argument("--limit", type=int, help="evaluate only the first N images")
