@@ -8,7 +8,7 @@ the same Trepang router in client mode with the same QoS (priority, express,
 congestion control), so the ratio ours/raw is the cost of shared/bus itself:
 JSON encoding, pydantic validation, sequence numbers, drop accounting.
 
-Targets (issue 2): command p99 under 1 ms; ours at most 1.3x raw.
+Targets: command p99 under 1 ms; ours at most 1.3x raw.
 """
 
 from __future__ import annotations

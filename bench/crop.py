@@ -148,8 +148,10 @@ def main() -> int:
     parser.add_argument("--interval", type=float, default=0.2, help="pause between crop requests (s)")
     parser.add_argument("--threads", type=int, default=1, help="the detector's torch threads")
     parser.add_argument("--seed", type=int, default=4243, help="scene seed of the rendered frames")
-    parser.add_argument("--json", type=Path, default=Path(tempfile.gettempdir()) / "trepang_bench_crop.json")
+    parser.add_argument("--json", type=Path, help="the figures as JSON (default: runs/bench-crop-<time>/results.json)")
     args = parser.parse_args()
+    args.json = args.json or REPO / "runs" / time.strftime("bench-crop-%Y%m%d-%H%M%S") / "results.json"
+    args.json.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         samples = render_frames(Path(tmp), 8, args.seed)
         r = run(args.model, samples, args.seconds, args.hz, args.interval, args.threads)

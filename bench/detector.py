@@ -10,7 +10,7 @@ service's throughput with 1, 2 and 4 processes sharing one camera stream.
    camera publisher at 30 frames/s for ``--seconds``; detections/s received, stale
    drops, latency and resident memory of each detector process.
 
-Targets (issue 6): real-time model >= 15 frames/s at 640x480 on 2 CPU cores,
+Targets: real-time model >= 15 frames/s at 640x480 on 2 CPU cores,
 mAP@0.5 >= 0.90 on the synthetic test split, service < 1 GB RSS.
 """
 
@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 
 MODELS = {
     "realtime (CenterNet, default.pt)": REPO / "services/detector/models/default.pt",
-    # The issue's "same data, same time" pair: this and runs/frcnn_mnv3 trained from scratch side by
+    # The "same data, same time" pair: this and runs/frcnn_mnv3 trained from scratch side by
     # side, one core each, the same 100 minutes on the same set (commands in docs/detector.md). The
     # shipped default.pt above had 531 CPU-minutes over seven legs (5.3 times that budget).
     "realtime (CenterNet), Faster R-CNN's budget": REPO / "runs/realtime_same_budget/best.pt",
@@ -179,8 +179,10 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads for the in-process timing (1: on a shared, loaded 2-core machine two "
                              "OpenMP threads wait on each other; use 2 on an idle one)")
-    parser.add_argument("--json", type=Path, default=Path(tempfile.gettempdir()) / "trepang_bench_detector.json")
+    parser.add_argument("--json", type=Path, help="the figures as JSON (default: runs/bench-detector-<time>/results.json)")
     args = parser.parse_args()
+    args.json = args.json or REPO / "runs" / time.strftime("bench-detector-%Y%m%d-%H%M%S") / "results.json"
+    args.json.parent.mkdir(parents=True, exist_ok=True)
 
     import torch
 

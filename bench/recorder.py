@@ -1,4 +1,4 @@
-"""Benchmark of the recorder (issue 5): ``make bench-recorder``.
+"""Benchmark of the recorder: ``make bench-recorder``.
 
 A Zenoh router, the recorder service and a publisher process run on loopback.
 The publisher sends, at once, a 30 Hz 640x480 JPEG camera (frames with sensor

@@ -2,7 +2,7 @@
 
 For each discovered service: the time from process start until its liveliness
 token is visible on the bus (what a supervisor or the control plane can rely
-on), and its resident memory after idling for a few seconds. Target (issue 2):
+on), and its resident memory after idling for a few seconds. Target:
 a service that runs no neural network starts in under 2 s and idles under
 150 MB RSS. Services that run a model are listed for information.
 """

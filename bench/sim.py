@@ -12,7 +12,7 @@ Real-time factor = simulated seconds / wall seconds; we also report it on the pr
 CPU time, which is what it would be on an idle core (the machine is shared). Then the
 dataset export throughput (images/s).
 
-Target (issue 3): >= 3x real time with rendering at 640x480 / 30 Hz on one core.
+Target: >= 3x real time with rendering at 640x480 / 30 Hz on one core.
 """
 
 from __future__ import annotations

@@ -61,7 +61,7 @@ from shared.registry import discover
 NEEDED = ["simulator", "vehicle_gateway", "control_plane", "detector", "fuzzy_servo", "recorder"]
 STACK_ENV = {
     "TREPANG_VEHICLE_GATEWAY_WATER": "sea",
-    # The capture (issue 7) runs on the shipped detector's boxes: they are published down to
+    # The capture runs on the shipped detector's boxes: they are published down to
     # the servo's tracking score, and its hysteresis (acquire 0.5, track 0.25) decides
     # (docs/fuzzy_servo.md).
     "TREPANG_DETECTOR_SCORE_THRESHOLD": "0.25",  # = ServoConfig.track_score (a test holds them equal)

@@ -464,7 +464,7 @@ def json_schema(model: type[BaseModel]) -> str:
     return json.dumps(schema, separators=(",", ":"), sort_keys=True)
 
 
-# --------------------------------------------------------------------------- recorder control (issue 5)
+# --------------------------------------------------------------------------- recorder control
 
 class RecorderRequest(Message):
     """A request to the recorder service, answered by :class:`RecorderReply` (Zenoh query)."""

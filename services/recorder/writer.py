@@ -5,7 +5,7 @@ No bus here: :meth:`McapRecorder.add` takes ``(key, payload, attachment)`` bytes
 writer thread encodes (:mod:`services.recorder.codec`) and writes.
 
 Durability: the file is an MCAP with zstd-compressed chunks. Every
-``flush_interval_s`` (0.5 s by default, the issue asks for at least once a
+``flush_interval_s`` (0.5 s by default, the requirement is at least once a
 second) the chunk in progress is closed and written and the file object is
 flushed to the operating system, so a ``kill -9`` of the recorder loses at most
 that interval: the file then has no summary section, but every record up to the

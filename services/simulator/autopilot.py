@@ -30,7 +30,7 @@ What it reproduces from ArduSub 4.x (the behaviour a ground station sees):
 * Pilot-input failsafe (FS_PILOT_INPUT = neutral, FS_PILOT_TIMEOUT = 3 s): with no
   MANUAL_CONTROL for the timeout the inputs go neutral.
 * GCS failsafe: with neither a GCS heartbeat nor MANUAL_CONTROL for ``gcs_timeout_s``
-  (about 6 s as the issue specifies) an armed vehicle disarms.
+  (about 6 s) an armed vehicle disarms.
 
 The controllers are cascaded P/PI loops of the same structure as ArduSub's
 (AC_AttitudeControl angle P -> rate PID; AC_PosControl depth P -> climb-rate PI with

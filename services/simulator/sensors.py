@@ -3,7 +3,7 @@
 * **Pressure** — Blue Robotics' Bar30 measures absolute pressure; ArduSub reports it in
   SCALED_PRESSURE2 and derives depth = (p - p_surface) / (rho g). We add white noise
   (``depth_noise_m`` = 3 mm, 1 sigma) and quantise the depth to ``depth_resolution_m``
-  = 0.5 cm (the resolution the issue asks for; the Bar30 itself resolves 2 mm).
+  = 0.5 cm (the resolution required of the sensor model; the Bar30 itself resolves 2 mm).
 * **Gyro** — rate + bias + white noise; the bias follows a slow random walk
   (MPU-9250 class: 0.005 rad/s noise, 1e-4 rad/s/sqrt(s) bias walk).
 * **Accelerometer** — specific force in the body frame (a - g), with 0.02 m/s^2 noise.

@@ -30,7 +30,7 @@ RC3_DZ, RC4_DZ = 30, 40       # radio.cpp default dead zones
 THR_DZ = 100                  # config.h THR_DZ_DEFAULT
 PILOT_SPEED_UP = 200.0        # cm/s, sub.parm
 ACRO_YAW_P = 3.375
-TOLERANCE = 0.15              # the target: within +-15 % of ArduSub
+TOLERANCE = 0.15              # the target: within +-15 % of ArduSub
 
 
 def throttle_pwm(z: int) -> int:

@@ -1,6 +1,6 @@
 """`make demo` flies its whole mission on the simulator and says so: the hybrid leg
-and turn of issue 4, then autonomous capture of three organisms with the shipped
-detector and rule set (issue 7), with the MCAP recording and the trajectory plot."""
+and turn, then autonomous capture of three organisms with the shipped
+detector and rule set, with the MCAP recording and the trajectory plot."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The real-time detector: a CenterNet-style single-shot model on a light backbone.
 
 Paper 002's R-FCN runs at ~12 fps on a GTX 1070; a pilot's topside laptop has
-no such GPU, so the CPU default is a single-shot design (allowed by issue 6):
+no such GPU, so the CPU default is a single-shot design:
 objects as points (Zhou et al., "Objects as Points", 2019). A small plain
 ResNet-like backbone (strides 2-16) with a top-down path to stride 4 predicts,
 per output cell,
