@@ -9,7 +9,7 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="TOML/JSON with [model] and [train] tables "
-                        "(examples in services/detector/configs/)")
+                        "(the shipped recipes in services/detector/configs/, experiments in experiments/detector/)")
     parser.add_argument("--data", help="VOC folder to train on (overrides [train].data)")
     parser.add_argument("--out", help="run folder for checkpoints and log.jsonl (overrides [train].out)")
     parser.add_argument("--epochs", type=int)

@@ -254,13 +254,15 @@ def test_training_writes_its_learning_curve_and_the_curve_command_draws_runs(tin
 
 
 def test_every_shipped_config_loads_and_the_gpu_stride_2_recipe_runs_end_to_end(tiny_voc, tmp_path):
-    """The configs in services/detector/configs/ parse and build; the stride-2 GPU recipe trains
+    """The configs in services/detector/configs/ and experiments/detector/ parse and build; the stride-2 GPU recipe trains
     (here two epochs of the tiny set on the CPU, its batch and crop shrunk to fit) and writes
     best.pt and its learning curve."""
     from services.detector.models import build_model
     from services.detector.train import load_config
 
-    configs = sorted((Path(__file__).resolve().parents[2] / "services/detector/configs").glob("*.toml"))
+    repo = Path(__file__).resolve().parents[2]
+    configs = sorted([*(repo / "services/detector/configs").glob("*.toml"), *(repo / "experiments/detector").glob("*.toml")])
+    assert len(configs) >= 13
     assert any(p.name == "realtime_stride2_gpu.toml" for p in configs)
     for path in configs:
         model_cfg, _ = load_config(path)
