@@ -12,8 +12,8 @@ Box convention: VOC's 1-based inclusive pixel coordinates, ``xmin = round(x_min)
 simulator's 0-based, end-exclusive box). ``truncated`` is 1 when the box was cut by the
 image border; ``difficult`` is 1 for boxes under 10 px on their shorter side and for organisms
 rendered with less than ``--min-contrast`` (10) grey levels of contrast against the seabed
-without them (:meth:`Renderer.box_contrast`): the ones a labeller could not see (crops by
-contrast level in docs/detector_report/contrast_levels.jpg). VOC's rule then applies: not
+without them (:meth:`Renderer.box_contrast`): the ones a labeller could not see (the boxes either
+side of the line: docs/results/detector/difficult_sheet.jpg). VOC's rule then applies: not
 trained on, ignored by the metric. Each object's contrast is in dataset.json.
 
 Domain randomisation, per image unless noted: water colour and turbidity, daylight,
