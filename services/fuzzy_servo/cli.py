@@ -50,6 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--control-hz", type=float, default=10.0, help="control (and detection) rate, simulated Hz")
     ev.add_argument("--no-currents", action="store_true", help="turn the water current off")
     ev.add_argument("--no-pushes", action="store_true", help="turn the random pushes off")
+    ev.add_argument("--no-dvl", action="store_true",
+                    help="no DVL (paper 002's vehicle): no position estimate, no altitude; the search dead-reckons")
+    ev.add_argument("--plot", type=Path, default=None, metavar="DIR",
+                    help="draw each episode's search from above (area, tracks, sightings, captures) as DIR/*.png")
     ev.add_argument("--controllers", default="fixed,learned,proportional",
                     help="comma list of fixed, learned, learned+q (learning online), proportional")
     ev.set_defaults(func=_eval)
@@ -152,7 +156,7 @@ def _eval(args: argparse.Namespace) -> int:
     detect, detector_name = (None, "truth") if args.truth_detections else _detect_fn(args.detector_model)
     settings = EpisodeSettings(max_time_s=args.max_time, currents=not args.no_currents, pushes=not args.no_pushes,
                                truth=args.truth_detections, control_hz=args.control_hz,
-                               captures=args.captures, start_altitude_m=args.start_altitude)
+                               captures=args.captures, start_altitude_m=args.start_altitude, dvl=not args.no_dvl)
     from services.fuzzy_servo.controller import ServoConfig
 
     servo_config = ServoConfig(**{name: value for name, value in
@@ -163,8 +167,11 @@ def _eval(args: argparse.Namespace) -> int:
     for name, make in makers.items():
         rows = []
         for seed in tqdm(seeds, desc=f"eval {name}", unit="episode", file=sys.stderr):
-            rows.append(run_episode(seed, make(), settings, servo_config=servo_config, detect=detect,
-                                    detector_name=detector_name))
+            result = run_episode(seed, make(), settings, servo_config=servo_config, detect=detect,
+                                 detector_name=detector_name, trace=args.plot is not None)
+            if args.plot is not None:
+                _plot(args.plot, name, result, settings)
+            rows.append(result)
         results[name] = rows
         summaries[name] = summarise(rows)
     detections = "ground-truth boxes (--truth-detections)" if args.truth_detections else \
@@ -174,11 +181,22 @@ def _eval(args: argparse.Namespace) -> int:
         payload = {"detections": "truth" if args.truth_detections else detector_name, "seeds": seeds,
                    "max_time_s": args.max_time, "captures": args.captures,
                    "start_altitude_m": args.start_altitude, "currents": not args.no_currents, "pushes": not args.no_pushes,
+                   "dvl": not args.no_dvl,
                    "summary": summaries, "episodes": {k: [r.as_dict() for r in v] for k, v in results.items()}}
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(payload, indent=2))
         print(f"results written to {args.json}")
     return 0
+
+
+def _plot(directory: Path, name: str, result, settings) -> None:
+    from services.fuzzy_servo.plot import plot_search
+
+    trace, result.trace = result.trace, None   # the JSON keeps the metrics, the PNG the trace
+    times = ", ".join(f"{t:.0f}" for t in result.capture_times_s) or "none"
+    title = (f"seed {result.seed}, {name}, {'DVL' if settings.dvl else 'no DVL'}, {result.detections} boxes: "
+             f"{result.captures} capture(s) at {times} s")
+    plot_search(trace, directory / f"search_{name.replace('+', '_')}_seed{result.seed}.png", title)
 
 
 def _tune(args: argparse.Namespace) -> int:

@@ -46,6 +46,7 @@ import numpy as np
 from services.fuzzy_servo.image_grid import ImageGrid
 from services.fuzzy_servo.learning import FuzzyQLearner, normalised_firing
 from services.fuzzy_servo.rules import RuleSet
+from services.fuzzy_servo.search import SearchConfig, SearchPlanner, Sighting, steer_to
 
 AXES = ("surge", "sway", "heave", "yaw")
 NEUTRAL = np.zeros(4)
@@ -100,7 +101,8 @@ class VehicleView:
     roll_rad: float | None = None
     pitch_rad: float | None = None
     # The autopilot's position estimate (DVL dead reckoning), metres north/east of its origin;
-    # None on a vehicle without one. ``altitude_m`` is the measured height above the seabed.
+    # None on a vehicle without one. ``altitude_m`` is the measured height above the seabed of the
+    # altitude sensor (the DVL's transducer, ServoConfig.altitude_sensor_below_center_m under the centre).
     north_m: float | None = None
     east_m: float | None = None
     altitude_m: float | None = None
@@ -121,6 +123,8 @@ class ServoConfig:
     # hull rests on the seabed; the floor is then hull_bottom_below_center_m below the depth
     # sensor (BlueROV2 Heavy frame: 0.254 m high). See SeabedEstimator.touch.
     hull_bottom_below_center_m: float = 0.127
+    # The DVL's transducer under the frame (its altitude is from there): BlueROV2 DVL mount.
+    altitude_sensor_below_center_m: float = 0.127
     contact_heave: float = -0.2      # ALT_HOLD: 0.055 m/s down; a free hull sinks >= 3 cm in contact_s
     contact_s: float = 1.5
     contact_depth_change_m: float = 0.02
@@ -145,16 +149,9 @@ class ServoConfig:
     absorb_max_s: float = 6.0
     absorb_surge: float = 0.3
     confirm_s: float = 1.0
-    search_surge: float = 0.35
-    search_yaw: float = 0.4
-    search_leg_s: float = 3.0
-    # Expanding search: each leg is search_leg_growth_s longer than the one before, up to
-    # search_leg_max_s (legs of 3 s and 75 deg turns alone close into a loop ~1 m across, and
-    # in CI the demo circled it for 135 s with the third organism out of view). The pattern
-    # starts small again on each new search: a lost target is most likely near.
-    search_leg_growth_s: float = 1.5
-    search_leg_max_s: float = 12.0
-    search_turn_deg: float = 75.0
+    # The search between captures (search.py): the work area, the lawn-mower, the sighting memory,
+    # the dead-reckoned pattern without a position estimate; its altitude and stick.
+    search: SearchConfig = field(default_factory=SearchConfig)
     search_descend_after_s: float = 4.0
     search_descend: float = 0.5       # heave while searching with no seabed estimate yet
     # A target tracked only by weak boxes (below min_score) feeds no seabed estimate, and without
@@ -164,10 +161,6 @@ class ServoConfig:
     # touches down and measures the floor.
     approach_descend_after_s: float = 3.0
     approach_descend: float = 0.3
-    # After a capture attempt the search holds rise_m above the capture depth (the seabed
-    # estimate), not the cruise depth: from the 2 m cruise depth, 3.5 m above the sand, the
-    # organisms are too small and faint to be detected (in CI the demo searched 135 s there).
-    rise_m: float = 0.8
     search_sink: float = 0.3          # heave down towards the search depth when above it
     # Head current: the rules' surge near the target (~0.3, 0.15 m/s in still water) is no more
     # than the simulated current (up to 0.25 m/s). A target that has come no nearer in the image
@@ -291,6 +284,12 @@ class SeabedEstimator:
     def __init__(self, window: int = 150) -> None:
         self.samples: deque[float] = deque(maxlen=window)
         self.contact: float | None = None   # the floor as measured by resting on it
+        self.measured: float | None = None  # the floor from a measured altitude (DVL)
+
+    def measure(self, floor_depth_m: float) -> None:
+        """A measured floor: the depth plus the altitude from the DVL. It stands while fresh
+        ones come; the range cue and the touchdown remain for when it drops out."""
+        self.measured = floor_depth_m
 
     def touch(self, floor_depth_m: float) -> None:
         """The vehicle rests on the seabed: the floor there is at ``floor_depth_m``."""
@@ -306,6 +305,8 @@ class SeabedEstimator:
         pixels small for their class put the floor 0.2-0.4 m too deep (measured with the
         full-resolution model), and a vehicle already on the sand then pushed down for ever,
         never at capture depth, and never aligned (docs/fuzzy_servo.md)."""
+        if self.measured is not None:
+            return self.measured
         median = float(np.median(self.samples)) if len(self.samples) >= min_samples else None
         if self.contact is None:
             return median
@@ -347,9 +348,11 @@ class CaptureController:
         self.last_errors: tuple[float, float] | None = None
         self.last_roll: float | None = None
         self.cruise_depth: float | None = None
-        self.leg_start_s: float | None = None
-        self.turn_start_heading: float | None = None
-        self.search_legs = 0                 # legs finished in this search (they grow)
+        self.planner = SearchPlanner(self.config.search)
+        self.position: tuple[float, float] | None = None   # planning position (estimate or dead-reckoned)
+        self.target_sighting: Sighting | None = None
+        self._arrived_s: float | None = None
+        self._sent_axes = NEUTRAL
         self.capture_pending = False
         self.align_since: float | None = None
         self.absorb_run_s = 0.0
@@ -382,9 +385,8 @@ class CaptureController:
                 self.target = None
                 self.acquire_count = 0
                 self.last_errors = None
-                self.leg_start_s = now_s
-                self.turn_start_heading = None
-                self.search_legs = 0
+                self._arrived_s = None
+                self.planner.new_search()
                 self._last_axes = NEUTRAL
                 self.surge_boost, self._stall_ref = 0.0, None
                 self.policy.reset_episode()
@@ -474,6 +476,12 @@ class CaptureController:
             self.touchdowns += 1
             self._push = None
 
+    def _measure_seabed(self, vehicle: VehicleView) -> None:
+        """With a measured altitude (DVL) the floor is the depth plus it: no estimate needed."""
+        alt, depth = vehicle.altitude_m, vehicle.depth_m
+        if alt is not None and depth is not None and math.isfinite(alt) and math.isfinite(depth) and 0.0 < alt < 100.0:
+            self.seabed.measure(depth + self.config.altitude_sensor_below_center_m + alt)
+
     def depth_error(self, vehicle: VehicleView) -> float | None:
         """Eq. 8's depth error ``e_d = z_d - z``: the capture depth minus the depth."""
         floor = self.seabed.estimate(self.config.seabed_min_samples)
@@ -525,6 +533,8 @@ class CaptureController:
         if self.cruise_depth is None and vehicle.depth_m is not None:
             self.cruise_depth = vehicle.depth_m
         self._check_touchdown(now_s, vehicle)
+        self._measure_seabed(vehicle)
+        self._locate(now_s, vehicle)
 
         fresh = False
         seen = None
@@ -535,8 +545,12 @@ class CaptureController:
                 self.last_frame_key = key
                 fresh = True
                 boxes = self.sanitize(frame)
-                self._observe_seabed([b for b in boxes if b.score >= cfg.min_score], vehicle)
+                strong = [b for b in boxes if b.score >= cfg.min_score]
+                self._observe_seabed(strong, vehicle)
                 seen = self._select(boxes)
+                if seen is not None and seen not in strong:
+                    strong.append(seen)   # the tracked target, even while it scores weakly
+                self._remember(now_s, strong, vehicle)
         if seen is not None:
             self.target, self.target_seen_s = seen, now_s
         lost_for = now_s - self.target_seen_s
@@ -685,6 +699,10 @@ class CaptureController:
         if self.capture_pending:
             self.capture_pending = False
             self.captured += 1
+            mouth = self._mouth_position(vehicle)
+            if mouth is not None:
+                self.planner.captured_at(*mouth, target=self.target_sighting)
+            self.target_sighting = None
             self._go(now_s, "search", "capture confirmed")
             return self._search(now_s, vehicle)
         if now_s - self.phase_since >= cfg.confirm_s:
@@ -693,59 +711,111 @@ class CaptureController:
         return self._out(NEUTRAL, True, seen)
 
     def search_depth(self, floor_m: float | None) -> float | None:
-        """The depth the search holds over the seabed estimate ``floor_m``: ``rise_m`` above the
-        capture depth (the altitude at which organisms are detectable), the cruise depth while
-        the seabed is unknown (``None``)."""
+        """The depth the search holds over the seabed at ``floor_m``: ``search.search_altitude_m``
+        above it (where the detector finds organisms best, docs/fuzzy_servo.md), the cruise depth
+        while the seabed is unknown (``None``)."""
         if floor_m is None:
             return self.cruise_depth
-        return self.config.capture_depth(floor_m) - self.config.rise_m
+        return floor_m - self.config.search.search_altitude_m
 
-    def search_leg_s(self) -> float:
+    def _search_heave(self, now_s: float, vehicle: VehicleView, floor: float | None) -> float:
+        """Heave towards the search depth; with no seabed known after ``search_descend_after_s``,
+        a slow sink until organisms come into view (the hull rests on the sand if it gets there)."""
         cfg = self.config
-        return min(cfg.search_leg_max_s, cfg.search_leg_s + cfg.search_leg_growth_s * self.search_legs)
+        search_depth = self.search_depth(floor)
+        if vehicle.depth_m is None or search_depth is None:
+            return 0.0
+        err = vehicle.depth_m - search_depth
+        if floor is None:
+            return -cfg.search_descend if now_s - self.phase_since > cfg.search_descend_after_s else 0.0
+        if err > 0.15:
+            return float(np.clip(cfg.depth_p * err, 0.0, 0.6))
+        if err < -0.3:
+            return -cfg.search_sink
+        return 0.0
 
     def _search(self, now_s: float, vehicle: VehicleView) -> ServoOutput:
-        """Hold the search depth (:meth:`search_depth`) and fly an expanding pattern: forward
-        legs that grow by ``search_leg_growth_s`` and turns of ``search_turn_deg`` measured on
-        the heading from telemetry."""
+        """Hold the search depth (:meth:`search_depth`) and steer to the planner's goal (search.py):
+        the nearest organism seen and not yet captured, else the lawn-mower's next unsearched cell
+        of the work area, in the estimator's frame or, without a position, the dead-reckoned one.
+        Yaw towards the goal, surge when pointed; no surge while climbing hard."""
         cfg = self.config
-        heave = 0.0
         floor = self.seabed.estimate(cfg.seabed_min_samples)
-        search_depth = self.search_depth(floor)
-        seabed_known = floor is not None
-        if vehicle.depth_m is not None and search_depth is not None:
-            err = vehicle.depth_m - search_depth
-            if err > 0.15:
-                heave = float(np.clip(cfg.depth_p * err, 0.0, 0.6))
-            elif err < -0.3 and seabed_known:
-                heave = -cfg.search_sink
-            if not seabed_known and now_s - self.phase_since > cfg.search_descend_after_s:
-                # Nothing seen yet: the seabed may be beyond the camera's range. Sink slowly
-                # until organisms come into view (the vehicle rests on sand if it gets there).
-                heave = -cfg.search_descend
-        if self.leg_start_s is None:
-            self.leg_start_s = now_s
-        leg_s = self.search_leg_s()
-        if now_s - self.leg_start_s < leg_s:
-            axes = np.array([cfg.search_surge if heave <= 0.2 else 0.0, 0.0, heave, 0.0])
+        heave = self._search_heave(now_s, vehicle, floor)
+        planner, pos = self.planner, self.position
+        if vehicle.heading_deg is None or pos is None:
+            return self._out(np.array([0.0, 0.0, heave, cfg.search.yaw]), False)   # no heading: turn and look
+        goal = planner.choose_goal(now_s, pos)
+        if goal is None:
+            return self._out(np.array([0.0, 0.0, heave, cfg.search.yaw]), False)
+        sighting = planner.goal is not None and planner.goal[0] == "sighting"
+        stop = cfg.search.sighting_stop_m if sighting else 0.0
+        surge, yaw, dist = steer_to(pos[0], pos[1], vehicle.heading_deg, goal, cfg.search.surge, cfg.search.yaw,
+                                    stop_m=stop, slow_m=1.0 if sighting else 0.3)
+        if sighting:
+            self._check_arrival(now_s, dist, abs(yaw) < 0.1)
+        if heave > 0.2:
+            surge = 0.0
+        return self._out(np.array([surge, 0.0, heave, yaw]), False)
+
+    def _check_arrival(self, now_s: float, dist: float, facing: bool) -> None:
+        """At a sighting, facing it, for ``arrive_s`` without acquiring it: give it up (it was a
+        wrong projection, or it is under the bow out of view)."""
+        if dist <= self.config.search.sighting_stop_m + 0.15 and facing:
+            if self._arrived_s is None:
+                self._arrived_s = now_s
+            elif now_s - self._arrived_s >= self.config.search.arrive_s:
+                self.planner.give_up_goal()
+                self._arrived_s = None
         else:
-            if vehicle.heading_deg is None:
-                turned = (now_s - self.leg_start_s - leg_s) * 45.0  # ~45 deg/s at search_yaw
-            else:
-                if self.turn_start_heading is None:
-                    self.turn_start_heading = vehicle.heading_deg
-                turned = abs(((vehicle.heading_deg - self.turn_start_heading) + 180.0) % 360.0 - 180.0)
-            if turned >= cfg.search_turn_deg:
-                self.leg_start_s = now_s
-                self.turn_start_heading = None
-                self.search_legs += 1
-            axes = np.array([0.0, 0.0, heave, cfg.search_yaw])
-        return self._out(axes, False)
+            self._arrived_s = None
+
+    # ------------------------------------------------------------------ position and sightings
+    def _locate(self, now_s: float, vehicle: VehicleView) -> None:
+        """The planning position: the estimate when the vehicle reports one, else dead reckoning
+        from the heading and the last command (search.DeadReckoner)."""
+        last = self._sent_axes
+        self.position = self.planner.locate(now_s, vehicle.north_m, vehicle.east_m, vehicle.heading_deg,
+                                            float(last[0]), float(last[1]))
+
+    def camera_height(self, vehicle: VehicleView) -> float | None:
+        """The camera's height above the seabed: measured altitude, else the seabed estimate."""
+        cfg = self.config
+        up = cfg.camera_above_center_m
+        if vehicle.altitude_m is not None and math.isfinite(vehicle.altitude_m):
+            return vehicle.altitude_m + cfg.altitude_sensor_below_center_m + up
+        floor = self.seabed.estimate(self.config.seabed_min_samples)
+        if floor is None or vehicle.depth_m is None:
+            return None
+        return floor - vehicle.depth_m + up
+
+    def _remember(self, now_s: float, boxes: list[Box], vehicle: VehicleView) -> None:
+        """Project the strong boxes of a fresh frame to the seabed (search.SightingMemory)."""
+        if self.position is None:
+            return
+        sx, sy = self.config.search.camera.width / self.config.grid.width, \
+            self.config.search.camera.height / self.config.grid.height
+        scaled = [Box(b.x_min * sx, b.y_min * sy, b.x_max * sx, b.y_max * sy, b.label, b.score) for b in boxes]
+        seen = self.planner.observe(now_s, self.position, vehicle.heading_deg, self.camera_height(vehicle), scaled,
+                                    vehicle.roll_rad or 0.0, vehicle.pitch_rad or 0.0)
+        if self.target is not None and self.phase in ("approach", "align", "absorb"):
+            on_target = [s for b, s in zip(boxes, seen) if b is self.target or b.center == self.target.center]
+            if on_target:
+                self.target_sighting = on_target[0]
+
+    def _mouth_position(self, vehicle: VehicleView) -> tuple[float, float] | None:
+        if self.position is None or vehicle.heading_deg is None:
+            return None
+        h = math.radians(vehicle.heading_deg)
+        forward = self.config.search.camera.mount_forward_m   # the pipe mouth is under the camera
+        return self.position[0] + forward * math.cos(h), self.position[1] + forward * math.sin(h)
 
     def _out(self, axes: np.ndarray, pump: bool, target: Box | None = None, fresh: bool = False,
              e_d: float | None = None) -> ServoOutput:
         cfg = self.config
         self._commanded_heave = float(np.clip(axes[2], -1.0, 1.0)) if np.isfinite(axes[2]) else 0.0
+        clipped = np.clip(np.nan_to_num(np.asarray(axes, float)), -1.0, 1.0)
+        self._sent_axes = clipped
         out = ServoOutput(np.clip(np.asarray(axes, float), -1.0, 1.0), pump, self.phase, target or self.target,
                           captured=self.captured, fresh=fresh, e_d=e_d,
                           seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples),

@@ -22,6 +22,7 @@ the approach (what PSO maximises, with the capture outcome).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -45,6 +46,9 @@ class EpisodeSettings:
     # (climb, pattern, re-acquisition), which the first capture of an episode started near an
     # organism does not: the stack demo captures 3 in a whole net cage.
     captures: int = 1
+    # The simulated DVL (velocity over ground and altitude) and with it the autopilot's position
+    # estimate; False is paper 002's DVL-less vehicle: the search dead-reckons.
+    dvl: bool = True
 
 
 @dataclass
@@ -65,6 +69,7 @@ class EpisodeResult:
     phases: dict = field(default_factory=dict)   # seconds spent per phase
     touchdowns: int = 0          # times the hull rested on the seabed (the floor measured)
     capture_times_s: list = field(default_factory=list)   # simulated time of each capture
+    trace: dict | None = None    # with run_episode(trace=True): what plot_search draws
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -84,31 +89,34 @@ def dof_errors(ex: float, ey: float) -> np.ndarray:
 
 def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = None,
                 servo_config: ServoConfig | None = None, detect: DetectFn | None = None,
-                detector_name: str = "detector", world_factory=None) -> EpisodeResult:
+                detector_name: str = "detector", world_factory=None, trace: bool = False) -> EpisodeResult:
     """Run one seeded capture episode. ``detect(image_bgr) -> boxes`` is used when
-    ``settings.truth`` is False."""
+    ``settings.truth`` is False. ``trace``: keep the true and the planning track, the sightings
+    and the captures in ``result.trace`` (for :func:`services.fuzzy_servo.plot.plot_search`)."""
     from services.simulator.world import World, WorldConfig
 
     s = settings or EpisodeSettings()
     if not s.truth and detect is None:
         raise ValueError("an episode on detector boxes needs a detect function (or truth=True)")
     t_wall = time.perf_counter()
+    dvl = {"dvl": s.dvl} if "dvl" in {f.name for f in dataclasses.fields(WorldConfig)} else {}
     config = WorldConfig(seed=seed, currents=s.currents, pushes=s.pushes, camera=not s.truth,
-                         start_altitude_m=s.start_altitude_m)
+                         start_altitude_m=s.start_altitude_m, **dvl)
     world = world_factory(config) if world_factory else World(config)
     world.arm()
     world.set_mode("ALT_HOLD")
     cfg = servo_config or ServoConfig()
     controller = CaptureController(policy, cfg)
     dt = 1.0 / s.control_hz
-    view = VehicleView(world.depth_m, world.heading_deg, world.pose.roll)
-    controller.enable(world.time_s, view)
+    controller.enable(world.time_s, vehicle_view(world))
     errors_sq: list[float] = []
     fitness: list[float] = []
     rolls: list[float] = []
     phase_time: dict[str, float] = {}
     prev_err: np.ndarray | None = None
     capture_times: list[float] = []
+    true_track: list[tuple[float, float, float]] = []
+    captured_at: list[tuple[float, float, float]] = []
     seq = 0
     while world.time_s < s.max_time_s:
         if s.truth:
@@ -119,8 +127,9 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
         frame = Frame(boxes, cfg.grid.width, cfg.grid.height, world.time_s, seq)
         seq += 1
         pose = world.pose
-        view = VehicleView(world.depth_m, world.heading_deg, pose.roll, pose.pitch)
-        out = controller.step(world.time_s, frame, view)
+        out = controller.step(world.time_s, frame, vehicle_view(world))
+        if trace:
+            true_track.append((world.time_s, pose.north, pose.east))
         phase_time[out.phase] = phase_time.get(out.phase, 0.0) + dt
         rolls.append(pose.roll)
         if out.phase in ("approach", "align") and out.error_px is not None and out.fresh:
@@ -136,19 +145,60 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
         if caught:
             controller.notify_capture()
             capture_times.extend([world.time_s] * len(caught))
+            if trace:
+                org = world.scene.organisms
+                for event in caught:
+                    i = int(np.flatnonzero(org.object_id == event.object_id)[0])
+                    captured_at.append((world.time_s, float(org.position[i, 0]), float(org.position[i, 1])))
             if len(capture_times) >= s.captures:
                 break
     success = len(capture_times) >= s.captures
-    captured_at = capture_times[s.captures - 1] if success else None
+    done_at = capture_times[s.captures - 1] if success else None
     return EpisodeResult(
         seed=seed, policy=policy.name, detections="truth" if s.truth else detector_name,
-        success=success, time_to_capture_s=captured_at, sim_time_s=world.time_s,
+        success=success, time_to_capture_s=done_at, sim_time_s=world.time_s,
         rms_px=math.sqrt(float(np.mean(errors_sq))) if errors_sq else None,
         roll_std_deg=math.degrees(float(np.std(rolls))) if rolls else 0.0,
         fitness_eq18=float(np.mean(fitness)) if fitness else 0.0,
         captures=len(capture_times), attempts=controller.attempts, capture_times_s=capture_times,
         rejected=dict(controller.rejected), wall_s=time.perf_counter() - t_wall,
-        phases={k: round(v, 2) for k, v in phase_time.items()}, touchdowns=controller.touchdowns)
+        phases={k: round(v, 2) for k, v in phase_time.items()}, touchdowns=controller.touchdowns,
+        trace=_trace(world, controller, true_track, captured_at) if trace else None)
+
+
+def vehicle_view(world) -> VehicleView:
+    """What the vehicle's sensors tell the servo: depth, heading, attitude; with the DVL the
+    autopilot's position estimate (when it trusts it) and the measured altitude."""
+    pose = world.pose
+    estimate = getattr(world, "position_estimate", None)
+    north = east = None
+    if estimate is not None and estimate.valid:
+        north, east = estimate.north_m, estimate.east_m
+    return VehicleView(world.depth_m, world.heading_deg, pose.roll, pose.pitch, north_m=north, east_m=east,
+                       altitude_m=getattr(world, "dvl_altitude_m", None))
+
+
+def _trace(world, controller: CaptureController, true_track: list, captured_at: list) -> dict:
+    """The search from above, as plain lists: the work area, the true track, the planning track
+    (estimate or dead-reckoned), the remembered sightings, the organisms and the captures."""
+    planner = controller.planner
+    org = world.scene.organisms
+    # A dead-reckoned frame starts where the search started; drawn from the true start position.
+    offset = (true_track[0][1], true_track[0][2]) if planner.frame == "dead-reckoned" and true_track else (0.0, 0.0)
+    return {
+        "area": [list(v) for v in planner.area.vertices],
+        "area_inner": [list(v) for v in planner.area.inner_vertices()],
+        "margin_m": planner.area.margin_m,
+        "offset": list(offset),
+        "cage_half_m": world.scene.half_size,
+        "true_track": [list(p) for p in true_track],
+        "planned_track": [[t, n, e, frame] for t, n, e, frame in planner.track],
+        "sightings": [{"north": x.north, "east": x.east, "label": x.label, "count": x.count,
+                       "captured": x.captured, "given_up": x.given_up, "first_s": x.first_s} for x in planner.memory.sightings],
+        "organisms": [[float(p[0]), float(p[1])] for p in org.position],
+        "captures": [list(c) for c in captured_at],
+        "frame": planner.frame,
+    }
 
 
 def episode_fitness(result: EpisodeResult, max_time_s: float = 60.0) -> float:
