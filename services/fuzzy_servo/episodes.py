@@ -195,6 +195,8 @@ def _trace(world, controller: CaptureController, true_track: list, captured_at: 
         "planned_track": [[t, n, e, frame] for t, n, e, frame in planner.track],
         "sightings": [{"north": x.north, "east": x.east, "label": x.label, "count": x.count,
                        "captured": x.captured, "given_up": x.given_up, "first_s": x.first_s} for x in planner.memory.sightings],
+        "goals": [list(g) for g in planner.goals],
+        "cells_searched": float(planner.coverage.fraction_searched),
         "organisms": [[float(p[0]), float(p[1])] for p in org.position],
         "captures": [list(c) for c in captured_at],
         "frame": planner.frame,

@@ -264,8 +264,8 @@ class CoverageGrid:
             raise ValueError(f"cell size must be > 0.1 m, got {cell_m!r}")
         self.area, self.cell_m = area, cell_m
         n0, n1, e0, e1 = area.bounds()
-        rows = np.arange(n0 + area.margin_m + cell_m / 2, n1 - area.margin_m + 1e-9, cell_m)
-        cols = np.arange(e0 + area.margin_m + cell_m / 2, e1 - area.margin_m + 1e-9, cell_m)
+        rows = self._centred(n0 + area.margin_m, n1 - area.margin_m, cell_m)
+        cols = self._centred(e0 + area.margin_m, e1 - area.margin_m, cell_m)
         centres = []
         for i, n in enumerate(rows):
             for e in (cols if i % 2 == 0 else cols[::-1]):
@@ -275,6 +275,12 @@ class CoverageGrid:
             centres = [tuple(np.asarray(area.vertices, float).mean(axis=0))]
         self.centres = np.asarray(centres, float)
         self.searched = np.zeros(len(self.centres), bool)
+
+    @staticmethod
+    def _centred(lo: float, hi: float, cell_m: float) -> np.ndarray:
+        """Enough cell centres ``cell_m`` apart to cover [lo, hi], centred on it."""
+        k = max(1, math.ceil((hi - lo) / cell_m - 1e-9))
+        return 0.5 * (lo + hi) + (np.arange(k) - (k - 1) / 2.0) * cell_m
 
     def mark_seen(self, points_ne: np.ndarray) -> int:
         """Cells whose centre lies within half a cell of a seen seabed point become searched."""
@@ -391,6 +397,7 @@ class SearchPlanner:
         self.dead_reckoner = DeadReckoner(c.speed_per_stick_mps)
         self._start_frame(None, c.area)
         self.track: deque[tuple[float, float, float, str]] = deque(maxlen=20000)   # (t, north, east, frame)
+        self.goals: deque[tuple[float, str, float, float]] = deque(maxlen=2000)    # (t, kind, north, east)
 
     def _start_frame(self, frame: str | None, area: WorkArea) -> None:
         self.frame, self.area = frame, area
@@ -487,8 +494,9 @@ class SearchPlanner:
                 self.goal = None
         if self.goal is None or self.goal[0] == "cell":
             s = self.memory.nearest(*pos, keep=lambda s: s.pending and self.area.contains((s.north, s.east), -self.area.margin_m))
-            if s is not None:
+            if s is not None and (self.goal is None or self.goal[1] is not s):
                 self.goal, self.goal_since = ("sighting", s), now_s
+                self.goals.append((now_s, "sighting", s.north, s.east))
         if self.goal is None:
             if self._cell_cursor is None or self.coverage.searched.all():
                 if self.coverage.searched.all():
@@ -499,6 +507,7 @@ class SearchPlanner:
             if j is None:
                 return None
             self.goal, self.goal_since, self._cell_cursor = ("cell", j), now_s, j
+            self.goals.append((now_s, "cell", *map(float, self.coverage.centres[j])))
         return self.goal_point()
 
     def goal_point(self) -> tuple[float, float] | None:

@@ -175,60 +175,32 @@ def test_failed_absorption_goes_back_to_search():
     assert out.phase == "search" and not out.pump and c.captured == 0
 
 
-def test_search_pattern_turns_by_measured_heading():
-    c = controller(search_leg_s=1.0, search_turn_deg=60.0)
-    clock = Clock(c)
-    heading = 10.0
-    yawing = []
-    for _ in range(60):
-        out = clock.frame([], vehicle=VehicleView(5.0, heading, 0.0))
-        if out.axes[3] > 0:
-            heading += 5.0
-        yawing.append(out.axes[3] > 0)
-    # legs (surge) and turns (yaw) alternate; each turn ends after 60 degrees of measured heading
-    assert any(yawing) and not all(yawing)
-    turns = "".join("y" if y else "s" for y in yawing).split("s")
-    assert max(len(t) for t in turns) == 13   # 12 steps of 5 degrees, and the step that measures 60
-
-
-def test_search_legs_expand_so_the_pattern_does_not_close_into_a_loop():
-    """Legs of one length and fixed turns retrace one small polygon; the legs grow instead
-    (up to search_leg_max_s), and a new search starts small again."""
-    c = controller(search_leg_s=1.0, search_leg_growth_s=0.5, search_leg_max_s=2.0, search_turn_deg=60.0,
-                   search_descend_after_s=1e9)          # no blind sink (and touchdown) here
-    clock = Clock(c)
-    heading, north, east, steps = 10.0, 0.0, 0.0, []
-    for _ in range(200):
-        out = clock.frame([], vehicle=VehicleView(5.0, heading, 0.0))
-        if out.axes[3] > 0:
-            heading += 10.0
-        north += out.axes[0] * math.cos(math.radians(heading))
-        east += out.axes[0] * math.sin(math.radians(heading))
-        steps.append("s" if out.axes[0] > 0 else "y")
-    legs = [len(leg) for leg in "".join(steps).split("y") if leg]
-    # 1.0, 1.5, 2.0 s at 0.1 s a frame (+-1 frame for where the turn ends), then capped at 2.0 s
-    assert [round(n / 5) * 5 for n in legs[:5]] == [10, 15, 20, 20, 20], legs
-    # and the vehicle gets away from where the search began (a loop of 1 s legs would not)
-    assert math.hypot(north, east) > 2 * c.config.search_surge * 10
-    c.disable(clock.t)
-    c.enable(clock.t, VehicleView(5.0, heading, 0.0))
-    assert c.search_leg_s() == pytest.approx(1.0)
-
-
-def test_after_a_capture_the_search_holds_rise_m_above_the_capture_depth_not_the_cruise_depth():
+def test_after_a_capture_the_search_holds_its_altitude_over_the_seabed_not_the_cruise_depth():
     """Cruise 2 m over a 5.5 m seabed: the organisms are too small to detect from 3.5 m up, so
-    the search climbs only rise_m above the capture depth, and sinks back there if above it."""
+    the search holds search_altitude_m over the seabed once it knows it, climbing or sinking there."""
     c = CaptureController(FuzzyPolicy(fixed_rules()), ServoConfig())
     c.enable(0.0, VehicleView(2.0, 90.0, 0.0))
     assert c.search_depth(c.seabed.estimate(8)) == pytest.approx(2.0)     # no seabed yet: the cruise depth
     c.seabed.touch(5.5)
     cfg = c.config
-    capture_depth = 5.5 - cfg.mouth_clearance_m - cfg.mouth_below_center_m
-    assert c.search_depth(c.seabed.estimate(8)) == pytest.approx(capture_depth - cfg.rise_m)
+    search_depth = 5.5 - cfg.search.search_altitude_m
+    assert c.search_depth(c.seabed.estimate(8)) == pytest.approx(search_depth)
+    capture_depth = cfg.capture_depth(5.5)
     clock = Clock(c)
     assert clock.frame([], vehicle=VehicleView(capture_depth, 90.0, 0.0)).axes[2] > 0.3     # climbs
-    assert clock.frame([], vehicle=VehicleView(capture_depth - cfg.rise_m, 90.0, 0.0)).axes[2] == 0.0  # holds
+    assert clock.frame([], vehicle=VehicleView(search_depth, 90.0, 0.0)).axes[2] == 0.0      # holds
     assert clock.frame([], vehicle=VehicleView(2.5, 90.0, 0.0)).axes[2] < 0                  # sinks back
+
+
+def test_a_measured_altitude_gives_the_seabed_at_once():
+    """With a DVL the floor is the depth plus the transducer's offset and its altitude."""
+    c = CaptureController(FuzzyPolicy(fixed_rules()), ServoConfig())
+    c.enable(0.0, VehicleView(2.0, 90.0, 0.0))
+    Clock(c).frame([], vehicle=VehicleView(2.0, 90.0, 0.0, altitude_m=3.0))
+    assert c.seabed.estimate(8) == pytest.approx(2.0 + c.config.altitude_sensor_below_center_m + 3.0)
+    for bad in (float("nan"), -1.0, None):
+        Clock(c).frame([], vehicle=VehicleView(2.5, 90.0, 0.0, altitude_m=bad))
+    assert c.seabed.estimate(8) == pytest.approx(5.127)              # kept: no bad altitude taken
 
 
 def test_grid_areas():
