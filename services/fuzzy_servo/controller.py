@@ -161,7 +161,8 @@ class ServoConfig:
     # touches down and measures the floor.
     approach_descend_after_s: float = 3.0
     approach_descend: float = 0.3
-    search_sink: float = 0.3          # heave down towards the search depth when above it
+    search_sink: float = 0.3          # heave down towards the search depth when above it ...
+    search_sink_max: float = 0.8      # ... up to this when far above it
     # Head current: the rules' surge near the target (~0.3, 0.15 m/s in still water) is no more
     # than the simulated current (up to 0.25 m/s). A target that has come no nearer in the image
     # (|e_y| down by less than stall_progress) for stall_s while surging adds stall_step of surge,
@@ -731,7 +732,8 @@ class CaptureController:
         if err > 0.15:
             return float(np.clip(cfg.depth_p * err, 0.0, 0.6))
         if err < -0.3:
-            return -cfg.search_sink
+            # far above (a start 3.5 m up): sink faster, in proportion, up to search_sink_max
+            return -float(np.clip(cfg.depth_p * 0.5 * -err, cfg.search_sink, cfg.search_sink_max))
         return 0.0
 
     def _search(self, now_s: float, vehicle: VehicleView) -> ServoOutput:

@@ -367,6 +367,7 @@ class SearchConfig:
     leg_spacing_m: float | None = None  # None: the swath at the search altitude, less 20 % overlap
     surge: float = 0.6                  # stick while searching (~0.32 m/s)
     yaw: float = 0.6
+    min_sighting_count: int = 2         # frames a sighting needs before the search goes back to it
     # a sighting is approached to stop_m (it is then in the lower half of the image)
     sighting_stop_m: float = 0.9
     arrive_s: float = 2.0               # at a sighting, facing it, this long without acquiring: give up
@@ -493,7 +494,7 @@ class SearchPlanner:
                 self._cell_cursor = what
                 self.goal = None
         if self.goal is None or self.goal[0] == "cell":
-            s = self.memory.nearest(*pos, keep=lambda s: s.pending and self.area.contains((s.north, s.east), -self.area.margin_m))
+            s = self.memory.nearest(*pos, keep=self._worth_going_to)
             if s is not None and (self.goal is None or self.goal[1] is not s):
                 self.goal, self.goal_since = ("sighting", s), now_s
                 self.goals.append((now_s, "sighting", s.north, s.east))
@@ -509,6 +510,12 @@ class SearchPlanner:
             self.goal, self.goal_since, self._cell_cursor = ("cell", j), now_s, j
             self.goals.append((now_s, "cell", *map(float, self.coverage.centres[j])))
         return self.goal_point()
+
+    def _worth_going_to(self, s: Sighting) -> bool:
+        """Pending, seen in ``min_sighting_count`` frames (one box may be a rock scored high once),
+        and inside the net."""
+        return s.pending and s.count >= self.config.min_sighting_count and \
+            self.area.contains((s.north, s.east), -self.area.margin_m)
 
     def goal_point(self) -> tuple[float, float] | None:
         if self.goal is None:

@@ -96,6 +96,11 @@ def test_goal_is_the_nearest_sighting_not_captured_else_the_nearest_unsearched_c
     planner = SearchPlanner(SearchConfig())
     pos = planner.locate(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     assert planner.frame == "estimate"
+    once = planner.memory.add(1.0, 0.0, "scallop", 0.9, 0.0)      # seen in one frame only: not yet a goal
+    planner.choose_goal(0.0, pos)
+    assert planner.goal[0] == "cell"
+    once.given_up = True
+    planner.config.min_sighting_count = 1
     far = planner.memory.add(4.0, 0.0, "scallop", 0.9, 0.0)
     near = planner.memory.add(-2.0, 1.0, "scallop", 0.9, 0.0)
     outside = planner.memory.add(0.0, 7.9, "scallop", 0.9, 0.0)   # beyond the net
@@ -113,7 +118,7 @@ def test_goal_is_the_nearest_sighting_not_captured_else_the_nearest_unsearched_c
 
 
 def test_a_sighting_goal_is_given_up_after_its_timeout():
-    planner = SearchPlanner(SearchConfig(sighting_timeout_s=5.0))
+    planner = SearchPlanner(SearchConfig(sighting_timeout_s=5.0, min_sighting_count=1))
     planner.locate(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     s = planner.memory.add(2.0, 0.0, "scallop", 0.9, 0.0)
     planner.choose_goal(0.0, (0.0, 0.0))
@@ -182,16 +187,21 @@ def test_a_gap_in_the_estimate_is_bridged_and_the_position_stays_continuous():
 
 
 def test_the_servo_remembers_what_it_saw_and_goes_back_to_it():
-    """A box seen in search, with position and altitude, becomes a sighting on the seabed; once it
-    is out of view the search steers to it."""
+    """A box seen, with position and altitude, becomes a sighting on the seabed; once the target is
+    lost from view the search steers back to it."""
     c = searching()
     view = VehicleView(5.0, 0.0, 0.0, 0.0, north_m=0.0, east_m=0.0, altitude_m=1.0)
     box = dict(x_min=300, y_min=330, x_max=340, y_max=370, label="scallop", score=0.9)
     from shared.schemas import BoundingBox
     c.step(0.1, Frame([BoundingBox(**box)], 640, 480, 0.1, 1), view)
-    assert len(c.planner.memory.sightings) == 1
+    c.step(0.15, Frame([BoundingBox(**box)], 640, 480, 0.15, 2), view)
+    assert len(c.planner.memory.sightings) == 1 and c.planner.memory.sightings[0].count == 2
     s = c.planner.memory.sightings[0]
     assert 0.9 < s.north < 1.6 and abs(s.east) < 0.1      # ahead of the camera, on the seabed
     turned = VehicleView(5.0, 90.0, 0.0, 0.0, north_m=0.0, east_m=0.0, altitude_m=1.0)
-    out = c.step(0.2, Frame([], 640, 480, 0.2, 2), turned)
+    assert c.phase == "approach"
+    t = 0.15
+    while c.phase != "search":                        # a push turns the vehicle away: target lost
+        t += 0.1
+        out = c.step(t, Frame([], 640, 480, t, int(t * 100)), turned)
     assert c.planner.goal[0] == "sighting" and out.axes[3] < 0 and out.axes[0] == 0.0   # turn back left to it
