@@ -22,7 +22,6 @@ the approach (what PSO maximises, with the capture outcome).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -99,9 +98,8 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
     if not s.truth and detect is None:
         raise ValueError("an episode on detector boxes needs a detect function (or truth=True)")
     t_wall = time.perf_counter()
-    dvl = {"dvl": s.dvl} if "dvl" in {f.name for f in dataclasses.fields(WorldConfig)} else {}
     config = WorldConfig(seed=seed, currents=s.currents, pushes=s.pushes, camera=not s.truth,
-                         start_altitude_m=s.start_altitude_m, **dvl)
+                         start_altitude_m=s.start_altitude_m, dvl=s.dvl)
     world = world_factory(config) if world_factory else World(config)
     world.arm()
     world.set_mode("ALT_HOLD")
@@ -170,12 +168,12 @@ def vehicle_view(world) -> VehicleView:
     """What the vehicle's sensors tell the servo: depth, heading, attitude; with the DVL the
     autopilot's position estimate (when it trusts it) and the measured altitude."""
     pose = world.pose
-    estimate = getattr(world, "position_estimate", None)
+    estimate = world.position_estimate
     north = east = None
     if estimate is not None and estimate.valid:
         north, east = estimate.north_m, estimate.east_m
     return VehicleView(world.depth_m, world.heading_deg, pose.roll, pose.pitch, north_m=north, east_m=east,
-                       altitude_m=getattr(world, "dvl_altitude_m", None))
+                       altitude_m=world.dvl_altitude_m)
 
 
 def _trace(world, controller: CaptureController, true_track: list, captured_at: list) -> dict:

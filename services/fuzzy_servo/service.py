@@ -27,6 +27,7 @@ from pydantic import Field
 from services.fuzzy_servo.controller import CaptureController, Frame, FuzzyPolicy, ServoConfig, VehicleView
 from services.fuzzy_servo.image_grid import ImageGrid
 from services.fuzzy_servo.rules import RuleSet
+from services.fuzzy_servo.search import SearchConfig, WorkArea
 from shared import topics
 from shared.runtime import Service, run_service
 from shared.schemas import BoundingBox, Command, CommandSource, Controller, OperatingMode, ServoState, finite_or_none
@@ -52,6 +53,15 @@ class FuzzyServoSettings(ServiceSettings):
     track_score: float = Field(ServoConfig.track_score, ge=0.0, le=1.0,
                                description="an acquired target stays tracked down to this score (hysteresis)")
     desired_v: float = Field(0.88, gt=0.0, lt=1.0, description="desired image row of the target, fraction of height")
+    work_area: list[tuple[float, float]] | None = Field(
+        None, description="the search's work area: a convex polygon of (north, east) vertices in metres, in the "
+                          "position estimator's frame (JSON); default a square of work_area_size_m on the origin")
+    work_area_size_m: float = Field(15.0, gt=0.0, le=10000.0,
+                                    description="side of the default square work area (the simulator's net cage, "
+                                                "centred on the estimator's origin)")
+    work_area_margin_m: float = Field(1.0, ge=0.0, le=100.0, description="distance the search keeps from its edges")
+    search_altitude_m: float = Field(SearchConfig.search_altitude_m, gt=0.2, le=10.0,
+                                     description="height above the seabed the search holds (where the detector sees best)")
 
 
 class FuzzyServoService(Service):
@@ -65,7 +75,8 @@ class FuzzyServoService(Service):
         self.policy = FuzzyPolicy(self.rules, learning=s.learning, explore=s.explore)
         config = ServoConfig(grid=ImageGrid(desired_v=s.desired_v), stale_s=s.detections_stale_s,
                              lost_timeout_s=s.lost_timeout_s, min_score=s.min_score,
-                             track_score=s.track_score)
+                             track_score=s.track_score,
+                             search=SearchConfig(area=self._work_area(s), search_altitude_m=s.search_altitude_m))
         self.controller = CaptureController(self.policy, config)
         self._lock = threading.Lock()
         self._captures_pending = 0
@@ -82,6 +93,13 @@ class FuzzyServoService(Service):
         self.log.info("rule set %r (%d rules), online learning %s", self.rules.name, self.policy.fls.n_rules,
                       "on" if s.learning else "off")
 
+    @staticmethod
+    def _work_area(s: FuzzyServoSettings) -> WorkArea:
+        """The settings' polygon, else the square cage; a bad polygon stops the start with its reason."""
+        if s.work_area is None:
+            return WorkArea.cage(s.work_area_size_m, s.work_area_margin_m)
+        return WorkArea(tuple(tuple(map(float, v)) for v in s.work_area), s.work_area_margin_m)
+
     def _on_capture(self, event) -> None:
         with self._lock:
             self._captures_pending += 1
@@ -94,7 +112,12 @@ class FuzzyServoService(Service):
         tele = self.telemetry.fresh(self.settings.telemetry_stale_s)
         if tele is None:
             return VehicleView()
-        return VehicleView(tele.depth_m, tele.heading_deg, tele.roll_rad, tele.pitch_rad)
+        north = east = None
+        position = tele.position
+        if position is not None and position.valid:   # an estimate the autopilot does not trust is none
+            north, east = position.north_m, position.east_m
+        return VehicleView(tele.depth_m, tele.heading_deg, tele.roll_rad, tele.pitch_rad, north_m=north, east_m=east,
+                           altitude_m=tele.altitude_m)
 
     def step(self, now: float) -> tuple[Command, ServoState]:
         """One control period: the command and the state to publish."""
@@ -190,7 +213,11 @@ class FuzzyServoService(Service):
         return {"phase": c.phase, "captured": c.captured, "attempts": c.attempts, "touchdowns": c.touchdowns,
                 "rules": self.rules.name,
                 "learning": self.settings.learning, "commands": self.commands,
-                "active_commands": self.active_commands, "rejected": dict(c.rejected)}
+                "active_commands": self.active_commands, "rejected": dict(c.rejected),
+                "search": {"frame": c.planner.frame, "bridging": c.planner.bridging,
+                           "cells_searched": round(c.planner.coverage.fraction_searched, 3),
+                           "sightings": len(c.planner.memory.sightings),
+                           "pending": len(c.planner.memory.pending())}}
 
 
 if __name__ == "__main__":
