@@ -52,6 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--no-pushes", action="store_true", help="turn the random pushes off")
     ev.add_argument("--no-dvl", action="store_true",
                     help="no DVL (paper 002's vehicle): no position estimate, no altitude; the search dead-reckons")
+    ev.add_argument("--search-altitude", type=float, default=None,
+                    help="height above the seabed the search holds, m (default the controller's)")
     ev.add_argument("--plot", type=Path, default=None, metavar="DIR",
                     help="draw each episode's search from above (area, tracks, sightings, captures) as DIR/*.png")
     ev.add_argument("--controllers", default="fixed,learned,proportional",
@@ -159,9 +161,12 @@ def _eval(args: argparse.Namespace) -> int:
                                captures=args.captures, start_altitude_m=args.start_altitude, dvl=not args.no_dvl)
     from services.fuzzy_servo.controller import ServoConfig
 
-    servo_config = ServoConfig(**{name: value for name, value in
-                                  (("min_score", args.min_score), ("track_score", args.track_score))
-                                  if value is not None})
+    from services.fuzzy_servo.search import SearchConfig
+
+    search = SearchConfig() if args.search_altitude is None else SearchConfig(search_altitude_m=args.search_altitude)
+    servo_config = ServoConfig(search=search, **{name: value for name, value in
+                                                 (("min_score", args.min_score), ("track_score", args.track_score))
+                                                 if value is not None})
     seeds = list(range(args.seed, args.seed + args.episodes))
     results, summaries = {}, {}
     for name, make in makers.items():

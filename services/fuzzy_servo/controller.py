@@ -106,6 +106,8 @@ class VehicleView:
     north_m: float | None = None
     east_m: float | None = None
     altitude_m: float | None = None
+    # Share of the forward image the net cage fills (net_view.net_fraction), None when not measured.
+    net_fraction: float | None = None
 
 
 @dataclass
@@ -353,6 +355,7 @@ class CaptureController:
         self.position: tuple[float, float] | None = None   # planning position (estimate or dead-reckoned)
         self.target_sighting: Sighting | None = None
         self._arrived_s: float | None = None
+        self._net_ahead = False
         self._sent_axes = NEUTRAL
         self.capture_pending = False
         self.align_since: float | None = None
@@ -750,6 +753,14 @@ class CaptureController:
         goal = planner.choose_goal(now_s, pos)
         if goal is None:
             return self._out(np.array([0.0, 0.0, heave, cfg.search.yaw]), False)
+        if vehicle.net_fraction is not None and vehicle.net_fraction >= cfg.search.net_fills_view:
+            # The net close ahead (the one cue a vehicle without a DVL has of the cage's edge): back
+            # off and turn away; the goal that led here is out of reach for now.
+            if not self._net_ahead:
+                planner.skip_goal()
+            self._net_ahead = True
+            return self._out(np.array([-cfg.search.net_back_off, 0.0, heave, cfg.search.yaw]), False)
+        self._net_ahead = False
         sighting = planner.goal is not None and planner.goal[0] == "sighting"
         stop = cfg.search.sighting_stop_m if sighting else 0.0
         surge, yaw, dist = steer_to(pos[0], pos[1], vehicle.heading_deg, goal, cfg.search.surge, cfg.search.yaw,

@@ -31,6 +31,7 @@ import numpy as np
 
 from services.fuzzy_servo.controller import CaptureController, Frame, Policy, ServoConfig, VehicleView
 from services.fuzzy_servo.learning import sigmoid_fitness
+from services.fuzzy_servo.net_view import net_fraction
 
 
 @dataclass
@@ -48,6 +49,7 @@ class EpisodeSettings:
     # The simulated DVL (velocity over ground and altitude) and with it the autopilot's position
     # estimate; False is paper 002's DVL-less vehicle: the search dead-reckons.
     dvl: bool = True
+    net_view_hz: float = 2.0     # rate of the net measure on rendered frames (net_view.py)
 
 
 @dataclass
@@ -116,16 +118,19 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
     true_track: list[tuple[float, float, float]] = []
     captured_at: list[tuple[float, float, float]] = []
     seq = 0
+    net = None
     while world.time_s < s.max_time_s:
         if s.truth:
             boxes = world.truth_boxes()
         else:
             image, _truth = world.render()
             boxes = detect(image)
+            if seq % max(1, round(s.control_hz / s.net_view_hz)) == 0:
+                net = net_fraction(image)
         frame = Frame(boxes, cfg.grid.width, cfg.grid.height, world.time_s, seq)
         seq += 1
         pose = world.pose
-        out = controller.step(world.time_s, frame, vehicle_view(world))
+        out = controller.step(world.time_s, frame, vehicle_view(world, net))
         if trace:
             true_track.append((world.time_s, pose.north, pose.east))
         phase_time[out.phase] = phase_time.get(out.phase, 0.0) + dt
@@ -164,16 +169,17 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
         trace=_trace(world, controller, true_track, captured_at) if trace else None)
 
 
-def vehicle_view(world) -> VehicleView:
+def vehicle_view(world, net: float | None = None) -> VehicleView:
     """What the vehicle's sensors tell the servo: depth, heading, attitude; with the DVL the
-    autopilot's position estimate (when it trusts it) and the measured altitude."""
+    autopilot's position estimate (when it trusts it) and the measured altitude; ``net`` the
+    share of the last measured camera frame that the net fills."""
     pose = world.pose
     estimate = world.position_estimate
     north = east = None
     if estimate is not None and estimate.valid:
         north, east = estimate.north_m, estimate.east_m
     return VehicleView(world.depth_m, world.heading_deg, pose.roll, pose.pitch, north_m=north, east_m=east,
-                       altitude_m=world.dvl_altitude_m)
+                       altitude_m=world.dvl_altitude_m, net_fraction=net)
 
 
 def _trace(world, controller: CaptureController, true_track: list, captured_at: list) -> dict:

@@ -373,6 +373,10 @@ class SearchConfig:
     arrive_s: float = 2.0               # at a sighting, facing it, this long without acquiring: give up
     sighting_timeout_s: float = 15.0    # going to one sighting for longer: give it up
     cell_timeout_s: float = 25.0        # trying to see one cell for longer (a current): skip it
+    # net_view.net_fraction at which the net fills the view: turn away (measured on rendered frames:
+    # 0.29-0.76 with the net 0.8-1.6 m ahead, at most 0.09 elsewhere)
+    net_fills_view: float = 0.25
+    net_back_off: float = 0.2           # reverse stick while turning away from the net
     # DVL-less: a square of this half-size around the point where the search started
     dead_reckoned_half_m: float = 4.0
     speed_per_stick_mps: float = 0.53
@@ -525,6 +529,14 @@ class SearchPlanner:
             return what.north, what.east
         n, e = self.coverage.centres[what]
         return float(n), float(e)
+
+    def skip_goal(self) -> None:
+        """The way to the goal is blocked (the net ahead): a cell counts as seen, a sighting is
+        given up, and the next goal is chosen afresh."""
+        if self.goal is not None and self.goal[0] == "cell":
+            self.coverage.searched[self.goal[1]] = True
+            self._cell_cursor = None
+        self.give_up_goal()
 
     def give_up_goal(self) -> None:
         """The goal sighting was not found where it was placed: drop it (until seen again)."""
