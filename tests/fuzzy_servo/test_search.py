@@ -205,3 +205,17 @@ def test_the_servo_remembers_what_it_saw_and_goes_back_to_it():
         t += 0.1
         out = c.step(t, Frame([], 640, 480, t, int(t * 100)), turned)
     assert c.planner.goal[0] == "sighting" and out.axes[3] < 0 and out.axes[0] == 0.0   # turn back left to it
+
+
+def test_the_net_filling_the_view_turns_the_search_away_once_per_encounter():
+    c = searching()
+    view = dict(depth_m=5.0, heading_deg=0.0, roll_rad=0.0, altitude_m=1.0)
+    c.step(0.1, Frame([], 640, 480, 0.1, 1), VehicleView(**view))
+    goal = c.planner.goal
+    searched = int(c.planner.coverage.searched.sum())
+    outs = [c.step(0.1 * k, Frame([], 640, 480, 0.1 * k, k), VehicleView(**view, net_fraction=0.6)) for k in range(2, 8)]
+    assert all(o.axes[0] < 0 and o.axes[3] > 0 for o in outs)           # back off and turn
+    assert c.planner.goal is None or c.planner.goal != goal
+    assert int(c.planner.coverage.searched.sum()) <= searched + 1        # one cell skipped, not one a step
+    out = c.step(1.0, Frame([], 640, 480, 1.0, 9), VehicleView(**view, net_fraction=0.05))
+    assert out.axes[0] >= 0.0                                            # net out of view: back to the pattern
