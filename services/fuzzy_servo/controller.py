@@ -9,8 +9,8 @@ Inputs (paper 002, section IV.A and Fig. 12):
 * the selected target's detection: its centre's pixel error to the desired point
   of the :class:`~services.fuzzy_servo.image_grid.ImageGrid` (normalised, the
   fuzzy inputs ``e_x, e_y``), and its box size as a range cue;
-* depth and heading from telemetry (the search pattern turns by measured heading
-  and returns to the cruise depth after a capture), roll for the learning reward;
+* depth and heading from telemetry, roll for the learning reward; the position estimate and
+  the altitude when the vehicle has them (a DVL): the search (``search.py``) plans with them;
 * the errors of eq. 8 are reported: ``e_theta`` the bearing error to the desired
   ray, ``e_d`` the estimated range minus the absorption range.
 
@@ -18,7 +18,9 @@ Outputs: surge, sway, heave, yaw in [-1, 1] and the pump.
 
 State machine (phases of :class:`~shared.schemas.ServoState`):
 
-``search`` — no target: forward legs and measured turns at the cruise depth.
+``search`` — no target: hold the search altitude and steer to the search's goal
+(``search.SearchPlanner``): the nearest organism seen and not captured, else the lawn-mower's
+next unsearched cell of the work area; dead-reckoned without a position estimate.
 ``approach`` — a target is tracked: the policy steers it to the desired point
 while closing in (the fuzzy rules descend along the line of sight).
 ``align`` — target in the desirable area and within the absorption range: the
@@ -26,7 +28,7 @@ policy holds it there with little surge for ``align_hold_s``.
 ``absorb`` — pump on, a short run forward and down over the target (it leaves
 the forward camera's view under the bow, as the pipe mouth passes over it).
 ``confirm`` — pump on while waiting for the capture event; then on to the next
-target (``search``), having climbed back to the cruise depth.
+target (``search``), climbing back to the search altitude.
 
 A target unseen for ``lost_timeout_s`` sends the machine back to ``search``;
 during that time and whenever detections are stale the command is neutral —
