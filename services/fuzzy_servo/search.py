@@ -30,10 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-
-def wrap_deg(angle: float) -> float:
-    """An angle in degrees wrapped to [-180, 180)."""
-    return (angle + 180.0) % 360.0 - 180.0
+from shared.angles import wrap_deg_180
 
 
 # ---------------------------------------------------------------------------------- the area
@@ -347,7 +344,7 @@ def steer_to(north: float, east: float, heading_deg: float, goal: tuple[float, f
     ``point_deg``), slowing inside ``slow_m`` of the stop distance. Returns (surge, yaw, distance)."""
     dn, de = goal[0] - north, goal[1] - east
     dist = math.hypot(dn, de)
-    err = wrap_deg(math.degrees(math.atan2(de, dn)) - heading_deg)
+    err = wrap_deg_180(math.degrees(math.atan2(de, dn)) - heading_deg)
     yaw = max(-yaw_max, min(yaw_max, err * yaw_per_deg))
     surge = 0.0
     if dist > stop_m and abs(err) < point_deg:

@@ -92,6 +92,7 @@ DEFAULT_RATES_HZ: dict[str, float] = {
     "LOCAL_POSITION_NED": 3.0,     # only with a position estimate (the DVL)
     "DISTANCE_SENSOR": 3.0,        # only while the DVL has bottom lock
     "RANGEFINDER": 3.0,
+    "SYSTEM_TIME": 1.0,   # ArduSub SR0_EXTRA3; time_unix_usec is the simulated clock (AP_RTC in SITL)
 }
 # REQUEST_DATA_STREAM groups (MAV_DATA_STREAM_*) as ArduPilot maps them
 STREAM_GROUPS: dict[int, tuple[str, ...]] = {
@@ -149,8 +150,11 @@ class ArduSubLink:
             "FS_PILOT_TIMEOUT": world.autopilot.config.pilot_timeout_s,
             "FS_GCS_ENABLE": 1.0,
             "JS_GAIN_DEFAULT": world.autopilot.config.joystick_gain,
-            "PILOT_SPEED_UP": world.autopilot.config.pilot_speed_mps * 100.0,
-            "PILOT_SPEED_DN": world.autopilot.config.pilot_speed_mps * 100.0,
+            "PILOT_SPEED_UP": world.autopilot.config.pilot_speed_up_cms,
+            "PILOT_SPEED_DN": world.autopilot.config.pilot_speed_dn_cms,
+            "PILOT_ACCEL_Z": world.autopilot.config.pilot_accel_z_cmss,
+            "THR_DZ": world.autopilot.config.throttle_deadzone,
+            "ACRO_YAW_P": world.autopilot.config.acro_yaw_p,
             "FRAME_CONFIG": 2.0 if world.vehicle.frame == "heavy" else 1.0,
             "SERVO9_FUNCTION": 1.0,  # RCPassThru-like: driven by DO_SET_SERVO
             "ARMING_CHECK": 1.0 if world.autopilot.config.arming_check else 0.0,
@@ -284,8 +288,16 @@ class ArduSubLink:
             ap.pilot_timeout_s = value
         elif name == "JS_GAIN_DEFAULT" and 0.1 <= value <= 1.0:
             ap.joystick_gain = value
-        elif name in ("PILOT_SPEED_UP", "PILOT_SPEED_DN") and 10 <= value <= 500:
-            ap.pilot_speed_mps = value / 100.0
+        elif name == "PILOT_SPEED_UP" and 20 <= value <= 500:     # ranges as ArduSub/Parameters.cpp
+            ap.pilot_speed_up_cms = value
+        elif name == "PILOT_SPEED_DN" and 0 <= value <= 500:      # 0: the same as PILOT_SPEED_UP
+            ap.pilot_speed_dn_cms = value
+        elif name == "PILOT_ACCEL_Z" and 50 <= value <= 500:
+            ap.pilot_accel_z_cmss = value
+        elif name == "THR_DZ" and 0 <= value <= 300:
+            ap.throttle_deadzone = value
+        elif name == "ACRO_YAW_P" and 1 <= value <= 10:
+            ap.acro_yaw_p = value
         elif name == "FS_PILOT_INPUT" and value in (0.0, 1.0):
             ap.pilot_failsafe = value == 1.0
         elif name == "FS_GCS_ENABLE" and value in (0.0, 1.0):
@@ -538,6 +550,8 @@ class ArduSubLink:
                      int(1500 + 400 * gain * p.surge), int(1500 + 400 * gain * p.sway), 1500, 1500]
             chans += [0] * 10
             return mavlink.MAVLink_rc_channels_message(t_ms, 8, *chans, 255)
+        if name == "SYSTEM_TIME":
+            return mavlink.MAVLink_system_time_message(w.stamp_ns // 1000, t_ms)
         if name == "AUTOPILOT_VERSION":
             caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)

@@ -24,7 +24,9 @@ seabed depth, sand colour, organism density (0.3-1.5 per m^2), organism size (x0
 and class mix. Boxes of organisms too dark to see (lighting gain < 0.15 at the box centre: under ~15 grey levels of contrast) are
 left out. Views are aimed near a random organism so most images hold some.
 
-Same seed, same dataset, byte for byte (JPEG encoding is deterministic).
+Same seed, same dataset, byte for byte, in any process: every draw comes from the seed, JPEG
+encoding is deterministic, and the renderer's caches are keyed by the camera's intrinsics,
+not by the camera object (``Renderer._ray_key``).
 """
 
 from __future__ import annotations
@@ -37,9 +39,9 @@ from dataclasses import asdict
 from pathlib import Path
 from xml.sax.saxutils import escape
 
-import cv2
 import numpy as np
 
+from shared.jpeg import encode_jpeg
 from shared.schemas import BoundingBox
 from services.simulator.camera import Camera, CameraConfig, down_camera_config
 from services.simulator.render import Renderer, random_style
@@ -250,10 +252,7 @@ def _write_view(out: Path, image_id: str, renderer: Renderer, cam: Camera, r_wc:
     boxes = renderer.visible(boxes, min_gain=0.15)
     contrast = renderer.box_contrast(boxes, cam, r_wc, centre, time_s, float(centre[2]), style)
     difficult = difficult_flags(boxes, contrast, min_contrast)
-    ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    (out / "JPEGImages" / f"{image_id}.jpg").write_bytes(jpeg.tobytes())
+    (out / "JPEGImages" / f"{image_id}.jpg").write_bytes(encode_jpeg(image, jpeg_quality))
     (out / "Annotations" / f"{image_id}.xml").write_text(voc_xml(image_id, width, height, boxes, difficult))
     return boxes, contrast, difficult
 

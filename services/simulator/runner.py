@@ -13,7 +13,8 @@ try to catch up by more than 0.5 s at once (it re-bases its clock and counts the
 
 Outputs go to a :class:`Sinks` object (the bus service gives one that publishes; tests
 and ``--no-bus`` may give none): camera frames (JPEG) with their truth boxes, truth at
-the frame rate (10 Hz without a camera), and capture events.
+the frame rate (10 Hz without a camera), capture events, and contact events (the hull hit a
+net wall or the seabed; the truth carries their count).
 """
 
 from __future__ import annotations
@@ -24,11 +25,12 @@ import time
 from dataclasses import dataclass, field
 
 import cv2
-import numpy as np
 
-from shared.schemas import BoundingBox, CaptureEvent, SimTruth
+from shared.jpeg import encode_jpeg
+from shared.schemas import BoundingBox, CaptureEvent, SimContact, SimTruth
 from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER, ArduSubLink, LinkConfig
 from services.simulator.camera import CameraConfig
+from services.simulator.scene import SceneConfig
 from services.simulator.transport import DEFAULT_ENDPOINT, Endpoint, Transports
 from services.simulator.world import World, WorldConfig
 
@@ -58,6 +60,9 @@ class RunnerOptions:
     start_near: str | None = None    # "facing" | "over" an organism, else random near the centre
     start_altitude_m: float = 1.5
     dvl: bool = True                 # a DVL: the autopilot has a position estimate (LOCAL_POSITION_NED)
+    start_depth_m: float | None = None        # given: start at this depth instead of start_altitude_m
+    seabed_depth_m: float | None = None       # None: drawn from the seed (4-8 m)
+    cage_size_m: float = 15.0
     # ArduSub 4.7 boot and refusal behaviours (see ardusub_link.py)
     boot_banner: str = ARDUSUB_BOOT_BANNER   # to the first client of each TCP port; "" for none
     boot_critical_s: float = 3.0             # HEARTBEAT MAV_STATE_CRITICAL for this long after boot
@@ -82,6 +87,9 @@ class Sinks:
     def capture(self, event: CaptureEvent) -> None:
         pass
 
+    def contact(self, event: SimContact) -> None:
+        pass
+
 
 class SimulatorRunner:
     def __init__(self, options: RunnerOptions, sinks: Sinks | None = None) -> None:
@@ -95,7 +103,9 @@ class SimulatorRunner:
         epoch = o.epoch_ns if o.epoch_ns is not None else time.time_ns()
         config = WorldConfig(seed=o.seed, currents=o.currents, pushes=o.pushes, camera=o.camera,
                              down_camera=o.down_camera and o.camera, frame=o.frame, failsafes=True,
-                             epoch_ns=epoch, start_near=o.start_near, start_altitude_m=o.start_altitude_m)
+                             epoch_ns=epoch, start_near=o.start_near, start_altitude_m=o.start_altitude_m,
+                             start_depth_m=o.start_depth_m,
+                             scene=SceneConfig(cage_size_m=o.cage_size_m, floor_depth_m=o.seabed_depth_m))
         config.dvl = o.dvl
         config.push.rate_per_min = o.push_rate_per_min
         config.camera_config = CameraConfig(width=o.camera_width, height=o.camera_height, hfov_deg=o.camera_hfov_deg,
@@ -111,8 +121,9 @@ class SimulatorRunner:
         self.lag_events = 0
         self.wall_started = 0.0
         self.render_s = 0.0
-        log.info("simulated BlueROV2 (%s frame) at depth %.2f m over a %.1f m seabed; MAVLink on %s",
-                 o.frame, self.world.pose.depth, self.world.scene.floor_depth_m, ", ".join(self.transports.bound))
+        log.info("simulated BlueROV2 (%s frame) at depth %.2f m over a %.2f m seabed in a %g m cage; MAVLink on %s",
+                 o.frame, self.world.pose.depth, self.world.scene.floor_depth_m, self.world.scene.config.cage_size_m,
+                 ", ".join(self.transports.bound))
 
     @property
     def bound(self) -> list[str]:
@@ -126,6 +137,7 @@ class SimulatorRunner:
             "frames": self.frames,
             "remaining": self.world.remaining,
             "captured": self.world.captured_total,
+            "contacts": self.world.contacts,
             "armed": self.world.armed,
             "mode": self.world.mode,
             "mavlink_clients": len(self.transports.connections()),
@@ -179,6 +191,9 @@ class SimulatorRunner:
                 for event in world.pop_captures():
                     log.info("captured %s #%s at depth %.2f m", event.label, event.object_id, event.vehicle_depth_m)
                     self.sinks.capture(event)
+                for event in world.pop_contacts():
+                    log.info("contact with the %s at %.2f m/s", event.surface.replace("_", " "), event.normal_speed_mps)
+                    self.sinks.contact(event)
                 if render and world.time_s + 1e-9 >= next_frame:
                     next_frame += frame_period
                     if next_frame < world.time_s:
@@ -197,12 +212,10 @@ class SimulatorRunner:
         started = time.perf_counter()
         stamp = world.stamp_ns
         image, boxes = world.render("forward")
-        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, o.jpeg_quality])
-        seq = self.sinks.frame("forward", stamp, jpeg.tobytes(), image.shape[1], image.shape[0], boxes)
+        seq = self.sinks.frame("forward", stamp, encode_jpeg(image, o.jpeg_quality), image.shape[1], image.shape[0], boxes)
         if world.down_camera is not None:
             down, down_boxes = world.render("down")
-            ok, down_jpeg = cv2.imencode(".jpg", down, [cv2.IMWRITE_JPEG_QUALITY, o.jpeg_quality])
-            self.sinks.frame("down", stamp, down_jpeg.tobytes(), down.shape[1], down.shape[0], down_boxes)
+            self.sinks.frame("down", stamp, encode_jpeg(down, o.jpeg_quality), down.shape[1], down.shape[0], down_boxes)
         self.frames += 1
         self.sinks.truth(self._truth(seq, boxes, stamp))
         self.render_s += time.perf_counter() - started
@@ -214,14 +227,8 @@ class SimulatorRunner:
         return SimTruth(position_m=(pose.north, pose.east, pose.depth),
                         velocity_mps=(float(vel[0]), float(vel[1]), float(vel[2])),
                         rpy_rad=(pose.roll, pose.pitch, pose.yaw), image_seq=image_seq, boxes=boxes,
-                        remaining=world.remaining, stamp_ns=stamp_ns or world.stamp_ns)
+                        remaining=world.remaining, contacts=world.contacts, stamp_ns=stamp_ns or world.stamp_ns)
 
     def close(self) -> None:
         self.transports.close()
 
-
-def numpy_image_to_jpeg(image: np.ndarray, quality: int = 85) -> bytes:
-    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return data.tobytes()

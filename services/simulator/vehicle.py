@@ -23,8 +23,8 @@ Flinders University, 2018:
 * quadratic damping X_u|u| 141, Y_v|v| 217, Z_w|w| 190, K_p|p| 1.19, M_q|q| 0.47, N_r|r| 1.5;
 * thruster placement of the Heavy (vectored 8-thruster) frame: horizontal T1-T4 at
   (±0.156, ±0.111, 0.085) m pointing at ±45°, vertical T5-T8 at (±0.12, ±0.218, 0) m;
-* the T200 thrust curve as their 9th-order odd polynomial of the normalised input u in
-  [-1, 1]: F(u) = -140.3 u^9 + 389.9 u^7 - 404.1 u^5 + 176.0 u^3 + 8.9 u  [N].
+* (their T200 curve, a 9th-order polynomial with 30.4 N at full command, is replaced: see
+  the thrusters below).
 
 Our choices where the sources leave it open (stated, not hidden):
 
@@ -35,6 +35,15 @@ Our choices where the sources leave it open (stated, not hidden):
   neutral throttle.
 * The six-thruster (standard BlueROV2) frame keeps T1-T4 and puts two vertical thrusters at
   (0, ±0.111, 0) m (Wu 2018's layout); it has no pitch authority.
+* **Thrusters as ArduSub drives them.** A motor output u in [-1, 1] of ArduSub's mixer is the
+  ESC pulse 1500 + 400 u us (``AP_Motors6DOF::calc_thrust_to_pwm`` with MOT_PWM_MIN/MAX
+  1100/1900), and the thrust is the Blue Robotics T200 at 16 V (a BlueROV2's 4S battery):
+  no thrust within the ESC's dead band (|pulse - 1500| <= 28 us), 1.82 kgf at 1700 us,
+  5.25 kgf (51.5 N) at 1900 us. That peak is the one ArduSub SITL gives its thrusters
+  (``SIM_Submarine.h``, ``frame_property.thrust`` = 51.48 N). We use the T200's forward
+  curve in both directions, as SITL does (its reverse thrust, about 4.1 kgf at 1100 us, is
+  weaker); von Benzon et al.'s polynomial (30.4 N at full command, the T200 at about 12 V)
+  capped the climb and descent at 0.72 m/s, 19-27 % short of what ArduSub commands in ALT_HOLD.
 * Each thruster follows its command through a first-order lag (``thruster_tau_s`` = 0.05 s,
   the T200's spin-up time seen in Blue Robotics' step tests; 0 disables it).
 * **Centre of pressure.** The paper applies all damping at the CG while its horizontal
@@ -51,8 +60,12 @@ Our choices where the sources leave it open (stated, not hidden):
   about a second (the thrust acts 8.5 cm below the CG while the vehicle accelerates);
   STABILIZE and ALT_HOLD hold it level on the Heavy frame.
 * The attitude is a unit quaternion (no gimbal lock when a push rolls the vehicle).
-* Floor contact is a stiff spring-damper with Coulomb-like friction, so the vehicle can
-  land on the seabed as the operator of paper 000 does before closing the manipulator.
+* The hull is a box of the frame's real extent (Blue Robotics' BlueROV2 specifications:
+  0.457 m long, 0.575 m wide with the Heavy's vectored side thrusters, 0.338 m for the
+  standard frame, 0.254 m high), centred on the CG. The seabed and the cage's net walls are
+  solid against it (``contact.py``: inelastic, with friction along the surface), so the
+  vehicle can land on the seabed as the operator of paper 000 does before closing the
+  manipulator, and cannot leave the cage.
 """
 
 from __future__ import annotations
@@ -67,17 +80,32 @@ GRAVITY = 9.81
 SEA_WATER_DENSITY = 1025.0
 
 FrameName = Literal["heavy", "standard"]
+# Overall width: the Heavy's vectored side thrusters stick out (Blue Robotics, BlueROV2 specifications)
+FRAME_WIDTH_M = {"heavy": 0.575, "standard": 0.338}
+
+
+# ESC pulse offset from 1500 us per unit of motor output: AP_Motors6DOF::calc_thrust_to_pwm,
+# 1500 + u * (MOT_PWM_MAX - 1500) with MOT_PWM_MIN/MAX = 1100/1900 (ArduSub defaults).
+PULSE_US_PER_OUTPUT = 400.0
+# Blue Robotics T200 at 16 V, forward thrust (kgf) against |pulse - 1500| (us): the
+# manufacturer's performance data (2019), sampled where its slope changes; the ESC's dead band
+# ends between 28 and 32 us.
+T200_16V_PULSE_OFFSET_US = (0.0, 28.0, 32.0, 50.0, 100.0, 150.0, 200.0, 250.0, 300.0, 350.0, 400.0)
+T200_16V_THRUST_KGF = (0.0, 0.0, 0.041, 0.141, 0.603, 1.163, 1.823, 2.615, 3.420, 4.446, 5.245)
 
 
 def t200_thrust(u: np.ndarray) -> np.ndarray:
-    """T200 thrust [N] for the normalised command ``u`` in [-1, 1] (von Benzon et al. 2022, eq. 9)."""
+    """T200 thrust [N] for ArduSub's motor output ``u`` in [-1, 1] (pulse 1500 + 400 u us), at 16 V.
+
+    Piecewise linear in the pulse between the points of the T200's 16 V data; the forward
+    curve serves both directions (see the module docstring).
+    """
     u = np.clip(u, -1.0, 1.0)
-    u2 = u * u
-    # Horner form of -140.3 u^9 + 389.9 u^7 - 404.1 u^5 + 176.0 u^3 + 8.9 u
-    return u * (8.9 + u2 * (176.0 + u2 * (-404.1 + u2 * (389.9 + u2 * -140.3))))
+    kgf = np.interp(np.abs(u) * PULSE_US_PER_OUTPUT, T200_16V_PULSE_OFFSET_US, T200_16V_THRUST_KGF)
+    return np.sign(u) * kgf * GRAVITY
 
 
-T200_MAX_N = float(t200_thrust(np.array(1.0)))  # 30.4 N
+T200_MAX_N = float(t200_thrust(np.array(1.0)))  # 51.5 N
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -217,9 +245,11 @@ class BlueROV2Params:
     net_buoyancy_n: float = 2.0          # B - W, slightly positive
     thruster_tau_s: float = 0.05
     height_m: float = 0.254              # Heavy frame height: bottom is 0.127 m below the CG
-    floor_stiffness: float = 3000.0      # N/m, seabed contact
-    floor_damping: float = 300.0         # N s/m
-    floor_friction: float = 40.0         # N s/m, horizontal drag while touching the seabed
+    length_m: float = 0.457              # hull box along x
+    width_m: float | None = None         # hull box along y; None: the frame's (0.575 Heavy, 0.338 standard)
+    # Coulomb coefficient against the net and the sand (contact.py): twine on nylon netting and
+    # plastic skids on wet sand, a dry-contact estimate (our choice; no source measures it)
+    contact_friction: float = 0.4
 
     @property
     def weight(self) -> float:
@@ -245,9 +275,10 @@ class VehicleState:
 class BlueROV2:
     """The vehicle: state, thrusters and one integration step.
 
-    ``step(h, motor_commands, current_ned, external_wrench_ned, floor_depth)`` advances by
-    ``h`` seconds with semi-implicit Euler (velocity first, then pose with the new
-    velocity), which is stable here for h <= 0.02 s.
+    ``step(h, motor_commands, current_ned, external_wrench_ned)`` advances by ``h``
+    seconds with semi-implicit Euler (velocity first, then pose with the new velocity),
+    which is stable here for h <= 0.02 s. Solid surfaces are resolved after the step
+    (``contact.resolve`` with :attr:`hull_half_extents`).
     """
 
     def __init__(self, frame: FrameName = "heavy", params: BlueROV2Params | None = None) -> None:
@@ -258,6 +289,8 @@ class BlueROV2:
         self.n_thrusters = len(self.thrusters)
         self.tcm = configuration_matrix(self.thrusters)
         self.factors = mixing_factors(self.tcm)
+        vertical = np.abs(self.tcm[2]) > 1e-9
+        self._groups = (np.flatnonzero(vertical), np.flatnonzero(~vertical))
         self.m_rb = np.diag([p.mass, p.mass, p.mass, *p.inertia])
         if any(p.r_g):
             m_rg = p.mass * skew(np.array(p.r_g))
@@ -279,16 +312,23 @@ class BlueROV2:
 
     # ------------------------------------------------------------------ mixing
     def mix(self, axes: np.ndarray) -> np.ndarray:
-        """Motor commands in [-1, 1] for normalised axis inputs (surge, sway, heave up, roll, pitch, yaw).
+        """Motor outputs in [-1, 1] for normalised axis inputs (surge, sway, heave up, roll, pitch, yaw).
 
-        Like ArduSub's ``output_armed_stabilizing``: a linear mix, then if any motor would
-        exceed full scale all motors are scaled down together so the direction of the
-        wrench is kept.
+        A linear mix, then ArduSub's thrust limiting (libraries/AP_Motors/AP_Motors6DOF.cpp):
+        on the Heavy (FRAME_CONFIG 2, ``output_armed_stabilizing_vectored_6dof``) each group
+        of thrusters — the verticals carrying throttle, roll and pitch, the horizontals
+        carrying yaw, forward and lateral — is scaled down on its own when one of its motors
+        would exceed full scale, so a saturated surge does not weaken the depth hold; on the
+        standard frame (FRAME_CONFIG 1, ``output_armed_stabilizing_vectored``) each motor is
+        clipped to full scale.
         """
         out = self.factors @ np.clip(axes, -1.0, 1.0)
-        peak = float(np.max(np.abs(out))) if out.size else 0.0
-        if peak > 1.0:
-            out = out / peak
+        if self.frame != "heavy":
+            return np.clip(out, -1.0, 1.0)
+        for group in self._groups:
+            peak = float(np.max(np.abs(out[group])))
+            if peak > 1.0:
+                out[group] = out[group] / peak
         return out
 
     # ------------------------------------------------------------------ dynamics
@@ -299,7 +339,7 @@ class BlueROV2:
         return rot_to_euler(self.rotation())
 
     def step(self, h: float, motor_commands: np.ndarray, current_ned: np.ndarray,
-             external_wrench_ned: np.ndarray | None = None, floor_depth: float | None = None) -> None:
+             external_wrench_ned: np.ndarray | None = None) -> None:
         p = self.params
         st = self.state
         cmd = np.clip(np.nan_to_num(motor_commands, nan=0.0), -1.0, 1.0)
@@ -335,8 +375,6 @@ class BlueROV2:
         restoring = np.concatenate([f_w + f_b, cross(self._r_g, f_w) + cross(self._r_b, f_b)])
 
         wrench_ned = np.zeros(6) if external_wrench_ned is None else np.array(external_wrench_ned, dtype=float)
-        if floor_depth is not None:
-            wrench_ned = wrench_ned + self._floor_contact(st, rot, floor_depth)
         external = np.concatenate([rot_t @ wrench_ned[:3], rot_t @ wrench_ned[3:]])
 
         rhs = tau + restoring + external - damping - np.concatenate([f_c, m_c])
@@ -361,18 +399,12 @@ class BlueROV2:
             ])
             st.quaternion = q_new / np.linalg.norm(q_new)
 
-    def _floor_contact(self, st: VehicleState, rot: np.ndarray, floor_depth: float) -> np.ndarray:
-        """Seabed reaction (NED wrench) when the vehicle's bottom touches the floor."""
+    @property
+    def hull_half_extents(self) -> np.ndarray:
+        """Half the hull box's length, width and height (body x, y, z), m."""
         p = self.params
-        bottom = st.position[2] + 0.5 * p.height_m
-        penetration = bottom - floor_depth
-        if penetration <= 0.0:
-            return np.zeros(6)
-        vel_ned = rot @ st.velocity[:3]
-        normal = -(p.floor_stiffness * penetration + p.floor_damping * vel_ned[2])
-        normal = min(normal, 0.0)  # the floor only pushes up
-        friction = -p.floor_friction * vel_ned[:2]
-        return np.array([friction[0], friction[1], normal, 0.0, 0.0, 0.0])
+        width = p.width_m if p.width_m is not None else FRAME_WIDTH_M[self.frame]
+        return 0.5 * np.array([p.length_m, width, p.height_m])
 
     def steady_surge_speed(self, surge_input: float) -> float:
         """Steady forward speed in still water for a constant surge input (analytic check).

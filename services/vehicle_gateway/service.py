@@ -1,8 +1,9 @@
 """Vehicle gateway service: the one process that speaks MAVLink to the ROV.
 
 Wires :mod:`.link` (MAVLink connection), :mod:`.vehicle_state` (telemetry),
-:mod:`.arbitration` (modes, holds, failsafes) and :mod:`.ardusub` (ranges and
-modes) to the bus:
+:mod:`.arbitration` (modes, holds, failsafes), :mod:`.pump` (the pump's demand and
+retries), :mod:`.mode_follow` (ArduSub's mode following Trepang's) and :mod:`.ardusub`
+(ranges and modes) to the bus:
 
 * in: ``control/mode`` (the control plane's ModeState), ``cmd/pilot``,
   ``cmd/servo``, ``cmd/policy`` (latest value with age), ``vehicle/request``
@@ -11,6 +12,14 @@ modes) to the bus:
   ``telemetry_max_hz``, and at least every ``telemetry_idle_s``),
   ``vehicle/event`` (mode changes the gateway made itself), ``vehicle/warning``;
 * to the vehicle: a GCS heartbeat at 1 Hz and MANUAL_CONTROL at a fixed 25 Hz.
+
+Clocks (DESIGN.md "Clocks", docs/vehicle_gateway.md): the vehicle clock is the
+autopilot's ``time_boot_ms`` (:class:`shared.clock.VehicleClock`). Source timeouts and
+the hold timers run on it (:func:`.arbitration.command_age_s`), bounded by the host
+clock (``host_timeout_s``); telemetry is stamped with it. The control loop runs
+``output_hz`` times per vehicle second (``TREPANG_SPEEDUP`` times faster on the host
+when the simulator runs faster). The link's heartbeat and loss detection stay on the host
+clock: they watch the wire, not the vehicle.
 
 Run alone: ``python -m services.vehicle_gateway.service`` (``--help`` lists every
 setting), or ``trepang gateway --vehicle tcp:127.0.0.1:5760``.
@@ -27,10 +36,14 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field, field_validator
 
 from services.vehicle_gateway import ardusub
-from services.vehicle_gateway.arbitration import Arbiter, ArbiterConfig, Decision, Inputs, ModeChange
+from services.vehicle_gateway.arbitration import (Arbiter, ArbiterConfig, Decision, Inputs, ModeChange, Received,
+                                                  command_age_s)
 from services.vehicle_gateway.link import MavlinkLink, mavlink2
+from services.vehicle_gateway.mode_follow import ArduSubModeFollower
+from services.vehicle_gateway.pump import PumpConfig, PumpDriver
 from services.vehicle_gateway.vehicle_state import SecondSourceDetector, VehicleState
 from shared import topics
+from shared.clock import FixedRateLoop, VehicleClock
 from shared.runtime import Service, run_service
 from shared.schemas import (Command, LinkState, ModeEvent, OperatingMode, OperatorWarning, Telemetry, VehicleReply,
                             VehicleRequest)
@@ -60,6 +73,12 @@ class GatewaySettings(ServiceSettings):
     pilot_timeout_s: float = Field(0.3, gt=0, description="pilot command older than this is neutral")
     servo_timeout_s: float = Field(0.3, gt=0, description="fuzzy servo command older than this is neutral")
     policy_timeout_s: float = Field(0.3, gt=0, description="policy command older than this is neutral")
+    host_timeout_s: float = Field(1.0, gt=0, description=(
+        "host-clock bound on every source timeout (which runs on the vehicle clock): a command the host "
+        "received longer ago than this is neutral whatever the vehicle clock says (a frozen clock)"))
+    vehicle_stamped_sources: list[Literal["pilot", "servo", "policy"]] = Field(
+        default_factory=lambda: ["servo", "policy"], description=(
+            "sources that stamp commands on the vehicle clock: their stamp's age counts too"))
     override_dead_band: float = Field(0.15, ge=0, lt=1, description=(
         "pilot input beyond this (any axis) in autonomous mode hands control back to the pilot"))
     yaw_dead_band: float = Field(0.05, ge=0, lt=1, description="hybrid: yaw stick inside this is centred (hold)")
@@ -93,11 +112,13 @@ class GatewaySettings(ServiceSettings):
         "MANUAL_CONTROL / RC_CHANNELS_OVERRIDE from the pass-through GCS: block (warn) or allow (warn)"))
     command_retries: int = Field(3, ge=1, le=10, description="COMMAND_LONG attempts before TIMEOUT")
     stream_rates_hz: dict[str, float] = Field(
-        default_factory=lambda: {"ATTITUDE": 10.0, "VFR_HUD": 4.0, "GLOBAL_POSITION_INT": 5.0,
-                                 "SCALED_PRESSURE2": 5.0, "SYS_STATUS": 1.0, "LOCAL_POSITION_NED": 10.0,
-                                 "DISTANCE_SENSOR": 5.0},
+        default_factory=lambda: {"ATTITUDE": 25.0, "VFR_HUD": 4.0, "GLOBAL_POSITION_INT": 5.0,
+                                 "SCALED_PRESSURE2": 5.0, "SYS_STATUS": 1.0, "SYSTEM_TIME": 1.0,
+                                 "LOCAL_POSITION_NED": 10.0, "DISTANCE_SENSOR": 5.0},
         description=("telemetry the gateway asks the vehicle for (MAV_CMD_SET_MESSAGE_INTERVAL, per link, each "
-                     "time the link comes up): ArduSub's stream rates on a fresh port may be 0; {} asks nothing"))
+                     "time the link comes up): ArduSub's stream rates on a fresh port may be 0; {} asks nothing. "
+                     "ATTITUDE's time_boot_ms is the vehicle clock's tick: at 25 Hz a 300 ms timeout is "
+                     "resolved to 40 ms"))
     telemetry_max_hz: float = Field(50.0, gt=0, description="telemetry publish rate cap")
     telemetry_idle_s: float = Field(0.25, gt=0, description="telemetry is republished at least this often")
 
@@ -130,20 +151,22 @@ class VehicleGatewayService(Service):
         self._last_decision: Decision | None = None
         self._last_sent: Command | None = None
         self._last_telemetry = 0.0
-        self._pump_request: bool | None = None
-        self._pump_sent: bool | None = None
-        self._pump_attempt_at = 0.0
-        self._ardusub_override: str | None = None
+        self.pump = PumpDriver(PumpConfig(cfg.pump_method, cfg.pump_button, cfg.pump_servo_channel,
+                                          cfg.pump_pwm_on, cfg.pump_pwm_off))
+        self.mode_follower = ArduSubModeFollower({OperatingMode.pilot: cfg.pilot_ardusub_mode,
+                                                  OperatingMode.hybrid: cfg.hybrid_ardusub_mode,
+                                                  OperatingMode.autonomous: cfg.autonomous_ardusub_mode},
+                                                 enabled=cfg.manage_ardusub_mode)
         self._mode_worker: threading.Thread | None = None
-        self._mode_attempt_at = 0.0
-        self._mode_refused: str | None = None
-        self.counters = {"mode_events": 0, "warnings": 0, "ticks": 0, "late_ticks": 0, "neutral_failsafes": 0,
-                         "requests": 0}
+        self.counters = {"mode_events": 0, "warnings": 0, "neutral_failsafes": 0, "requests": 0}
 
+        self.clock = VehicleClock()
+        self._host_started = time.monotonic()
+        self._received: dict[str, Received | None] = {"pilot": None, "servo": None, "policy": None}
         bus = self.bus
         self._mode = bus.latest(topics.MODE)
-        self._cmd = {"pilot": bus.latest(topics.CMD_PILOT), "servo": bus.latest(topics.CMD_SERVO),
-                     "policy": bus.latest(topics.CMD_POLICY)}
+        for name, topic in (("pilot", topics.CMD_PILOT), ("servo", topics.CMD_SERVO), ("policy", topics.CMD_POLICY)):
+            bus.subscribe(topic, self._receiver(name))
         self._telemetry_pub = bus.publisher(topics.TELEMETRY)
         self._event_pub = bus.publisher(topics.VEHICLE_EVENT)
         self._warning_pub = bus.publisher(topics.VEHICLE_WARNING)
@@ -158,6 +181,31 @@ class VehicleGatewayService(Service):
                       cfg.connection, cfg.output_hz, cfg.source_system, cfg.source_component,
                       f", GCS pass-through {cfg.passthrough}" if cfg.passthrough else "")
 
+    # ------------------------------------------------------------------ clocks
+    def _receiver(self, name: str):
+        def receive(command: Command) -> None:  # on a Zenoh thread: stamp the arrival on both clocks
+            self._received[name] = Received(command, self.clock.now(), time.monotonic())
+        return receive
+
+    def _control_now(self) -> float:
+        """The arbiter's clock: the vehicle clock once the vehicle has reported one, else the host's."""
+        now = self.clock.now()
+        return now if now is not None else time.monotonic() - self._host_started
+
+    def _command_ages(self) -> dict[str, tuple[Command | None, float]]:
+        cfg: GatewaySettings = self.settings
+        host_now = time.monotonic()
+        vehicle_now = self.clock.now()
+        with self._lock:
+            vehicle_now_ns = self.vehicle.stamp_ns()
+        ages = {}
+        for name, received in self._received.items():
+            timeout = self.arbiter.config.timeouts_s.get(name, 0.3)
+            age = command_age_s(received, vehicle_now, host_now, max(timeout, cfg.host_timeout_s), vehicle_now_ns,
+                                stamped=name in cfg.vehicle_stamped_sources)
+            ages[name] = (received.command if received is not None else None, age)
+        return ages
+
     # ------------------------------------------------------------------ vehicle side (reader thread)
     def _on_message(self, msg: Any, now: float) -> None:
         kind = msg.get_type()
@@ -166,6 +214,8 @@ class VehicleGatewayService(Service):
             self._warn("second_control_source", warning)
         with self._lock:
             changed = self.vehicle.update(msg, now)
+            boot_s = self.vehicle.boot_time_s
+        self.clock.observe(boot_s)
         if changed and now - self._last_telemetry >= 1.0 / self.settings.telemetry_max_hz:
             self._publish_telemetry(now)
 
@@ -226,7 +276,8 @@ class VehicleGatewayService(Service):
                 depth_setpoint_m=decision.depth_setpoint_m if decision else None,
                 heading_setpoint_deg=decision.heading_setpoint_deg if decision else None,
                 # aged on the host clock the link reader stamps messages with (VehicleState.update)
-                position=v.position_estimate(time.monotonic()), altitude_m=v.altitude_m(time.monotonic()))
+                position=v.position_estimate(time.monotonic()), altitude_m=v.altitude_m(time.monotonic()),
+                vehicle_time_s=v.boot_time_s, stamp_ns=v.stamp_ns() or 0)
             self._last_telemetry = now
         try:
             self._telemetry_pub.put(telemetry)
@@ -239,7 +290,7 @@ class VehicleGatewayService(Service):
         retries = self.settings.command_retries
         if request.action in ("arm", "disarm"):
             if request.action == "disarm":
-                self._pump_request = None  # the operator's pump latch ends with the dive
+                self.pump.latch(None)  # the operator's pump latch ends with the dive
             outcome = self.link.command_long(MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if request.action == "arm" else 0.0,),
                                              request.timeout_s, retries)
         elif request.action == "set_ardusub_mode":
@@ -250,11 +301,11 @@ class VehicleGatewayService(Service):
             outcome = self.link.command_long(MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                                                    float(number)), request.timeout_s, retries)
             if outcome.ok:
-                self._ardusub_override = ardusub.mode_name(number)
+                self.mode_follower.set_override(ardusub.mode_name(number))
         else:  # set_pump
             if request.pump is None:
                 return VehicleReply(ok=False, result="BAD_REQUEST", message="set_pump needs pump: true or false")
-            self._pump_request = request.pump
+            self.pump.latch(request.pump)
             if self.settings.pump_method == "servo":
                 outcome = self._send_pump_servo(request.pump, request.timeout_s)
             elif self.settings.pump_method == "none":
@@ -273,131 +324,120 @@ class VehicleGatewayService(Service):
         return VehicleReply(ok=outcome.ok, result=outcome.result, message=outcome.message)
 
     def _send_pump_servo(self, on: bool, timeout_s: float = 2.0):
-        cfg = self.settings
-        outcome = self.link.command_long(MAV_CMD_DO_SET_SERVO, (float(cfg.pump_servo_channel),
-                                                                float(cfg.pump_pwm_on if on else cfg.pump_pwm_off)),
-                                         timeout_s, cfg.command_retries)
-        if outcome.ok:
-            self._pump_sent = on
-        else:  # try again on a later tick (at most once a second)
-            self._pump_sent = None
+        outcome = self.link.command_long(MAV_CMD_DO_SET_SERVO, self.pump.servo_pwm(on), timeout_s,
+                                         self.settings.command_retries)
+        self.pump.servo_result(on, outcome.ok)
+        if not outcome.ok:  # PumpDriver sends it again on a later tick
             self.log.warning("pump %s refused: %s %s", "on" if on else "off", outcome.result, outcome.message)
         return outcome
 
     # ------------------------------------------------------------------ ArduSub mode following
-    def _desired_ardusub_mode(self) -> str:
-        if self._ardusub_override:
-            return self._ardusub_override
-        mode = self.arbiter.mode
-        cfg = self.settings
-        return {OperatingMode.pilot: cfg.pilot_ardusub_mode, OperatingMode.hybrid: cfg.hybrid_ardusub_mode,
-                OperatingMode.autonomous: cfg.autonomous_ardusub_mode}[mode]
-
     def _reconcile_ardusub_mode(self, now: float) -> None:
-        if not self.settings.manage_ardusub_mode or self.link.state(now) != "up" or self.vehicle.custom_mode < 0:
-            return
-        desired = self._desired_ardusub_mode()
-        if self.vehicle.ardusub_mode == desired:
-            return
-        if (self._mode_worker is not None and self._mode_worker.is_alive()) or now - self._mode_attempt_at < 2.0:
-            return
-        self._mode_attempt_at = now
-        trepang_mode = self.arbiter.mode
+        vehicle_mode = self.vehicle.ardusub_mode if self.vehicle.custom_mode >= 0 else None
+        in_flight = self._mode_worker is not None and self._mode_worker.is_alive()
+        mode = self.arbiter.mode
+        desired = self.mode_follower.due(now, mode, self.link.state(now) == "up", vehicle_mode, in_flight)
+        if desired is not None:
+            self._mode_worker = threading.Thread(target=self._set_ardusub_mode, args=(desired, mode),
+                                                 name="ardusub-mode", daemon=True)
+            self._mode_worker.start()
 
-        def work() -> None:
-            outcome = self.link.command_long(MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                                                   float(ardusub.mode_number(desired))),
-                                             2.0, self.settings.command_retries)
-            if outcome.ok:
-                self.log.info("ArduSub mode %s for %s mode", desired, trepang_mode.value)
-            elif outcome.result == "TIMEOUT":
-                self.link.send_set_mode(ardusub.mode_number(desired))  # a vehicle that does not ack the command
-            else:
-                self._warn("ardusub_mode_refused", f"the vehicle refused {desired}: {outcome.result} {outcome.message}")
-                if trepang_mode is not OperatingMode.pilot:
-                    self._mode_refused = f"the vehicle refused {desired} ({outcome.result}): {trepang_mode.value} " \
-                                         "suspended"
-
-        self._mode_worker = threading.Thread(target=work, name="ardusub-mode", daemon=True)
-        self._mode_worker.start()
+    def _set_ardusub_mode(self, desired: str, trepang_mode: OperatingMode) -> None:
+        number = ardusub.mode_number(desired)
+        outcome = self.link.command_long(MAV_CMD_DO_SET_MODE, (mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                               float(number)), 2.0, self.settings.command_retries)
+        action = self.mode_follower.outcome(desired, trepang_mode, outcome.ok, outcome.result)
+        if action == "set":
+            self.log.info("ArduSub mode %s for %s mode", desired, trepang_mode.value)
+        elif action == "resend_set_mode":
+            self.link.send_set_mode(number)
+        else:
+            self._warn("ardusub_mode_refused", f"the vehicle refused {desired}: {outcome.result} {outcome.message}")
 
     # ------------------------------------------------------------------ the control loop
     def _tick(self, now: float) -> None:
-        mode_state, mode_age = self._mode.get_with_age()
+        """One control period. ``now`` is the host clock (the link, telemetry and request pacing);
+        the arbiter runs on the vehicle clock (:meth:`_control_now`)."""
         link_up = self.link.state(now) == "up"
+        vnow = self._control_now()
+        mode_age = self._follow_control_plane(now, vnow, link_up)
+        decision = self._decide(now, vnow, link_up, mode_age)
+        command = self._drive(decision.command, now, link_up)
+        self._report_failsafe(decision)
+        with self._lock:
+            self._last_decision = decision
+            self._last_sent = command
+        self._publish_mode_changes(decision.changes, now)
+        self._reconcile_ardusub_mode(now)
+        if now - self._last_telemetry >= self.settings.telemetry_idle_s:
+            self._publish_telemetry(now)
+
+    def _follow_control_plane(self, now: float, vnow: float, link_up: bool) -> float:
+        """Take the control plane's newest ModeState; returns its age (0 before the first)."""
+        mode_state, mode_age = self._mode.get_with_age()
         previous = self.arbiter.mode
-        if mode_state is not None:
-            if self.arbiter.follow(mode_state, now, link_up):
-                self.log.info("mode %s (revision %d: %s)", self.arbiter.mode.value, mode_state.revision,
-                              mode_state.reason or "requested")
-                self._publish_telemetry(now)
+        if mode_state is not None and self.arbiter.follow(mode_state, vnow, link_up):
+            self.log.info("mode %s (revision %d: %s)", self.arbiter.mode.value, mode_state.revision,
+                          mode_state.reason or "requested")
+            self._publish_telemetry(now)
         if self.arbiter.mode is not previous:
-            self._ardusub_override = None
-            self._mode_attempt_at = 0.0  # the new mode's ArduSub mode now, not after the retry pause
+            self.mode_follower.mode_changed()
+        return mode_age if mode_state is not None else 0.0
+
+    def _decide(self, now: float, vnow: float, link_up: bool, mode_age: float) -> Decision:
+        """The arbiter's decision for this period, after a refused ArduSub mode's hand-back."""
         changes: list[ModeChange] = []
-        if self._mode_refused and self.arbiter.mode is not OperatingMode.pilot:
-            changes.append(self.arbiter.hand_back(self._mode_refused, now))
-        self._mode_refused = None
+        refusal = self.mode_follower.take_refusal()
+        if refusal and self.arbiter.mode is not OperatingMode.pilot:
+            changes.append(self.arbiter.hand_back(refusal, vnow))
         with self._lock:
             depth, _ = self.vehicle.depth
             heading = self.vehicle.heading_deg
-        commands = {name: reader.get_with_age() for name, reader in self._cmd.items()}
-        decision = self.arbiter.step(now, Inputs(commands, link_up, depth, heading,
-                                                 mode_age if mode_state is not None else 0.0))
+        decision = self.arbiter.step(vnow, Inputs(self._command_ages(), link_up, depth, heading, mode_age))
         decision.changes[:0] = changes
         if decision.failsafe == "link_lost" and self.link.state(now) == "never":
             decision.failsafe = "no_link"  # not lost: never heard yet
-        command = decision.command
-        pump = command.pump if self._pump_request is None else (command.pump or self._pump_request)
+        return decision
+
+    def _drive(self, command: Command, now: float, link_up: bool) -> Command:
+        """Send ``command`` (the pump's latch merged in) as MANUAL_CONTROL, and the pump servo
+        when due; returns the command as sent."""
+        pump = self.pump.demand(command.pump)
         if pump != command.pump:
             command = command.model_copy(update={"pump": pump})
-        buttons = (1 << self.settings.pump_button) if (pump and self.settings.pump_method == "button") else 0
-        manual = ardusub.to_manual_control(command, buttons)
-        self.link.send_manual_control(manual)
-        if (self.settings.pump_method == "servo" and self._pump_sent is not pump and link_up
-                and now - self._pump_attempt_at >= (1.0 if self._pump_sent is None else 0.0)):
-            self._pump_sent = pump
-            self._pump_attempt_at = now
+        self.link.send_manual_control(ardusub.to_manual_control(command, self.pump.buttons(pump)))
+        if self.pump.claim_servo_send(pump, link_up, now):
             threading.Thread(target=self._send_pump_servo, args=(pump,), daemon=True).start()
+        return command
+
+    def _report_failsafe(self, decision: Decision) -> None:
         if decision.failsafe and (self._last_decision is None or self._last_decision.failsafe != decision.failsafe):
             self.counters["neutral_failsafes"] += 1
             # A pilot who lets go of the sticks is ordinary; a lost link or a silent controller is not.
             level = 20 if decision.failsafe in ("pilot_silent", "no_link") else 30
             self.log.log(level, "failsafe: %s (neutral on all axes)", decision.failsafe)
-        with self._lock:
-            self._last_decision = decision
-            self._last_sent = command
-        for change in decision.changes:
+
+    def _publish_mode_changes(self, changes: list[ModeChange], now: float) -> None:
+        for change in changes:
             self.counters["mode_events"] += 1
             self.log.warning("mode %s -> %s: %s", change.from_mode.value, change.to_mode.value, change.reason)
-            self._ardusub_override = None
-            self._mode_attempt_at = 0.0
+            self.mode_follower.mode_changed()
             self._event_pub.put(ModeEvent(from_mode=change.from_mode, to_mode=change.to_mode, reason=change.reason))
-        if decision.changes:
-            self._publish_telemetry(now)
-        self._reconcile_ardusub_mode(now)
-        if now - self._last_telemetry >= self.settings.telemetry_idle_s:
+        if changes:
             self._publish_telemetry(now)
 
     def run(self, stop: threading.Event) -> None:
-        period = 1.0 / self.settings.output_hz
-        next_tick = time.monotonic()
-        while not stop.is_set():
-            now = time.monotonic()
-            try:
-                self._tick(now)
-            except Exception:
-                self.log.exception("control tick failed; sending neutral")
-                self.link.send_manual_control(ardusub.NEUTRAL)
-            self.counters["ticks"] += 1
-            next_tick += period
-            delay = next_tick - time.monotonic()
-            if delay < -period:  # fell behind (machine overloaded): do not burst to catch up
-                self.counters["late_ticks"] += 1
-                next_tick = time.monotonic()
-                delay = 0.0
-            if delay > 0:
-                stop.wait(delay)
+        # output_hz per vehicle second: at --speedup K the host sends K times as often, so the
+        # simulator sees the same 25 Hz of its own time (its 3 s pilot-input failsafe is on sim time).
+        self.loop = FixedRateLoop(self.settings.output_hz)
+        self.log.info("control loop at %.0f Hz of vehicle time (%.0f Hz on this host)", self.settings.output_hz,
+                      1.0 / self.loop.host_period_s)
+
+        def on_error(_exc: BaseException) -> None:
+            self.log.exception("control tick failed; sending neutral")
+            self.link.send_manual_control(ardusub.NEUTRAL)
+
+        self.loop.run(stop, lambda: self._tick(time.monotonic()), on_error)
 
     def close(self) -> None:
         link = getattr(self, "link", None)
@@ -415,7 +455,11 @@ class VehicleGatewayService(Service):
                                   "bad_vehicle_values": self.vehicle.bad_values}
         detail.update(link.stats)
         detail.update(self.counters)
-        return {k: (round(v, 3) if isinstance(v, float) and math.isfinite(v) else v) for k, v in detail.items()}
+        loop = getattr(self, "loop", None)
+        detail.update(ticks=loop.ticks if loop else 0, late_ticks=loop.late if loop else 0,
+                      vehicle_time_s=self.clock.now(), vehicle_clock_stalled_s=self.clock.stalled_for() if self.clock.now() is not None else None)
+        return {k: (round(v, 3) if math.isfinite(v) else None) if isinstance(v, float) else v
+                for k, v in detail.items()}
 
 
 if __name__ == "__main__":
