@@ -831,8 +831,8 @@ class CaptureController:
              e_d: float | None = None) -> ServoOutput:
         cfg = self.config
         self._commanded_heave = float(np.clip(axes[2], -1.0, 1.0)) if np.isfinite(axes[2]) else 0.0
-        clipped = np.clip(np.nan_to_num(np.asarray(axes, float)), -1.0, 1.0)
-        self._sent_axes = clipped
+        axes = np.asarray(axes, float)
+        self._sent_axes = np.clip(np.where(np.isfinite(axes), axes, 0.0), -1.0, 1.0)
         out = ServoOutput(np.clip(np.asarray(axes, float), -1.0, 1.0), pump, self.phase, target or self.target,
                           captured=self.captured, fresh=fresh, e_d=e_d,
                           seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples),

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -62,8 +63,9 @@ class WorkArea:
         h = size_m / 2.0
         return cls.rectangle(centre[0] - h, centre[0] + h, centre[1] - h, centre[1] + h, margin_m)
 
+    @cached_property
     def _edges(self) -> tuple[np.ndarray, np.ndarray]:
-        """(start points, inward unit normals) of the edges."""
+        """(start points, inward unit normals) of the edges (computed once: the area is frozen)."""
         v = np.asarray(self.vertices, float)
         a, b = v, np.roll(v, -1, axis=0)
         d = b - a
@@ -74,7 +76,7 @@ class WorkArea:
 
     def signed_distance(self, point: tuple[float, float]) -> float:
         """Distance from ``point`` to the nearest edge, positive inside (convex polygon)."""
-        a, normals = self._edges()
+        a, normals = self._edges
         return float(np.min(np.einsum("ij,ij->i", np.asarray(point, float) - a, normals)))
 
     def contains(self, point: tuple[float, float], inset_m: float = 0.0) -> bool:
@@ -84,7 +86,7 @@ class WorkArea:
     def inner_vertices(self) -> list[tuple[float, float]]:
         """The polygon the margin leaves: each edge moved ``margin_m`` inwards, adjacent ones
         intersected (convex polygon)."""
-        a, normals = self._edges()
+        a, normals = self._edges
         v = np.asarray(self.vertices, float)
         d = np.roll(v, -1, axis=0) - v
         starts = a + self.margin_m * normals
@@ -131,7 +133,7 @@ class CameraGeometry:
     mount_forward_m: float = 0.20
     mount_up_m: float = 0.05
 
-    @property
+    @cached_property
     def focal_px(self) -> float:
         return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
 
@@ -263,13 +265,19 @@ class CoverageGrid:
         n0, n1, e0, e1 = area.bounds()
         rows = self._centred(n0 + area.margin_m, n1 - area.margin_m, cell_m)
         cols = self._centred(e0 + area.margin_m, e1 - area.margin_m, cell_m)
+        # cell ids on the row x column lattice (-1: outside the area), for marking by lookup
+        self._rows0, self._cols0 = float(rows[0]), float(cols[0])
+        self._lattice = np.full((len(rows), len(cols)), -1, int)
         centres = []
         for i, n in enumerate(rows):
-            for e in (cols if i % 2 == 0 else cols[::-1]):
-                if area.contains((n, e)):
-                    centres.append((n, e))
+            for j in (range(len(cols)) if i % 2 == 0 else range(len(cols) - 1, -1, -1)):
+                if area.contains((n, cols[j])):
+                    self._lattice[i, j] = len(centres)
+                    centres.append((n, cols[j]))
         if not centres:   # an area narrower than a cell: one cell at its centroid
             centres = [tuple(np.asarray(area.vertices, float).mean(axis=0))]
+            self._rows0, self._cols0 = centres[0]
+            self._lattice = np.zeros((1, 1), int)
         self.centres = np.asarray(centres, float)
         self.searched = np.zeros(len(self.centres), bool)
 
@@ -281,12 +289,17 @@ class CoverageGrid:
 
     def mark_seen(self, points_ne: np.ndarray) -> int:
         """Cells whose centre lies within half a cell of a seen seabed point become searched."""
-        if len(points_ne) == 0:
+        pts = np.asarray(points_ne, float).reshape(-1, 2)
+        if len(pts) == 0:
             return 0
-        d = np.abs(self.centres[:, None, :] - np.asarray(points_ne, float)[None, :, :]).max(axis=2)
-        new = (d.min(axis=1) <= self.cell_m / 2) & ~self.searched
-        self.searched |= new
-        return int(new.sum())
+        i = np.rint((pts[:, 0] - self._rows0) / self.cell_m).astype(int)
+        j = np.rint((pts[:, 1] - self._cols0) / self.cell_m).astype(int)
+        inside = (i >= 0) & (i < self._lattice.shape[0]) & (j >= 0) & (j < self._lattice.shape[1])
+        ids = self._lattice[i[inside], j[inside]]
+        ids = np.unique(ids[ids >= 0])
+        new = ids[~self.searched[ids]]
+        self.searched[new] = True
+        return int(new.size)
 
     def nearest_unsearched(self, north: float, east: float) -> int | None:
         idx = np.flatnonzero(~self.searched)
