@@ -219,3 +219,15 @@ def test_the_net_filling_the_view_turns_the_search_away_once_per_encounter():
     assert int(c.planner.coverage.searched.sum()) <= searched + 1        # one cell skipped, not one a step
     out = c.step(1.0, Frame([], 640, 480, 1.0, 9), VehicleView(**view, net_fraction=0.05))
     assert out.axes[0] >= 0.0                                            # net out of view: back to the pattern
+
+
+def test_cells_are_marked_exactly_where_a_seen_point_lies_within_half_a_cell():
+    """The lattice lookup against the brute-force distance test, on a square and a triangle."""
+    rng = np.random.default_rng(0)
+    for area in (WorkArea.cage(15.0, 1.0), WorkArea(((0.0, 0.0), (10.0, 0.0), (0.0, 10.0)), 0.5)):
+        grid = CoverageGrid(area, 1.96)
+        for _ in range(50):
+            pts = rng.uniform(-9.0, 9.0, (40, 2))
+            near = np.abs(grid.centres[:, None, :] - pts[None]).max(axis=2).min(axis=1) <= grid.cell_m / 2
+            grid.reset()
+            assert grid.mark_seen(pts) == int(near.sum()) and (grid.searched == near).all()
