@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 SEED ?= 0
 SPEEDUP ?= 1
 
-.PHONY: demo test bench bench-bus bench-services bench-sim bench-loop bench-recorder bench-detector bench-servo clean
+.PHONY: demo test bench bench-bus bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -46,3 +46,6 @@ bench-detector: $(STAMP)
 
 bench-crop: $(STAMP)
 	@$(PY) bench/crop.py
+
+bench-lockstep: $(STAMP)
+	@$(PY) bench/lockstep.py --lockstep both
