@@ -68,18 +68,28 @@ STRICT_ENV = "TREPANG_DATAFLOW_STRICT"
 _LOOK_UP = object()  # Bus(dataflow=...) default: find the spec by the service's name
 
 
-def zenoh_config(settings: BusSettings) -> zenoh.Config:
+def zenoh_config(settings: BusSettings, keep_dialling: bool = False) -> zenoh.Config:
     """The Zenoh configuration for these settings. Multicast scouting is off unless
-    explicitly enabled; endpoints are exactly the ones given."""
+    explicitly enabled; endpoints are exactly the ones given.
+
+    ``keep_dialling``: open at once even when no router answers and keep dialling the
+    ``connect`` endpoints in the background. A Zenoh client cannot do that (its open
+    fails, or blocks for ever with no timeout), so the session is a peer that listens
+    nowhere: it reaches the bus through the router only, once one answers."""
+    mode = "peer" if keep_dialling else settings.mode
     config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(settings.mode))
+    config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-    config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    config.insert_json5("listen/endpoints", json.dumps([] if keep_dialling else list(settings.listen)))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bool(settings.multicast_scouting)))
-    # A client whose router is not there fails fast; the launcher restarts it.
-    config.insert_json5("connect/timeout_ms", json.dumps(int(settings.connect_timeout_s * 1000)))
-    config.insert_json5("connect/exit_on_failure", "true")
-    if settings.mode == "peer":
+    if keep_dialling:
+        config.insert_json5("connect/timeout_ms", "-1")
+        config.insert_json5("connect/exit_on_failure", "false")
+    else:
+        # A client whose router is not there fails fast; the launcher restarts it.
+        config.insert_json5("connect/timeout_ms", json.dumps(int(settings.connect_timeout_s * 1000)))
+        config.insert_json5("connect/exit_on_failure", "true")
+    if mode == "peer":
         # Peers learn of each other through the router's gossip, never by multicast.
         config.insert_json5("scouting/gossip/enabled", "true")
     return config
@@ -353,6 +363,10 @@ class Bus:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    def routers(self) -> int:
+        """How many Zenoh routers this session is connected to now."""
+        return len(list(self.session.info.routers_zid()))
 
     def __enter__(self) -> "Bus":
         return self
@@ -702,16 +716,19 @@ class Bus:
 
 
 def open_bus(settings: BusSettings | None = None, vehicle: str = "rov1", service: str = "client",
-             instance: str | None = None, dataflow: Any = _LOOK_UP, strict: bool | None = None) -> Bus:
+             instance: str | None = None, dataflow: Any = _LOOK_UP, strict: bool | None = None,
+             keep_dialling: bool = False) -> Bus:
     """Open a Zenoh session. Use as a context manager, or call :meth:`Bus.close`;
     any bus still open at interpreter exit is closed by an atexit hook.
 
     ``dataflow``: the ServiceSpec the bus is held to (default: the installed
     service named ``service``, if any; None: not held). ``strict``: raise on an
-    undeclared use instead of logging it (default: ``TREPANG_DATAFLOW_STRICT``)."""
+    undeclared use instead of logging it (default: ``TREPANG_DATAFLOW_STRICT``).
+    ``keep_dialling``: open even with no router, joining one when it answers
+    (:func:`zenoh_config`; :meth:`Bus.routers` says when)."""
     settings = settings or BusSettings()
     try:
-        session = zenoh.open(zenoh_config(settings))
+        session = zenoh.open(zenoh_config(settings, keep_dialling))
     except Exception as exc:
         raise BusError(f"cannot open the Zenoh session ({settings.mode} to {settings.connect}): {exc}. "
                        "Is the router running? (`trepang up` starts one, or run `trepang router`)") from exc

@@ -36,6 +36,8 @@ from typing import IO, Iterable
 
 import psutil
 
+from shared.cli_options import (add_vehicle_id_options, chosen_vehicle_id, mavlink_address,
+                                vehicle_id_from_environment, zenoh_endpoint)
 from shared.registry import RestartPolicy, ServiceSpec, discover
 
 _PR_SET_PDEATHSIG = 1
@@ -263,6 +265,14 @@ def select(specs: dict[str, ServiceSpec], only: list[str] | None, without: list[
     return [s for s in chosen if s.name not in (without or [])]
 
 
+def _port(text: str) -> int:
+    import argparse
+
+    if not text.isdigit() or int(text) > 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a TCP port (0-65535)")
+    return int(text)
+
+
 def _speedup(text: str) -> float:
     import argparse
 
@@ -275,13 +285,31 @@ def _speedup(text: str) -> float:
     return value
 
 
+def vehicle_address_env(chosen: list[ServiceSpec], mavlink: str | None, only: list[str] | None,
+                        parser) -> tuple[list[ServiceSpec], dict[str, str]]:
+    """``up --mavlink ADDRESS``: the gateway connects to that vehicle, and the simulator
+    is not started unless ``--only`` names it (it would be a second vehicle)."""
+    if mavlink is None:
+        return chosen, {}
+    if not any(s.name == "vehicle_gateway" for s in chosen):
+        parser.error(f"--mavlink {mavlink} is the vehicle_gateway's vehicle address, "
+                     "but the vehicle_gateway is not among the services started")
+    chosen = [s for s in chosen if s.name != "simulator" or "simulator" in (only or [])]
+    return chosen, {"TREPANG_VEHICLE_GATEWAY_MAVLINK": mavlink}
+
+
 def up(args) -> int:
     specs = discover()
-    chosen = select(specs, args.only, args.without)
+    try:
+        chosen = select(specs, args.only, args.without)
+    except SystemExit as exc:
+        args.up_parser.error(str(exc))
+    vehicle = chosen_vehicle_id(args, args.up_parser) or vehicle_id_from_environment(args.up_parser)
+    chosen, env = vehicle_address_env(chosen, args.mavlink, args.only, args.up_parser)
     port = free_port() if args.router_port == 0 else args.router_port
     endpoint = args.router or f"tcp/127.0.0.1:{port}"
-    launcher = Launcher(chosen, endpoint, start_router=args.router is None, vehicle=args.vehicle,
-                        quiet=args.quiet, speedup=args.speedup)
+    launcher = Launcher(chosen, endpoint, start_router=args.router is None, vehicle=vehicle,
+                        quiet=args.quiet, speedup=args.speedup, env=env)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -303,12 +331,16 @@ def add_parser(sub) -> None:
                                         "backoff, print each one's state, RSS and CPU; Ctrl-C stops everything.")
     parser.add_argument("--only", nargs="+", metavar="SERVICE", help="start only these services")
     parser.add_argument("--without", nargs="+", metavar="SERVICE", help="start all default services but these")
-    parser.add_argument("--router-port", type=int, default=7447, help="port of the router on 127.0.0.1 (0: any free)")
-    parser.add_argument("--router", metavar="ENDPOINT", help="use this existing router (zenohd) instead of starting one")
-    parser.add_argument("--vehicle", default=os.environ.get("TREPANG_VEHICLE", "rov1"), help="vehicle id")
+    parser.add_argument("--router-port", type=_port, default=7447, help="port of the router on 127.0.0.1 (0: any free)")
+    parser.add_argument("--router", metavar="ENDPOINT", type=zenoh_endpoint,
+                        help="use this existing router (zenohd), e.g. tcp/127.0.0.1:7447, instead of starting one")
+    add_vehicle_id_options(parser)
+    parser.add_argument("--mavlink", type=mavlink_address, metavar="ADDRESS",
+                        help="the vehicle's MAVLink address, e.g. tcp:127.0.0.1:5760 for ArduSub SITL: the gateway "
+                             "connects there and the simulator is not started (unless --only names it)")
     parser.add_argument("--status-interval", type=float, default=10.0, help="seconds between status tables")
     parser.add_argument("--quiet", action="store_true", help="show only warnings and errors from services")
     parser.add_argument("--speedup", type=_speedup, metavar="K",
                         help="run the simulator and every service's loop K times faster than real time "
                              "(0: as fast as the CPU allows); timeouts count simulated seconds")
-    parser.set_defaults(func=up)
+    parser.set_defaults(func=up, up_parser=parser)

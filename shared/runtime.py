@@ -9,6 +9,9 @@ A service is a subclass of :class:`Service` with a settings class; its
 * the bus session, with one liveliness token for this instance (its health);
 * :class:`~shared.schemas.ServiceStats` once a second (RSS, CPU, dropped bad
   messages per key), which the control plane and ``trepang up`` show;
+* a service whose own job does not need the bus (``bus_off_note``, the simulator)
+  still starts where no router answers: it says "bus off: ..." once and joins a
+  router started later;
 * a graceful stop on SIGTERM or SIGINT: ``stop`` is set, the service returns
   from :meth:`Service.run`, everything is closed. A service that has not
   finished 2 s after the signal is ended hard, so a supervisor's stop is
@@ -35,6 +38,7 @@ import psutil
 
 from shared import topics
 from shared.bus import Bus, BusError, open_bus
+from shared.cli_options import add_vehicle_id_options, chosen_vehicle_id, zenoh_endpoint
 from shared.logs import attach_bus, detach, setup_logging
 from shared.schemas import ServiceStats
 from shared.settings import ServiceSettings, set_config_file
@@ -49,6 +53,11 @@ class Service:
 
     Settings: ClassVar[type[ServiceSettings]] = ServiceSettings
     description: ClassVar[str] = ""
+    # What the service loses while no router answers, for a service whose own job does
+    # not need the bus (the simulator serves MAVLink): started where no router answers,
+    # it says "bus off: ..." with this note, runs, and joins the router when one appears.
+    # Empty: the service needs the bus and exits 3 without a router.
+    bus_off_note: ClassVar[str] = ""
 
     def __init__(self, settings: ServiceSettings, bus: Bus) -> None:
         self.settings = settings
@@ -108,8 +117,8 @@ def build_parser(service_cls: type[Service]) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--config", type=Path, help="config file (TOML or JSON); also TREPANG_CONFIG")
-    parser.add_argument("--vehicle", help="vehicle id (TREPANG_VEHICLE)")
-    parser.add_argument("--router", action="append", metavar="ENDPOINT",
+    add_vehicle_id_options(parser)
+    parser.add_argument("--router", action="append", metavar="ENDPOINT", type=zenoh_endpoint,
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     parser.add_argument("--print-settings", action="store_true", help="print the effective settings and exit")
@@ -148,20 +157,47 @@ def _hard_exit_after(delay: float) -> None:
     threading.Thread(target=fire, name="stop-watchdog", daemon=True).start()
 
 
+def _open_bus_off(service_cls: type[Service], settings: ServiceSettings, log: logging.Logger,
+                  stop: threading.Event) -> Bus:
+    """The bus of a service started where no router answers: said once, then a session
+    that keeps dialling the router; a router started later is joined (and said so)."""
+    where = ", ".join(settings.bus.connect)
+    log.warning("bus off: no Zenoh router at %s; %s (start `trepang router` or use `trepang up`)",
+                where, service_cls.bus_off_note)
+    bus = open_bus(settings.bus, settings.vehicle, service_cls.name(), keep_dialling=True)
+
+    def say_when_joined() -> None:
+        while not stop.wait(0.5) and not bus.closed:
+            try:
+                joined = bus.routers() > 0
+            except Exception:   # the session closed under us at the stop
+                return
+            if joined:
+                log.info("bus on: joined the Zenoh router at %s", where)
+                return
+
+    threading.Thread(target=say_when_joined, name="bus-off", daemon=True).start()
+    return bus
+
+
 def run_service(service_cls: type[Service], argv: list[str] | None = None) -> int:
     """Parse the command line, load settings, open the bus, run the service until
     SIGTERM/SIGINT, close everything. Returns the process exit code."""
-    args = build_parser(service_cls).parse_args(argv)
+    parser = build_parser(service_cls)
+    args = parser.parse_args(argv)
     set_config_file(args.config)
     overrides: dict[str, Any] = dict(service_cls.settings_overrides(args))
-    if args.vehicle:
-        overrides["vehicle"] = args.vehicle
+    vehicle = chosen_vehicle_id(args, parser)
+    if vehicle:
+        overrides["vehicle"] = vehicle
     if args.log_level:
         overrides["log_level"] = args.log_level
     try:
         settings = service_cls.Settings(**overrides)
         if args.router:
             settings.bus = settings.bus.model_copy(update={"connect": args.router})
+        # TREPANG_VEHICLE or a config file may hold what --vehicle-id would have refused
+        topics.check_chunk(settings.vehicle, "vehicle id (--vehicle-id, TREPANG_VEHICLE)")
     except Exception as exc:
         print(f"{service_cls.name()}: bad settings: {exc}", file=sys.stderr)
         return 2
@@ -184,8 +220,14 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
     try:
         bus = open_bus(settings.bus, settings.vehicle, service_cls.name())
     except BusError as exc:
-        log.error("%s", exc)
-        return 3
+        if not service_cls.bus_off_note:
+            log.error("%s", exc)
+            return 3
+        try:
+            bus = _open_bus_off(service_cls, settings, log, stop)
+        except BusError as again:
+            log.error("%s", again)
+            return 3
     handler = attach_bus(bus, service_cls.name(), settings.log_level)
     service: Service | None = None
     code = 0

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from shared.cli_options import add_vehicle_id_options, chosen_vehicle_id, zenoh_endpoint
+
 
 def _run_sim(args: argparse.Namespace) -> int:
     from services.simulator import service
 
     argv: list[str] = []
     for flag, value in (("--seed", args.seed), ("--speedup", args.speedup), ("--camera-hz", args.camera_hz),
-                        ("--frame", args.frame), ("--push-rate", args.push_rate), ("--vehicle", args.vehicle),
+                        ("--frame", args.frame), ("--push-rate", args.push_rate),
                         ("--start-near", args.start_near), ("--start-altitude", args.start_altitude),
                         ("--log-level", args.log_level), ("--boot-critical", args.boot_critical),
                         ("--origin-delay", args.origin_delay), ("--prearm-failure", args.prearm_failure)):
@@ -20,6 +22,9 @@ def _run_sim(args: argparse.Namespace) -> int:
                         ("--cage-size", args.cage_size)):
         if value is not None:
             argv += [flag, str(value)]
+    vehicle = chosen_vehicle_id(args, args.sim_parser)
+    if vehicle is not None:
+        argv += ["--vehicle-id", vehicle]
     for endpoint in args.mavlink or []:
         argv += ["--mavlink", endpoint]
     for endpoint in args.router or []:
@@ -49,10 +54,12 @@ def register(sub) -> None:
                     "15 m x 15 m net cage of sea cucumbers, urchins and scallops, publishing its camera on the bus. "
                     "`trepang sim dataset --help` for the PASCAL VOC export.")
     add_sim_arguments(parser)
-    parser.add_argument("--vehicle", help="vehicle id on the bus (TREPANG_VEHICLE)")
-    parser.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh router endpoint (repeatable)")
+    add_vehicle_id_options(parser)
+    parser.add_argument("--router", action="append", metavar="ENDPOINT", type=zenoh_endpoint,
+                        help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable). With no router there, "
+                             "MAVLink is served all the same and the router is joined when it starts")
     parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    parser.set_defaults(func=_run_sim)
+    parser.set_defaults(func=_run_sim, sim_parser=parser)
     inner = parser.add_subparsers(dest="sim_command", metavar="{dataset}")
     ds = inner.add_parser("dataset", help="render a PASCAL VOC dataset (URPC format) with domain randomisation",
                           description="Render N images of randomised scenes and write a PASCAL VOC folder: "

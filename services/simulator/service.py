@@ -7,7 +7,9 @@ each new contact of the hull with a net wall or the seabed on ``sim/contact``.
 The vehicle itself is controlled only over MAVLink, like a real ArduSub.
 
 Run: ``python -m services.simulator.service [simulator options] [service options]``
-or ``trepang sim ...``. ``--no-bus`` runs the MAVLink vehicle without Zenoh.
+or ``trepang sim ...``. Where no Zenoh router answers, the vehicle serves MAVLink all the
+same, says "bus off: ...", and joins a router started later (see :mod:`shared.runtime`);
+``--no-bus`` runs the MAVLink vehicle without Zenoh at all.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from services.simulator.ardusub_link import ARDUSUB_BOOT_BANNER
 from services.simulator.autopilot import FLYABLE_MODES
 from services.simulator.runner import RunnerOptions, Sinks, SimulatorRunner
 from services.simulator.scene import SceneConfig
-from services.simulator.transport import DEFAULT_ENDPOINT
+from services.simulator.transport import DEFAULT_ENDPOINT, Endpoint, EndpointError
 from services.simulator.world import WorldConfig, seabed_depth_for, start_depth_for
 
 
@@ -147,6 +149,7 @@ class SimulatorService(Service):
     """ArduSub-compatible simulated BlueROV2 with a seabed scene and an underwater camera."""
 
     Settings = SimulatorSettings
+    bus_off_note = "camera and truth not published until one answers; MAVLink is served all the same"
     description = ("Simulated BlueROV2 speaking ArduSub MAVLink (tcp:127.0.0.1:5760 by default) over a "
                    "15 m net cage of sea cucumbers, urchins and scallops; camera frames, truth and captures on the bus.")
 
@@ -163,14 +166,22 @@ class SimulatorService(Service):
         return self.runner.stats()
 
 
+def _mavlink_endpoint(text: str) -> str:
+    try:
+        return str(Endpoint.parse(text))
+    except EndpointError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     """The simulator's own options (shared by ``trepang sim`` and ``python -m ...service``)."""
     g = parser.add_argument_group("simulator")
     g.add_argument("--seed", type=int, help="scene and noise seed (default 0)")
     g.add_argument("--speedup", type=float, help="run K times faster than real time (0: as fast as possible)")
-    g.add_argument("--mavlink", action="append", metavar="ENDPOINT",
-                   help=f"MAVLink endpoint, repeatable: tcp:HOST:PORT (default {DEFAULT_ENDPOINT}), "
-                        "udp:HOST:PORT (listen), udpout:HOST:PORT (send to)")
+    g.add_argument("--mavlink", action="append", metavar="ENDPOINT", type=_mavlink_endpoint,
+                   help=f"where the vehicle serves MAVLink, repeatable: tcp:HOST:PORT (default {DEFAULT_ENDPOINT}), "
+                        "udp:HOST:PORT (listen), udpout:HOST:PORT (send to); a gateway or ground station "
+                        "connects with the same tcp:HOST:PORT")
     g.add_argument("--no-camera", action="store_true", help="do not render or publish camera frames")
     g.add_argument("--camera-hz", type=float, help="camera frame rate in simulated Hz (default 30)")
     g.add_argument("--down-camera", action="store_true", help="also publish the downward camera at the suction pipe")

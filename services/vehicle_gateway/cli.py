@@ -1,9 +1,10 @@
 """``trepang gateway``: run the vehicle gateway against a given vehicle.
 
-``trepang gateway --vehicle tcp:127.0.0.1:5760`` points it at ArduSub SITL (or
-Trepang's simulator); ``--vehicle udpin:0.0.0.0:14550`` at a BlueROV2 whose BlueOS
-sends MAVLink to this computer. Here ``--vehicle`` is the MAVLink connection
-string (the vehicle itself); the bus vehicle id is ``--vehicle-id``.
+``trepang gateway --mavlink tcp:127.0.0.1:5760`` points it at ArduSub SITL (or
+``trepang sim``); ``--mavlink udpin:0.0.0.0:14550`` at a BlueROV2 whose BlueOS
+sends MAVLink to this computer. ``--mavlink`` is the vehicle's MAVLink address
+here as in ``trepang up`` and ``trepang sim``; the bus vehicle id is ``--vehicle-id``.
+Every option is checked before the gateway starts.
 """
 
 from __future__ import annotations
@@ -12,14 +13,19 @@ import argparse
 import os
 import sys
 
+from shared.cli_options import (MAVLINK_FORMS, add_vehicle_id_options, chosen_vehicle_id, mavlink_address,
+                                zenoh_endpoint)
+
 
 def _gateway(args: argparse.Namespace) -> int:
-    os.environ["TREPANG_VEHICLE_GATEWAY_CONNECTION"] = args.vehicle
+    argv = [sys.executable, "-m", "services.vehicle_gateway.service"]
+    if args.mavlink:
+        argv += ["--mavlink", args.mavlink]
+    vehicle = chosen_vehicle_id(args, args.gateway_parser)
+    if vehicle is not None:
+        argv += ["--vehicle-id", vehicle]
     if args.passthrough:
         os.environ["TREPANG_VEHICLE_GATEWAY_PASSTHROUGH"] = args.passthrough
-    argv = [sys.executable, "-m", "services.vehicle_gateway.service"]
-    if args.vehicle_id:
-        argv += ["--vehicle", args.vehicle_id]
     for endpoint in args.router or []:
         argv += ["--router", endpoint]
     argv += args.rest
@@ -30,15 +36,16 @@ def _gateway(args: argparse.Namespace) -> int:
 def register(sub) -> None:
     parser = sub.add_parser(
         "gateway", help="run the vehicle gateway against a vehicle (real ROV, ArduSub SITL, simulator)",
-        description="Run the vehicle gateway in the foreground. --vehicle is the MAVLink connection string: "
-                    "tcp:127.0.0.1:5760 (ArduSub SITL or `trepang sim`), udpin:0.0.0.0:14550 (a BlueROV2 "
-                    "through BlueOS), /dev/ttyACM0 (serial, with --baud via TREPANG_VEHICLE_GATEWAY_BAUD). "
+        description=f"Run the vehicle gateway in the foreground. --mavlink is the vehicle's MAVLink address: "
+                    f"{MAVLINK_FORMS} (serial baud: TREPANG_VEHICLE_GATEWAY_BAUD). "
                     "Every other setting: `python -m services.vehicle_gateway.service --help`.")
-    parser.add_argument("--vehicle", default=os.environ.get("TREPANG_VEHICLE_GATEWAY_CONNECTION", "tcp:127.0.0.1:5760"),
-                        metavar="CONNECTION", help="MAVLink connection string of the vehicle")
-    parser.add_argument("--vehicle-id", help="bus vehicle id (TREPANG_VEHICLE, default rov1)")
-    parser.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh router endpoint")
-    parser.add_argument("--passthrough", metavar="CONNECTION",
+    parser.add_argument("--mavlink", type=mavlink_address, metavar="ADDRESS",
+                        help="the vehicle's MAVLink address (TREPANG_VEHICLE_GATEWAY_MAVLINK, "
+                             "default tcp:127.0.0.1:5760)")
+    add_vehicle_id_options(parser)
+    parser.add_argument("--router", action="append", metavar="ENDPOINT", type=zenoh_endpoint,
+                        help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--passthrough", metavar="ADDRESS", type=mavlink_address,
                         help="forward MAVLink to a ground station too, e.g. udpout:127.0.0.1:14550")
     parser.add_argument("rest", nargs=argparse.REMAINDER, help="further arguments for the service")
-    parser.set_defaults(func=_gateway)
+    parser.set_defaults(func=_gateway, gateway_parser=parser)

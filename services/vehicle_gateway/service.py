@@ -22,18 +22,19 @@ when the simulator runs faster). The link's heartbeat and loss detection stay on
 clock: they watch the wire, not the vehicle.
 
 Run alone: ``python -m services.vehicle_gateway.service`` (``--help`` lists every
-setting), or ``trepang gateway --vehicle tcp:127.0.0.1:5760``.
+setting), or ``trepang gateway --mavlink tcp:127.0.0.1:5760``.
 """
 
 from __future__ import annotations
 
 import math
+from argparse import ArgumentParser, ArgumentTypeError, Namespace
 import sys
 import threading
 import time
 from typing import Any, ClassVar, Literal
 
-from pydantic import Field, field_validator
+from pydantic import AliasChoices, Field, field_validator
 
 from services.vehicle_gateway import ardusub
 from services.vehicle_gateway.arbitration import (Arbiter, ArbiterConfig, Decision, Inputs, ModeChange, Received,
@@ -43,6 +44,7 @@ from services.vehicle_gateway.mode_follow import ArduSubModeFollower
 from services.vehicle_gateway.pump import PumpConfig, PumpDriver
 from services.vehicle_gateway.vehicle_state import SecondSourceDetector, VehicleState
 from shared import topics
+from shared.cli_options import mavlink_address
 from shared.clock import FixedRateLoop, VehicleClock
 from shared.runtime import Service, run_service
 from shared.schemas import (Command, LinkState, ModeEvent, OperatingMode, OperatorWarning, Telemetry, VehicleReply,
@@ -58,9 +60,19 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 class GatewaySettings(ServiceSettings):
     SERVICE_NAME: ClassVar[str] = "vehicle_gateway"
 
-    connection: str = Field("tcp:127.0.0.1:5760", description=(
-        "pymavlink connection string of the vehicle: tcp:HOST:PORT (ArduSub SITL, Trepang's simulator), "
-        "udpin:0.0.0.0:14550 (BlueOS MAVLink endpoint), udpout:HOST:PORT, or a serial device /dev/ttyACM0"))
+    mavlink: str = Field("tcp:127.0.0.1:5760", validation_alias=AliasChoices(
+        "TREPANG_VEHICLE_GATEWAY_MAVLINK", "TREPANG_VEHICLE_GATEWAY_CONNECTION"), description=(
+        "the vehicle's MAVLink address (--mavlink; TREPANG_VEHICLE_GATEWAY_CONNECTION is its older name): "
+        "tcp:HOST:PORT (ArduSub SITL, Trepang's simulator), udpin:0.0.0.0:14550 (BlueOS MAVLink endpoint), "
+        "udpout:HOST:PORT, or a serial device /dev/ttyACM0"))
+
+    @field_validator("mavlink")
+    @classmethod
+    def _is_mavlink_address(cls, value: str) -> str:
+        try:
+            return mavlink_address(value)
+        except ArgumentTypeError as exc:
+            raise ValueError(str(exc)) from None
     baud: int = Field(115200, gt=0, description="serial baud rate (serial connections only)")
     source_system: int = Field(255, ge=1, le=255, description=(
         "our MAVLink system id; ArduSub obeys MANUAL_CONTROL only from its SYSID_MYGCS (255 by default)"))
@@ -136,6 +148,15 @@ class VehicleGatewayService(Service):
     description = ("The vehicle gateway: the only process that talks MAVLink to the ROV (ArduSub on a BlueROV2, "
                    "ArduSub SITL, or Trepang's simulator).")
 
+    @classmethod
+    def add_arguments(cls, parser: ArgumentParser) -> None:
+        parser.add_argument("--mavlink", type=mavlink_address, metavar="ADDRESS",
+                            help="the vehicle's MAVLink address, e.g. tcp:127.0.0.1:5760 (TREPANG_VEHICLE_GATEWAY_MAVLINK)")
+
+    @classmethod
+    def settings_overrides(cls, args: Namespace) -> dict[str, Any]:
+        return {"mavlink": args.mavlink} if args.mavlink else {}
+
     def start(self) -> None:
         cfg: GatewaySettings = self.settings
         self.vehicle = VehicleState(water_density=ardusub.water_density(cfg.water),
@@ -172,13 +193,13 @@ class VehicleGatewayService(Service):
         self._warning_pub = bus.publisher(topics.VEHICLE_WARNING)
         bus.serve(topics.VEHICLE_REQUEST, self._on_request)
 
-        self.link = MavlinkLink(cfg.connection, cfg.baud, cfg.source_system, cfg.source_component,
+        self.link = MavlinkLink(cfg.mavlink, cfg.baud, cfg.source_system, cfg.source_component,
                                 cfg.target_system, cfg.heartbeat_hz, cfg.link_lost_s, cfg.reconnect_after_s,
                                 on_message=self._on_message, on_state=self._on_link_state,
                                 passthrough=cfg.passthrough, on_passthrough_control=self._on_gcs_control)
         self.link.start()
         self.log.info("vehicle gateway: MAVLink %s, MANUAL_CONTROL at %.0f Hz as system %d/%d%s",
-                      cfg.connection, cfg.output_hz, cfg.source_system, cfg.source_component,
+                      cfg.mavlink, cfg.output_hz, cfg.source_system, cfg.source_component,
                       f", GCS pass-through {cfg.passthrough}" if cfg.passthrough else "")
 
     # ------------------------------------------------------------------ clocks
@@ -222,7 +243,7 @@ class VehicleGatewayService(Service):
     def _on_link_state(self, old: str, new: str) -> None:
         if new == "lost":
             self._warn("link_lost", f"vehicle link lost: no heartbeat for {self.settings.link_lost_s:.1f} s "
-                                    f"on {self.settings.connection}")
+                                    f"on {self.settings.mavlink}")
         elif new == "up" and old == "lost":
             self.log.info("vehicle link back; staying in pilot mode until told otherwise")
         if new == "up" and self.settings.stream_rates_hz:
@@ -449,7 +470,7 @@ class VehicleGatewayService(Service):
         link = getattr(self, "link", None)
         if link is None:
             return {}
-        detail: dict[str, Any] = {"link": link.state(), "connection": self.settings.connection,
+        detail: dict[str, Any] = {"link": link.state(), "mavlink": self.settings.mavlink,
                                   "mode": self.arbiter.mode.value, "link_lost_count": link.monitor.lost_count,
                                   "second_sources": self.second_source.count, "guarded_values": self.arbiter.guarded,
                                   "bad_vehicle_values": self.vehicle.bad_values}
