@@ -112,24 +112,28 @@ def _check_port(text: str, port: str) -> None:
         raise argparse.ArgumentTypeError(f"{text!r}: port {port!r} is not 1-65535")
 
 
-def add_vehicle_id_options(parser: argparse.ArgumentParser, help: str | None = None) -> None:
-    """``--vehicle-id`` and its deprecated spelling ``--vehicle``; read them with :func:`chosen_vehicle_id`."""
-    parser.add_argument("--vehicle-id", type=vehicle_id, metavar="ID",
+class _VehicleIdAction(argparse.Action):
+    """Stores the id of ``--vehicle-id`` or of the deprecated ``--vehicle`` (with a note);
+    two that disagree are an error rather than last-one-wins."""
+
+    def __call__(self, parser, namespace, value, option_string=None) -> None:
+        earlier = getattr(namespace, self.dest, None)
+        if earlier is not None and earlier != value:
+            parser.error(f"{option_string} {value} disagrees with the vehicle id given before ({earlier}); "
+                         "give --vehicle-id once")
+        if option_string == "--vehicle":
+            print(f"{parser.prog}: --vehicle is deprecated, use --vehicle-id {value}", file=sys.stderr)
+        setattr(namespace, self.dest, value)
+
+
+def add_vehicle_id_options(parser: argparse.ArgumentParser, help: str | None = None,
+                           dest: str = "vehicle_id") -> None:
+    """``--vehicle-id`` and its deprecated spelling ``--vehicle``, both into ``args.<dest>``
+    (None when neither is given)."""
+    parser.add_argument("--vehicle-id", type=vehicle_id, metavar="ID", dest=dest, action=_VehicleIdAction,
                         help=help or f"vehicle id on the bus (TREPANG_VEHICLE, default {DEFAULT_VEHICLE_ID})")
-    parser.add_argument("--vehicle", type=deprecated_vehicle, dest="deprecated_vehicle", metavar="ID",
+    parser.add_argument("--vehicle", type=deprecated_vehicle, metavar="ID", dest=dest, action=_VehicleIdAction,
                         help="deprecated spelling of --vehicle-id (a MAVLink address goes to --mavlink)")
-
-
-def chosen_vehicle_id(args: argparse.Namespace, parser: argparse.ArgumentParser) -> str | None:
-    """The vehicle id the command line gives (None: not given). A deprecated ``--vehicle``
-    is accepted with a note on stderr; one that disagrees with ``--vehicle-id`` is an error."""
-    given, old = getattr(args, "vehicle_id", None), getattr(args, "deprecated_vehicle", None)
-    if old is None:
-        return given
-    if given is not None and given != old:
-        parser.error(f"--vehicle {old} and --vehicle-id {given} disagree; give --vehicle-id only")
-    print(f"{parser.prog}: --vehicle is deprecated, use --vehicle-id {old}", file=sys.stderr)
-    return old
 
 
 def vehicle_id_from_environment(parser: argparse.ArgumentParser) -> str:

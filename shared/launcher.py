@@ -36,8 +36,7 @@ from typing import IO, Iterable
 
 import psutil
 
-from shared.cli_options import (add_vehicle_id_options, chosen_vehicle_id, mavlink_address,
-                                vehicle_id_from_environment, zenoh_endpoint)
+from shared.cli_options import add_vehicle_id_options, mavlink_address, vehicle_id_from_environment, zenoh_endpoint
 from shared.registry import RestartPolicy, ServiceSpec, discover
 
 _PR_SET_PDEATHSIG = 1
@@ -304,7 +303,7 @@ def up(args) -> int:
         chosen = select(specs, args.only, args.without)
     except SystemExit as exc:
         args.up_parser.error(str(exc))
-    vehicle = chosen_vehicle_id(args, args.up_parser) or vehicle_id_from_environment(args.up_parser)
+    vehicle = args.vehicle_id or vehicle_id_from_environment(args.up_parser)
     chosen, env = vehicle_address_env(chosen, args.mavlink, args.only, args.up_parser)
     port = free_port() if args.router_port == 0 else args.router_port
     endpoint = args.router or f"tcp/127.0.0.1:{port}"

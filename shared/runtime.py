@@ -38,7 +38,7 @@ import psutil
 
 from shared import topics
 from shared.bus import Bus, BusError, open_bus
-from shared.cli_options import add_vehicle_id_options, chosen_vehicle_id, zenoh_endpoint
+from shared.cli_options import add_vehicle_id_options, zenoh_endpoint
 from shared.logs import attach_bus, detach, setup_logging
 from shared.schemas import ServiceStats
 from shared.settings import ServiceSettings, set_config_file
@@ -183,13 +183,11 @@ def _open_bus_off(service_cls: type[Service], settings: ServiceSettings, log: lo
 def run_service(service_cls: type[Service], argv: list[str] | None = None) -> int:
     """Parse the command line, load settings, open the bus, run the service until
     SIGTERM/SIGINT, close everything. Returns the process exit code."""
-    parser = build_parser(service_cls)
-    args = parser.parse_args(argv)
+    args = build_parser(service_cls).parse_args(argv)
     set_config_file(args.config)
     overrides: dict[str, Any] = dict(service_cls.settings_overrides(args))
-    vehicle = chosen_vehicle_id(args, parser)
-    if vehicle:
-        overrides["vehicle"] = vehicle
+    if args.vehicle_id:
+        overrides["vehicle"] = args.vehicle_id
     if args.log_level:
         overrides["log_level"] = args.log_level
     try:

@@ -14,6 +14,8 @@ import threading
 import time
 from pathlib import Path
 
+from shared.cli_options import add_vehicle_id_options
+
 RECORD_HELP = """\
 Record bus traffic to an MCAP file that Foxglove opens as it is: one channel per key
 expression, JSON messages with their pydantic JSON Schema, camera frames as
@@ -229,7 +231,7 @@ def register(sub) -> None:
     rec.add_argument("--split-mb", type=float, metavar="MB", help="start a new file part above this size")
     rec.add_argument("--split-s", type=float, metavar="S", help="start a new file part after this long")
     rec.add_argument("--force", action="store_true", help="overwrite --out if it exists")
-    rec.add_argument("--vehicle", help="vehicle id (TREPANG_VEHICLE)")
+    add_vehicle_id_options(rec, dest="vehicle")
     rec.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     rec.add_argument("--quiet", action="store_true", help="no progress lines")
     rec.set_defaults(func=_record, record_command=None)
@@ -251,7 +253,7 @@ def register(sub) -> None:
             p.add_argument("--name", help="file name inside the recorder's directory (default: vehicle and time)")
             p.add_argument("--topics", nargs="+", metavar="PATTERN", help="key expressions (default all)")
             p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds")
-        p.add_argument("--vehicle", help="vehicle id (TREPANG_VEHICLE)")
+        add_vehicle_id_options(p, dest="vehicle")
         p.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh endpoint")
         p.set_defaults(func=_control)
 
@@ -264,7 +266,7 @@ def register(sub) -> None:
     rep.add_argument("--loop", action="store_true", help="start over at the end until Ctrl-C")
     rep.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     rep.add_argument("--topics", nargs="+", metavar="PATTERN", help="only these key expressions")
-    rep.add_argument("--vehicle", help="publish onto this vehicle id instead of the recorded one")
+    add_vehicle_id_options(rep, "publish onto this vehicle id instead of the recorded one", dest="vehicle")
     rep.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh endpoint")
     rep.add_argument("--report", metavar="FILE.json", help="write counts and per-message lateness here")
     rep.add_argument("--warmup", type=float, default=0.5, metavar="S",
@@ -288,7 +290,7 @@ def register(sub) -> None:
     exp.add_argument("--keep-incomplete", action="store_true", help="keep the part after the last capture")
     exp.add_argument("--min-episode-s", type=float, default=1.0, help="drop episodes shorter than this")
     exp.add_argument("--task", default="capture the target organism", help="task text for tasks.jsonl")
-    exp.add_argument("--vehicle", help="vehicle whose streams to export (default: the recorded one)")
+    add_vehicle_id_options(exp, "vehicle whose streams to export (default: the recorded one)", dest="vehicle")
     exp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     exp.add_argument("--quiet", action="store_true", help="no progress bars")
     exp.set_defaults(func=_export)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from shared.cli_options import add_vehicle_id_options, chosen_vehicle_id, zenoh_endpoint
+from shared.cli_options import add_vehicle_id_options, zenoh_endpoint
 
 
 def _run_sim(args: argparse.Namespace) -> int:
@@ -22,9 +22,8 @@ def _run_sim(args: argparse.Namespace) -> int:
                         ("--cage-size", args.cage_size)):
         if value is not None:
             argv += [flag, str(value)]
-    vehicle = chosen_vehicle_id(args, args.sim_parser)
-    if vehicle is not None:
-        argv += ["--vehicle-id", vehicle]
+    if args.vehicle_id is not None:
+        argv += ["--vehicle-id", args.vehicle_id]
     for endpoint in args.mavlink or []:
         argv += ["--mavlink", endpoint]
     for endpoint in args.router or []:
@@ -59,7 +58,7 @@ def register(sub) -> None:
                         help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable). With no router there, "
                              "MAVLink is served all the same and the router is joined when it starts")
     parser.add_argument("--log-level", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    parser.set_defaults(func=_run_sim, sim_parser=parser)
+    parser.set_defaults(func=_run_sim)
     inner = parser.add_subparsers(dest="sim_command", metavar="{dataset}")
     ds = inner.add_parser("dataset", help="render a PASCAL VOC dataset (URPC format) with domain randomisation",
                           description="Render N images of randomised scenes and write a PASCAL VOC folder: "

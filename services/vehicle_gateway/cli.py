@@ -13,17 +13,15 @@ import argparse
 import os
 import sys
 
-from shared.cli_options import (MAVLINK_FORMS, add_vehicle_id_options, chosen_vehicle_id, mavlink_address,
-                                zenoh_endpoint)
+from shared.cli_options import MAVLINK_FORMS, add_vehicle_id_options, mavlink_address, zenoh_endpoint
 
 
 def _gateway(args: argparse.Namespace) -> int:
     argv = [sys.executable, "-m", "services.vehicle_gateway.service"]
     if args.mavlink:
         argv += ["--mavlink", args.mavlink]
-    vehicle = chosen_vehicle_id(args, args.gateway_parser)
-    if vehicle is not None:
-        argv += ["--vehicle-id", vehicle]
+    if args.vehicle_id is not None:
+        argv += ["--vehicle-id", args.vehicle_id]
     if args.passthrough:
         os.environ["TREPANG_VEHICLE_GATEWAY_PASSTHROUGH"] = args.passthrough
     for endpoint in args.router or []:
@@ -48,4 +46,4 @@ def register(sub) -> None:
     parser.add_argument("--passthrough", metavar="ADDRESS", type=mavlink_address,
                         help="forward MAVLink to a ground station too, e.g. udpout:127.0.0.1:14550")
     parser.add_argument("rest", nargs=argparse.REMAINDER, help="further arguments for the service")
-    parser.set_defaults(func=_gateway, gateway_parser=parser)
+    parser.set_defaults(func=_gateway)
