@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     sim_port = free_port()
     tap = WireTap(("127.0.0.1", sim_port))
     env = {"TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{sim_port}"]),
-           "TREPANG_SIMULATOR_CAMERA": "false", "TREPANG_VEHICLE_GATEWAY_CONNECTION": tap.url,
+           "TREPANG_SIMULATOR_CAMERA": "false", "TREPANG_VEHICLE_GATEWAY_MAVLINK": tap.url,
            "TREPANG_VEHICLE_GATEWAY_PILOT_TIMEOUT_S": "0.3"}
     launcher = Launcher([specs["simulator"], specs["vehicle_gateway"]], router, env=env, vehicle="benchloop",
                         quiet=True)

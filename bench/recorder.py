@@ -135,7 +135,7 @@ def main() -> int:
         listener.subscribe_raw(t.all_keys(target), on_sample)
         time.sleep(0.3)
         report = work / "replay.json"
-        subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(path), "--vehicle", target,
+        subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(path), "--vehicle-id", target,
                         "--router", router, "--report", str(report)], env=env, cwd=REPO, check=True,
                        stdout=subprocess.DEVNULL, stderr=log, timeout=args.seconds + 120)
         time.sleep(0.5)

@@ -453,7 +453,7 @@ def main(args) -> int:
         "TREPANG_CONTROL_PLANE_TOKEN": token,
         "TREPANG_STATE_DIR": state_dir,
         "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mavlink_port}"]),
-        "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mavlink_port}",
+        "TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{mavlink_port}",
         **STACK_ENV,
     }
     timeout = float(getattr(args, "timeout", 420.0) or 420.0)

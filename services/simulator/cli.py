@@ -51,6 +51,7 @@ def register(sub) -> None:
         "sim", help="run the simulated BlueROV2 (ArduSub MAVLink on tcp:127.0.0.1:5760) or export a dataset",
         description="Run Trepang's simulated vehicle: a BlueROV2 that speaks MAVLink as ArduSub does, over a "
                     "15 m x 15 m net cage of sea cucumbers, urchins and scallops, publishing its camera on the bus. "
+                    "Started alone (no router) it serves MAVLink all the same and joins a router started later. "
                     "`trepang sim dataset --help` for the PASCAL VOC export.")
     add_sim_arguments(parser)
     add_vehicle_id_options(parser)

@@ -211,7 +211,8 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--refuse-mode", action="append", metavar="MODE", choices=list(FLYABLE_MODES),
                    help="refuse this flyable mode (COMMAND_ACK FAILED), repeatable; e.g. ALT_HOLD")
     g.add_argument("--no-bus", action="store_true",
-                   help="run the MAVLink vehicle alone, without Zenoh (no frames, truth or capture events published)")
+                   help="no Zenoh session at all: MAVLink only, no camera rendered, nothing published (without it, "
+                        "a missing router turns the bus off until one starts)")
 
 
 def env_from_args(args: argparse.Namespace) -> dict[str, str]:

@@ -45,7 +45,7 @@ def test_autonomous_capture_through_the_whole_stack(router_endpoint, tmp_path, v
         "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mav}"]),
         "TREPANG_SIMULATOR_CAMERA_HZ": "10",
         "TREPANG_SIMULATOR_SEED": "8",
-        "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mav}",
+        "TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{mav}",
         "TREPANG_DETECTOR_THREADS": "1",
         # the servo acquires at 0.5 and keeps tracking down to 0.25 (hysteresis): let those boxes through
         "TREPANG_DETECTOR_SCORE_THRESHOLD": STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"],

@@ -171,7 +171,7 @@ def test_replay_is_byte_identical_in_order_with_timing(live, tmp_path):
         time.sleep(0.3)
         report = tmp_path / "report.json"
         out = subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(live["file"]),
-                              "--vehicle", target, "--router", live["router"], "--report", str(report)],
+                              "--vehicle-id", target, "--router", live["router"], "--report", str(report)],
                              capture_output=True, text=True, cwd=REPO, timeout=60)
         assert out.returncode == 0, out.stderr
         wait_until(lambda: len(got) >= len(recorded), 5, message="every replayed message")
@@ -204,7 +204,7 @@ def test_replay_filter_speed_and_offset(live):
         time.sleep(0.3)
         started = time.monotonic()
         out = subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(live["file"]),
-                              "--vehicle", target, "--router", live["router"], "--speed", "4", "--start", "6",
+                              "--vehicle-id", target, "--router", live["router"], "--speed", "4", "--start", "6",
                               "--topics", "gaze/*", "--warmup", "0.3"],
                              capture_output=True, text=True, cwd=REPO, timeout=60)
         took = time.monotonic() - started

@@ -38,7 +38,7 @@ def test_record_replay_export_the_real_stack(router_endpoint, tmp_path):
            "TREPANG_RECORDER_DIRECTORY": str(tmp_path),
            "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{sim_port}"]),
            "TREPANG_SIMULATOR_CAMERA_HZ": "10", "TREPANG_SIMULATOR_CURRENTS": "false",
-           "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{sim_port}"}
+           "TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{sim_port}"}
     log = open(tmp_path / "stack.log", "w")
     launcher = Launcher([specs["simulator"], specs["vehicle_gateway"], specs["recorder"]], router_endpoint,
                         start_router=False, env=env, output=log, vehicle=vehicle)
@@ -88,7 +88,7 @@ def test_record_replay_export_the_real_stack(router_endpoint, tmp_path):
         with open_bus(BusSettings(connect=[router_endpoint]), target, "listener") as listener:
             listener.subscribe_raw(t.all_keys(target), got.append)
             time.sleep(0.3)
-            out = subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(path), "--vehicle",
+            out = subprocess.run([sys.executable, "-m", "shared.cli", "replay", str(path), "--vehicle-id",
                                   target, "--router", router_endpoint], capture_output=True, text=True, cwd=REPO,
                                  timeout=60)
             assert out.returncode == 0, out.stderr

@@ -108,7 +108,7 @@ def stack(router_endpoint, tmp_path_factory):
         "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{sim_port}"]),
         "TREPANG_SIMULATOR_CAMERA": "false",
         "TREPANG_SIMULATOR_CURRENTS": "false",
-        "TREPANG_VEHICLE_GATEWAY_CONNECTION": tap.url,
+        "TREPANG_VEHICLE_GATEWAY_MAVLINK": tap.url,
         "TREPANG_VEHICLE_GATEWAY_WATER": "sea",
     }
     log_path = tmp / "stack.log"

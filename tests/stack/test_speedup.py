@@ -45,7 +45,7 @@ def capture_once(router_endpoint: str, vehicle: str, tmp_path, speedup: float) -
         "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mav}"]),
         "TREPANG_SIMULATOR_CAMERA_HZ": "10",
         "TREPANG_SIMULATOR_SEED": str(SEED),
-        "TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mav}",
+        "TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{mav}",
         "TREPANG_DETECTOR_THREADS": "1",
         "TREPANG_DETECTOR_SCORE_THRESHOLD": STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"],
     }

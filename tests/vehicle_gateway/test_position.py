@@ -112,7 +112,7 @@ def gateway(spawn, make_bus):
     bus = make_bus("position_test")
     telemetry: list = []
     bus.subscribe(topics.TELEMETRY, telemetry.append)
-    spawn(["services.vehicle_gateway.service"], env={"TREPANG_VEHICLE_GATEWAY_CONNECTION": f"tcp:127.0.0.1:{mav_port}"},
+    spawn(["services.vehicle_gateway.service"], env={"TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{mav_port}"},
           name="gateway")
     wait_until(lambda: telemetry, 20, message="gateway telemetry")
 

@@ -37,7 +37,7 @@ def api_client(port: int, token: str) -> httpx.Client:
 def start_gateway_and_plane(spawn, connection: str, **extra_env) -> tuple[int, str]:
     port, token = free_port(), secrets.token_urlsafe(12)
     env = {"TREPANG_CONTROL_PLANE_PORT": str(port), "TREPANG_CONTROL_PLANE_TOKEN": token,
-           "TREPANG_VEHICLE_GATEWAY_CONNECTION": connection, **extra_env}
+           "TREPANG_VEHICLE_GATEWAY_MAVLINK": connection, **extra_env}
     spawn(["services.vehicle_gateway.service"], env=env, name="gateway")
     spawn(["services.control_plane.service"], env=env, name="control_plane")
     return port, token
@@ -266,7 +266,7 @@ def test_a_source_timeout_fires_after_300_ms_of_vehicle_time_and_a_frozen_clock_
     vclock = ScriptedVehicleClock(peer)
     try:
         spawn(["services.vehicle_gateway.service"], name="gateway",
-              env={"TREPANG_VEHICLE_GATEWAY_CONNECTION": peer.url, "TREPANG_VEHICLE_GATEWAY_STREAM_RATES_HZ": "{}",
+              env={"TREPANG_VEHICLE_GATEWAY_MAVLINK": peer.url, "TREPANG_VEHICLE_GATEWAY_STREAM_RATES_HZ": "{}",
                    "TREPANG_VEHICLE_GATEWAY_HOST_TIMEOUT_S": "0.8", "TREPANG_SPEEDUP": "10"})
         wait_until(lambda: telemetry.get() is not None and telemetry.get().link.value == "up"
                    and telemetry.get().vehicle_time_s is not None, 20, message="link up with a vehicle clock")

@@ -7,7 +7,7 @@ Used by the whole-stack tests and ``bench/loop.py`` to measure at the wire (when
 MANUAL_CONTROL left the gateway) with the real vehicle behind, and handy on a bench
 with a real ROV to see exactly what Trepang sends::
 
-    python -m tests.vehicle_gateway.wiretap --listen 5761 --vehicle 127.0.0.1:5760
+    python -m tests.vehicle_gateway.wiretap --listen 5761 --mavlink tcp:127.0.0.1:5760
 """
 
 from __future__ import annotations
@@ -148,12 +148,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="MAVLink wire tap: relay gateway <-> vehicle over TCP and print "
                                                  "what the gateway sends (MANUAL_CONTROL rate, commands)")
     parser.add_argument("--listen", type=int, default=5761, help="port on 127.0.0.1 the gateway connects to")
-    parser.add_argument("--vehicle", default="127.0.0.1:5760", help="HOST:PORT of the vehicle's TCP endpoint")
+    parser.add_argument("--mavlink", default="tcp:127.0.0.1:5760", metavar="tcp:HOST:PORT",
+                        help="the vehicle's MAVLink address (TCP only: the tap relays a TCP stream)")
     parser.add_argument("--interval", type=float, default=2.0, help="seconds between summaries")
     args = parser.parse_args(argv)
-    host, port = args.vehicle.rsplit(":", 1)
+    kind, _, address = args.mavlink.partition(":")
+    host, _, port = address.rpartition(":")
+    if kind != "tcp" or not host or not port.isdigit():
+        parser.error(f"--mavlink {args.mavlink}: the wire tap relays TCP only, give tcp:HOST:PORT")
     tap = WireTap((host, int(port)), args.listen)
-    print(f"wire tap: gateway -> tcp:127.0.0.1:{tap.port} -> {args.vehicle}", flush=True)
+    print(f"wire tap: gateway -> tcp:127.0.0.1:{tap.port} -> {args.mavlink}", flush=True)
     try:
         last = time.monotonic()
         while True:
