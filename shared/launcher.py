@@ -13,6 +13,11 @@ control loops keep their rate in simulated time; their timeouts and dt already c
 the vehicle clock (DESIGN.md "Clocks"). Where the CPU cannot keep up the simulator runs
 slower than K and the stack with it: a run gets slower, never different.
 
+Options: ``--vehicle-id`` (the bus id) and ``--mavlink`` (the vehicle's MAVLink address: the
+gateway connects there and the simulator is not started) are checked when they are parsed
+(:mod:`shared.cli_options`), so a wrong one stops ``trepang up`` with exit status 2, naming
+the option, before any process starts.
+
 Supervision: each service's :class:`~shared.registry.RestartPolicy` (backoff
 doubling from 0.5 s to 10 s, reset after 30 s of stable running). Children get
 PR_SET_PDEATHSIG so they die with the launcher even if it is killed with -9;

@@ -184,3 +184,24 @@ def test_sim_alone_serves_mavlink_says_the_bus_is_off_and_joins_a_router_started
     assert mavlink_heartbeat(mav_port, timeout=10) is not None   # MAVLink served throughout
     time.sleep(0.1)
     assert sim.poll() is None
+
+
+def test_up_mavlink_points_the_gateway_at_that_vehicle_and_starts_no_simulator(spawn, vehicle):
+    import signal
+
+    mav_port, router_port = free_port(), free_port()
+    spawn([sys.executable, "-m", "shared.cli", "sim", "--no-bus", "--no-boot-banner",
+           "--mavlink", f"tcp:127.0.0.1:{mav_port}"], name="sitl")   # stands in for ArduSub SITL
+    wait_port("127.0.0.1", mav_port, timeout=30)
+    up = spawn([sys.executable, "-m", "shared.cli", "up", "--mavlink", f"tcp:127.0.0.1:{mav_port}",
+                "--vehicle-id", vehicle, "--router-port", str(router_port), "--status-interval", "1",
+                "--without", "detector", "fuzzy_servo", "recorder", "control_plane"], name="up")
+    wait_port("127.0.0.1", router_port, timeout=30)
+    telemetry = []
+    with open_bus(BusSettings(connect=[f"tcp/127.0.0.1:{router_port}"]), vehicle, "test") as bus:
+        bus.subscribe(topics.TELEMETRY, lambda message, *rest: telemetry.append(message))
+        wait_until(lambda: any(t.link.value == "up" for t in telemetry), 40, message="gateway link up to that vehicle")
+    log = up.log_path.read_text()
+    assert "services: vehicle_gateway" in log and "simulator: started" not in log
+    up.send_signal(signal.SIGINT)
+    assert up.wait(timeout=15) == 0
