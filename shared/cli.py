@@ -43,7 +43,7 @@ def _router(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from shared import demo
+    from missions import demo
 
     return demo.main(args)
 

@@ -13,10 +13,10 @@ import pytest
 
 from services.detector.inference import DEFAULT_MODEL
 from services.fuzzy_servo.controller import ServoConfig
-from services.fuzzy_servo.mission import run_capture_mission
+from missions.capture import run_capture_mission
 from shared import topics
 from shared.bus import open_bus
-from shared.demo import STACK_ENV
+from missions.demo import STACK_ENV
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 from shared.settings import BusSettings

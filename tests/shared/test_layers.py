@@ -4,6 +4,8 @@
   plugin discovery enumerates the bare ``services`` package, which is allowed.
 * A service imports only its own package and ``shared``: what two services share
   lives in ``shared/`` or travels over the bus.
+* ``missions/`` (scripted missions such as the demo) are clients of the API and the bus:
+  they import ``shared`` and no service's modules.
 * Only ``shared/bus.py`` imports Zenoh.
 """
 
@@ -18,9 +20,6 @@ REPO = Path(__file__).resolve().parents[2]
 # Known leaks, each with what remains to move. A leak not listed here fails the test,
 # and so does an entry here that no longer leaks (delete it when the move is done).
 ALLOWED = {
-    # the demo's capture mission is an HTTP/bus client living in the servo's package;
-    # it moves to its own package (missions/) or the CLI layer with the demo.
-    ("shared/demo.py", "services.fuzzy_servo.mission"),
     # `trepang servo eval` runs the detector and the simulated world in-process to score
     # episodes; the evaluation harness moves to a package that may import both.
     ("services/fuzzy_servo/cli.py", "services.detector.inference"),
@@ -53,15 +52,15 @@ def leaks(path: Path) -> set[tuple[str, str]]:
         elif chunks[0] == "zenoh" and where != "shared/bus.py":
             found.add((where, "zenoh"))
         elif chunks[0] == "services" and len(chunks) > 1:
-            if parts[0] == "shared" or chunks[1] != parts[1]:
+            if parts[0] in ("shared", "missions") or chunks[1] != parts[1]:
                 found.add((where, ".".join(chunks[:3])))
-        elif chunks[0] == "tests" and parts[0] in ("shared", "services"):
+        elif chunks[0] == "tests" and parts[0] in ("shared", "services", "missions"):
             found.add((where, name))  # test tools live under tests/, never imported by the product
     return found
 
 
 def test_the_layers_hold():
-    files = sorted(p for top in ("shared", "services") for p in (REPO / top).rglob("*.py"))
+    files = sorted(p for top in ("shared", "services", "missions") for p in (REPO / top).rglob("*.py"))
     assert len(files) > 40
     found = set().union(*(leaks(p) for p in files))
     # `from services.x import y` yields services.x and services.x.y: keep the most precise one

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.mark.timeout(560)
 def test_demo_mission_succeeds(tmp_path):
-    proc = subprocess.run([sys.executable, "-c", "import sys, argparse; from shared import demo; "
+    proc = subprocess.run([sys.executable, "-c", "import sys, argparse; from missions import demo; "
                            f"sys.exit(demo.main(argparse.Namespace(timeout=420.0, out={str(tmp_path)!r})))"],
                           cwd=REPO, capture_output=True, text=True, timeout=520)
     out = proc.stdout + proc.stderr

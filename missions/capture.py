@@ -1,4 +1,4 @@
-"""The autonomous capture mission of ``make demo`` (issue 7): through the control
+"""The autonomous capture mission of `make demo`: through the control
 plane's API, switch the armed vehicle to autonomous capture with the fuzzy
 controller and count the capture events until ``min_captures`` organisms are
 in, printing progress; then hand control back to the pilot.

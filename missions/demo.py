@@ -18,7 +18,7 @@ model, the fuzzy servo with the shipped rule set, the recorder):
    the telemetry; the gateway holds the new heading once the stick is released;
 6. start recording every topic (``POST /api/v1/recording/start``);
 7. autonomous capture (``PUT /api/v1/mode`` autonomous, fuzzy) until three
-   organisms are captured (:func:`services.fuzzy_servo.mission.run_capture_mission`);
+   organisms are captured (:func:`missions.capture.run_capture_mission`);
 8. disarm; the recording is stopped and kept with a trajectory plot in
    ``runs/demo-<time>/`` (``--out`` to choose the folder).
 
@@ -309,7 +309,7 @@ def phase_record(m: Mission) -> str:
 
 
 def phase_capture(m: Mission) -> str:
-    from services.fuzzy_servo.mission import run_capture_mission
+    from missions.capture import run_capture_mission
 
     result = run_capture_mission(m.base_url, m.token, m.bus, CAPTURE_TIMEOUT_S, MIN_CAPTURES,
                                  say=lambda text: m.say(f"  capture: {text}"), clock=m.sim_now)
