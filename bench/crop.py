@@ -26,6 +26,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from shared.launcher import stop_processes  # noqa: E402
 
 CROP_SIDE = 300
 
@@ -131,13 +132,7 @@ def run(model: Path, samples: list, seconds: float, hz: float, interval: float, 
         stop.set()
         if bus is not None:
             bus.close()
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
 
 
 def main() -> int:

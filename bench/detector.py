@@ -31,6 +31,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from shared.launcher import stop_processes  # noqa: E402
 
 MODELS = {
     "realtime (CenterNet, default.pt)": REPO / "services/detector/models/default.pt",
@@ -154,13 +155,7 @@ def service_throughput(n_proc: int, model: Path, jpegs: list[bytes], seconds: fl
     finally:
         if bus is not None:
             bus.close()
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
 
 
 def main() -> int:

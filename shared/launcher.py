@@ -62,6 +62,20 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
+def stop_processes(processes: list, timeout_s: float = 5.0) -> None:
+    """SIGTERM each process we started (the last started first), then SIGKILL any still alive
+    after ``timeout_s``: for tools and benchmarks that start services by hand."""
+    for process in reversed(processes):
+        if process.poll() is None:
+            process.terminate()
+    for process in processes:
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
