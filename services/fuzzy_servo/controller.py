@@ -131,6 +131,7 @@ class ServoConfig:
     hull_bottom_below_center_m: float = 0.127
     # The DVL's transducer under the frame (its altitude is from there): BlueROV2 DVL mount.
     altitude_sensor_below_center_m: float = 0.127
+    measure_max_rate_mps: float = 0.15   # the DVL's floor is taken only while the depth changes slower
     contact_heave: float = -0.24     # ALT_HOLD: 0.055 m/s down; a free hull sinks >= 3 cm in contact_s
     contact_s: float = 1.5
     contact_depth_change_m: float = 0.02
@@ -312,12 +313,14 @@ class SeabedEstimator:
         pixels small for their class put the floor 0.2-0.4 m too deep (measured with the
         full-resolution model), and a vehicle already on the sand then pushed down for ever,
         never at capture depth, and never aligned (docs/fuzzy_servo.md)."""
-        if self.measured is not None:
-            return self.measured
-        median = float(np.median(self.samples)) if len(self.samples) >= min_samples else None
+        cue = self.measured
+        if cue is None:
+            cue = float(np.median(self.samples)) if len(self.samples) >= min_samples else None
         if self.contact is None:
-            return median
-        return self.contact if median is None else min(median, self.contact)
+            return cue
+        # A touchdown bounds the measured floor too: an altitude read a few tenths of a second
+        # before the depth it is added to, during a descent, puts the floor that much too deep.
+        return self.contact if cue is None else min(cue, self.contact)
 
 
 class CaptureController:
@@ -367,6 +370,8 @@ class CaptureController:
         self._last_axes = NEUTRAL
         self._commanded_heave = 0.0
         self._push: tuple[float, float] | None = None   # (since, depth) while pushing down
+        self._depth_ref: tuple[float, float] | None = None   # (time, depth) the depth rate is measured from
+        self._depth_rate: float | None = None                # |d depth / dt| over the last quarter second
         self.surge_boost = 0.0
         self._stall_ref: tuple[float, float] | None = None   # (since, |e_y|) while approaching
         self.policy.reset_episode()
@@ -484,10 +489,21 @@ class CaptureController:
             self.touchdowns += 1
             self._push = None
 
-    def _measure_seabed(self, vehicle: VehicleView) -> None:
-        """With a measured altitude (DVL) the floor is the depth plus it: no estimate needed."""
+    def _measure_seabed(self, now_s: float, vehicle: VehicleView) -> None:
+        """With a measured altitude (DVL) the floor is the depth plus it: no estimate needed.
+        Only while the depth changes slowly: over the bus the altitude (DISTANCE_SENSOR, a few
+        Hz) is up to a few tenths of a second older than the depth, and at ArduSub's 1 m/s
+        descent that alone put the floor 0.35 m too deep in a stack run."""
         alt, depth = vehicle.altitude_m, vehicle.depth_m
-        if alt is not None and depth is not None and math.isfinite(alt) and math.isfinite(depth) and 0.0 < alt < 100.0:
+        if depth is None or not math.isfinite(depth):
+            return
+        if self._depth_ref is None or now_s < self._depth_ref[0]:
+            self._depth_ref = (now_s, depth)
+        elif now_s - self._depth_ref[0] >= 0.25:   # over a quarter second: the sensor's 5 mm steps average out
+            self._depth_rate = abs(depth - self._depth_ref[1]) / (now_s - self._depth_ref[0])
+            self._depth_ref = (now_s, depth)
+        steady = self._depth_rate is not None and self._depth_rate <= self.config.measure_max_rate_mps
+        if alt is not None and math.isfinite(alt) and 0.0 < alt < 100.0 and steady:
             self.seabed.measure(depth + self.config.altitude_sensor_below_center_m + alt)
 
     def depth_error(self, vehicle: VehicleView) -> float | None:
@@ -541,7 +557,7 @@ class CaptureController:
         if self.cruise_depth is None and vehicle.depth_m is not None:
             self.cruise_depth = vehicle.depth_m
         self._check_touchdown(now_s, vehicle)
-        self._measure_seabed(vehicle)
+        self._measure_seabed(now_s, vehicle)
         self._locate(now_s, vehicle)
 
         fresh = False

@@ -193,13 +193,16 @@ def test_after_a_capture_the_search_holds_its_altitude_over_the_seabed_not_the_c
 
 
 def test_a_measured_altitude_gives_the_seabed_at_once():
-    """With a DVL the floor is the depth plus the transducer's offset and its altitude."""
+    """With a DVL the floor is the depth plus the transducer's offset and its altitude, as soon as
+    the depth is seen to hold (a quarter second)."""
     c = CaptureController(FuzzyPolicy(fixed_rules()), ServoConfig())
     c.enable(0.0, VehicleView(2.0, 90.0, 0.0))
-    Clock(c).frame([], vehicle=VehicleView(2.0, 90.0, 0.0, altitude_m=3.0))
+    clock = Clock(c)
+    for _ in range(4):
+        clock.frame([], vehicle=VehicleView(2.0, 90.0, 0.0, altitude_m=3.0))
     assert c.seabed.estimate(8) == pytest.approx(2.0 + c.config.altitude_sensor_below_center_m + 3.0)
     for bad in (float("nan"), -1.0, None):
-        Clock(c).frame([], vehicle=VehicleView(2.5, 90.0, 0.0, altitude_m=bad))
+        clock.frame([], vehicle=VehicleView(2.0, 90.0, 0.0, altitude_m=bad))
     assert c.seabed.estimate(8) == pytest.approx(5.127)              # kept: no bad altitude taken
 
 
