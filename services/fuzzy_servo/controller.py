@@ -49,6 +49,7 @@ from services.fuzzy_servo.image_grid import ImageGrid
 from services.fuzzy_servo.learning import FuzzyQLearner, normalised_firing
 from services.fuzzy_servo.rules import RuleSet
 from services.fuzzy_servo.search import SearchConfig, SearchPlanner, Sighting, steer_to
+from services.fuzzy_servo.sticks import StickMap
 
 AXES = ("surge", "sway", "heave", "yaw")
 NEUTRAL = np.zeros(4)
@@ -180,6 +181,11 @@ class ServoConfig:
     stall_step: float = 0.1
     stall_max: float = 0.4
     depth_p: float = 1.5
+    # The output stage: heave and yaw demands stepped past ArduSub's ALT_HOLD throttle dead band
+    # (THR_DZ) and the yaw channel's dead zone (RC4_DZ), as a pilot's hand does (sticks.py). The
+    # servo's own figures (contact_heave, search_sink, the rules' outputs) are demands before it.
+    # None: the demands go out as they are.
+    sticks: StickMap | None = field(default_factory=StickMap)
     class_size_m: dict = field(default_factory=lambda: dict(CLASS_SIZE_M))
     focal_px: float | None = None
 
@@ -831,9 +837,11 @@ class CaptureController:
              e_d: float | None = None) -> ServoOutput:
         cfg = self.config
         self._commanded_heave = float(np.clip(axes[2], -1.0, 1.0)) if np.isfinite(axes[2]) else 0.0
-        axes = np.asarray(axes, float)
-        self._sent_axes = np.clip(np.where(np.isfinite(axes), axes, 0.0), -1.0, 1.0)
-        out = ServoOutput(np.clip(np.asarray(axes, float), -1.0, 1.0), pump, self.phase, target or self.target,
+        axes = np.clip(np.where(np.isfinite(axes), np.asarray(axes, float), 0.0), -1.0, 1.0)
+        self._sent_axes = axes
+        if cfg.sticks is not None:
+            axes = np.array(cfg.sticks.apply(*(float(a) for a in axes)))
+        out = ServoOutput(axes, pump, self.phase, target or self.target,
                           captured=self.captured, fresh=fresh, e_d=e_d,
                           seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples),
                           reason=self.transitions[-1][3] if self.transitions else "")
