@@ -46,7 +46,7 @@ def test_idle_is_neutral_until_enabled():
 
 
 def test_search_acquire_approach_and_steer_towards_the_target():
-    c = controller()
+    c = controller(sticks=None)   # demands as computed (no output stage)
     clock = Clock(c)
     assert clock.frame([]).phase == "search"
     assert clock.frame([box(500, 200)]).phase == "search"       # one frame is not enough
@@ -66,7 +66,7 @@ def test_search_acquire_approach_and_steer_towards_the_target():
 
 
 def test_lost_target_gives_neutral_then_search_never_an_old_command():
-    c = controller(lost_timeout_s=1.0)
+    c = controller(lost_timeout_s=1.0, sticks=None)   # demands as computed (no output stage)
     clock = Clock(c)
     clock.frame([box(500, 200)])
     out = clock.frame([box(500, 200)])
@@ -356,7 +356,7 @@ def test_the_surge_boost_is_earned_only_at_capture_depth_and_ends_with_the_targe
 def test_a_target_tracked_only_by_weak_boxes_is_approached_sinking_not_hovering():
     """Boxes under min_score keep the track but give no seabed estimate; the depth was held
     and the vehicle hovered over the target. After approach_descend_after_s it sinks slowly."""
-    c = controller(min_score=0.5, track_score=0.25)
+    c = controller(min_score=0.5, track_score=0.25, sticks=None)
     clock = Clock(c)
     clock.frame([box(330, 420, score=0.6)])
     assert clock.frame([box(330, 420, score=0.6)]).phase == "approach"
