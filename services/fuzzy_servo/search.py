@@ -328,11 +328,12 @@ class CoverageGrid:
 # ---------------------------------------------------------------------------------- dead reckoning
 class DeadReckoner:
     """Position from the compass heading and the commanded surge and sway, times the calibrated
-    steady speed per unit stick (``speed_per_stick_mps``: 0.53 m/s at full stick on the simulated
-    BlueROV2 in ALT_HOLD, joystick gain 0.5, still water; measured). It knows no current: its error
+    steady speed per unit stick (``speed_per_stick_mps``: 0.59 m/s, the simulated BlueROV2 in
+    ALT_HOLD, joystick gain 0.5, T200 at 16 V, still water; measured 0.172 m/s at 0.3, 0.272 at
+    0.45, 0.358 at 0.6 (the search's stick), 0.459 at 0.8, 0.554 at 1.0). It knows no current: its error
     grows with the current times the time, which is why the pattern it flies is kept small."""
 
-    def __init__(self, speed_per_stick_mps: float = 0.53) -> None:
+    def __init__(self, speed_per_stick_mps: float = 0.59) -> None:
         self.speed = speed_per_stick_mps
         self.north = self.east = 0.0
         self._last_s: float | None = None
@@ -375,7 +376,7 @@ class SearchConfig:
     detect_range_m: float = 2.0
     search_altitude_m: float = 1.2      # vehicle centre above the seabed while searching
     leg_spacing_m: float | None = None  # None: the swath at the search altitude, less 20 % overlap
-    surge: float = 0.6                  # stick while searching (~0.32 m/s)
+    surge: float = 0.6                  # stick while searching (0.36 m/s)
     yaw: float = 0.6
     min_sighting_count: int = 2         # frames a sighting needs before the search goes back to it
     # a sighting is approached to stop_m (it is then in the lower half of the image)
@@ -389,7 +390,7 @@ class SearchConfig:
     net_back_off: float = 0.2           # reverse stick while turning away from the net
     # DVL-less: a square of this half-size around the point where the search started
     dead_reckoned_half_m: float = 4.0
-    speed_per_stick_mps: float = 0.53
+    speed_per_stick_mps: float = 0.59
 
 
 class SearchPlanner:
