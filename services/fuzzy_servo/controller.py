@@ -120,19 +120,17 @@ class ServoConfig:
     camera_above_center_m: float = 0.05
     mouth_below_center_m: float = 0.14
     mouth_clearance_m: float = 0.15   # pipe mouth height above the seabed for the absorption run
-    depth_band_m: float = 0.15        # depth error that gives full heave authority (ArduSub's ALT_HOLD
-                                      # dead band is 19 % of the heave stick: a wider band left the
-                                      # last 10 cm of a slow descent inside it)
+    depth_band_m: float = 0.15        # depth error that gives full heave authority
     depth_tolerance_m: float = 0.1    # |e_d| below this counts as at capture depth
     seabed_min_samples: int = 8
-    # Touchdown: heave commanded at or below contact_heave (past ArduSub's ALT_HOLD dead band,
-    # |heave| < 0.19 with JS_GAIN 0.5) for contact_s while the depth changes less than contact_depth_change_m means the
+    # Touchdown: heave demanded at or below contact_heave (sent as -0.39 by the output stage,
+    # sticks.py) for contact_s while the depth changes less than contact_depth_change_m means the
     # hull rests on the seabed; the floor is then hull_bottom_below_center_m below the depth
     # sensor (BlueROV2 Heavy frame: 0.254 m high). See SeabedEstimator.touch.
     hull_bottom_below_center_m: float = 0.127
     # The DVL's transducer under the frame (its altitude is from there): BlueROV2 DVL mount.
     altitude_sensor_below_center_m: float = 0.127
-    contact_heave: float = -0.24     # ALT_HOLD: 0.055 m/s down; a free hull sinks >= 3 cm in contact_s
+    contact_heave: float = -0.24     # ALT_HOLD: 0.26 m/s down; a free hull sinks far more than 2 cm in contact_s
     contact_s: float = 1.5
     contact_depth_change_m: float = 0.02
     absorb_speed_mps: float = 0.171   # steady speed at absorb_surge (measured on the simulator)
