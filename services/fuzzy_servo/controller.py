@@ -317,7 +317,10 @@ class SeabedEstimator:
         full-resolution model), and a vehicle already on the sand then pushed down for ever,
         never at capture depth, and never aligned (docs/fuzzy_servo.md)."""
         if self.measured is not None:
-            return self.measured
+            # A touchdown bounds the measured floor too: an altitude that went stale near the
+            # seabed (the DVL loses lock within 0.3 m) kept the floor 0.3 m below the resting hull
+            # in a stack run, and the vehicle pushed down on the sand for 240 s.
+            return self.measured if self.contact is None else min(self.measured, self.contact)
         median = float(np.median(self.samples)) if len(self.samples) >= min_samples else None
         if self.contact is None:
             return median

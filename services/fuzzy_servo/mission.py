@@ -132,7 +132,12 @@ def run_capture_mission(api_base_url: str, token: str, bus, timeout_s: float, mi
                 phase = state.phase if state is not None else "no servo state"
                 err = f", pixel error ({state.error_x_px:+.0f}, {state.error_y_px:+.0f})" \
                     if state is not None and state.error_x_px is not None else ""
-                say(f"{now - started:5.1f} s: {count}/{min_captures} captured, servo {phase}{err}{where}")
+                cues = ""
+                if state is not None and state.seabed_depth_m is not None:
+                    cues = f", seabed {state.seabed_depth_m:.2f} m"
+                    if state.depth_error_m is not None:
+                        cues += f", e_d {state.depth_error_m:+.2f} m"
+                say(f"{now - started:5.1f} s: {count}/{min_captures} captured, servo {phase}{err}{where}{cues}")
             time.sleep(0.1)
     finally:
         status, reply = call_api(api_base_url, token, "PUT", "mode", {"mode": "pilot"})

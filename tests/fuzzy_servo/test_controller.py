@@ -371,3 +371,16 @@ def test_a_target_tracked_only_by_weak_boxes_is_approached_sinking_not_hovering(
         out = clock.frame([box(330, 420, score=0.8)], vehicle=VehicleView(depth, 90.0, 0.0))
     assert c.seabed.estimate(c.config.seabed_min_samples) is not None
     assert out.axes[2] != pytest.approx(-c.config.approach_descend)                   # eq. 8 drives the heave again
+
+
+def test_a_touchdown_bounds_a_measured_floor_that_is_too_deep():
+    """An altitude gone stale near the seabed gives a floor below the resting hull: the touch wins."""
+    from services.fuzzy_servo.controller import SeabedEstimator
+
+    seabed = SeabedEstimator()
+    seabed.measure(7.82)
+    assert seabed.estimate(8) == 7.82
+    seabed.touch(7.51)
+    assert seabed.estimate(8) == 7.51
+    seabed.measure(7.40)                  # a shallower measured floor still stands
+    assert seabed.estimate(8) == 7.40
