@@ -49,6 +49,7 @@ from services.fuzzy_servo.image_grid import ImageGrid
 from services.fuzzy_servo.learning import FuzzyQLearner, normalised_firing
 from services.fuzzy_servo.rules import RuleSet
 from services.fuzzy_servo.search import SearchConfig, SearchPlanner, Sighting, steer_to
+from services.fuzzy_servo.sticks import StickMap
 
 AXES = ("surge", "sway", "heave", "yaw")
 NEUTRAL = np.zeros(4)
@@ -119,20 +120,18 @@ class ServoConfig:
     camera_above_center_m: float = 0.05
     mouth_below_center_m: float = 0.14
     mouth_clearance_m: float = 0.15   # pipe mouth height above the seabed for the absorption run
-    depth_band_m: float = 0.15        # depth error that gives full heave authority (ArduSub's ALT_HOLD
-                                      # dead band is 19 % of the heave stick: a wider band left the
-                                      # last 10 cm of a slow descent inside it)
+    depth_band_m: float = 0.15        # depth error that gives full heave authority
     depth_tolerance_m: float = 0.1    # |e_d| below this counts as at capture depth
     seabed_min_samples: int = 8
-    # Touchdown: heave commanded at or below contact_heave (past ArduSub's ALT_HOLD dead band,
-    # |heave| < 0.19 with JS_GAIN 0.5) for contact_s while the depth changes less than contact_depth_change_m means the
+    # Touchdown: heave demanded at or below contact_heave (sent as -0.39 by the output stage,
+    # sticks.py) for contact_s while the depth changes less than contact_depth_change_m means the
     # hull rests on the seabed; the floor is then hull_bottom_below_center_m below the depth
     # sensor (BlueROV2 Heavy frame: 0.254 m high). See SeabedEstimator.touch.
     hull_bottom_below_center_m: float = 0.127
     # The DVL's transducer under the frame (its altitude is from there): BlueROV2 DVL mount.
     altitude_sensor_below_center_m: float = 0.127
     measure_max_rate_mps: float = 0.15   # the DVL's floor is taken only while the depth changes slower
-    contact_heave: float = -0.24     # ALT_HOLD: 0.055 m/s down; a free hull sinks >= 3 cm in contact_s
+    contact_heave: float = -0.24     # ALT_HOLD: 0.26 m/s down; a free hull sinks far more than 2 cm in contact_s
     contact_s: float = 1.5
     contact_depth_change_m: float = 0.02
     absorb_speed_mps: float = 0.171   # steady speed at absorb_surge (measured on the simulator)
@@ -181,6 +180,11 @@ class ServoConfig:
     stall_step: float = 0.1
     stall_max: float = 0.4
     depth_p: float = 1.5
+    # The output stage: heave and yaw demands stepped past ArduSub's ALT_HOLD throttle dead band
+    # (THR_DZ) and the yaw channel's dead zone (RC4_DZ), as a pilot's hand does (sticks.py). The
+    # servo's own figures (contact_heave, search_sink, the rules' outputs) are demands before it.
+    # None: the demands go out as they are.
+    sticks: StickMap | None = field(default_factory=StickMap)
     class_size_m: dict = field(default_factory=lambda: dict(CLASS_SIZE_M))
     focal_px: float | None = None
 
@@ -847,9 +851,11 @@ class CaptureController:
              e_d: float | None = None) -> ServoOutput:
         cfg = self.config
         self._commanded_heave = float(np.clip(axes[2], -1.0, 1.0)) if np.isfinite(axes[2]) else 0.0
-        axes = np.asarray(axes, float)
-        self._sent_axes = np.clip(np.where(np.isfinite(axes), axes, 0.0), -1.0, 1.0)
-        out = ServoOutput(np.clip(np.asarray(axes, float), -1.0, 1.0), pump, self.phase, target or self.target,
+        axes = np.clip(np.where(np.isfinite(axes), np.asarray(axes, float), 0.0), -1.0, 1.0)
+        self._sent_axes = axes
+        if cfg.sticks is not None:
+            axes = np.array(cfg.sticks.apply(*(float(a) for a in axes)))
+        out = ServoOutput(axes, pump, self.phase, target or self.target,
                           captured=self.captured, fresh=fresh, e_d=e_d,
                           seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples),
                           reason=self.transitions[-1][3] if self.transitions else "")

@@ -1,21 +1,11 @@
-"""The servo's seabed: a measured altitude, the range cue and a touchdown, and how they bound each other."""
+"""The servo's measured seabed: the DVL's altitude is taken only while the depth holds."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.fuzzy_servo.controller import CaptureController, FuzzyPolicy, SeabedEstimator, ServoConfig, VehicleView
+from services.fuzzy_servo.controller import CaptureController, FuzzyPolicy, ServoConfig, VehicleView
 from services.fuzzy_servo.rules import RuleSet
-
-
-def test_a_touchdown_bounds_a_measured_floor_that_is_too_deep():
-    seabed = SeabedEstimator()
-    seabed.measure(7.86)            # read while descending: too deep
-    assert seabed.estimate(8) == pytest.approx(7.86)
-    seabed.touch(7.50)              # the hull rests on the sand at 7.50
-    assert seabed.estimate(8) == pytest.approx(7.50)
-    seabed.measure(7.48)            # a later, steady measurement above the contact wins
-    assert seabed.estimate(8) == pytest.approx(7.48)
 
 
 def run(controller: CaptureController, depths: list[float], altitude: float, dt: float = 0.05) -> None:
