@@ -7,6 +7,7 @@ import time
 
 import pytest
 
+from services.fuzzy_servo.controller import ServoConfig
 from shared import schemas as s, topics as t
 from tests.helpers import wait_until
 
@@ -154,10 +155,15 @@ def test_online_learning_saves_the_refined_rules(spawn, make_bus, service_env):
     assert proc.poll() is None
 
 
+SPEEDUP = 4.0   # the vehicle clock against the host's in the test below
+
+
 def test_the_servo_runs_on_the_stamps_not_on_the_host_clock(servo):
-    """Telemetry and images stamped on a vehicle clock that runs 10 times faster than the host's:
-    detections go stale after 0.6 s of vehicle time (60 ms of host time), which the commands'
-    own stamps (vehicle time) show; then the clock freezes and the host backstop goes neutral."""
+    """Telemetry and images stamped on a vehicle clock that runs 4 times faster than the host's:
+    detections go stale after 0.6 s of vehicle time (150 ms of host time, three of the servo's
+    20 Hz ticks: at 10x it was about one tick, and whether a steering command fell between the
+    last image and the stale limit was chance), which the commands' own stamps (vehicle time)
+    show; then the clock freezes and the host backstop goes neutral."""
     proc, bus = servo
     commands = Recorder()
     bus.subscribe(t.CMD_SERVO, commands)
@@ -166,7 +172,7 @@ def test_the_servo_runs_on_the_stamps_not_on_the_host_clock(servo):
     epoch, h0 = 1_700_000_000_000_000_000, time.monotonic()
 
     def vehicle_ns() -> int:
-        return epoch + round((time.monotonic() - h0) * 10 * 1e9)
+        return epoch + round((time.monotonic() - h0) * SPEEDUP * 1e9)
 
     def feed(duration, boxes=None, frozen_ns=None):
         end = time.monotonic() + duration
@@ -195,7 +201,11 @@ def test_the_servo_runs_on_the_stamps_not_on_the_host_clock(servo):
     assert all(epoch < c.stamp_ns <= vehicle_ns() for _, c in after)
     last_steer_age = (max(c.stamp_ns for c in steering) - last_image_ns) / 1e9
     first_neutral_age = (neutral[0][1].stamp_ns - last_image_ns) / 1e9
-    assert last_steer_age <= 0.6 + 0.15 and 0.6 - 0.15 <= first_neutral_age, (last_steer_age, first_neutral_age)
+    # (neutral comes from the miss hold, 0.35 s of vehicle time without a fresh image, or at the
+    # latest from the 0.6 s staleness: either way on the vehicle clock)
+    hold = ServoConfig.miss_hold_s
+    assert last_steer_age <= 0.6 + 0.15 and hold - 0.1 <= first_neutral_age <= 0.6 + 0.15, (
+        last_steer_age, first_neutral_age)
     # on the host clock that was well under the 0.6 s a host-timed servo would have waited
     assert neutral[0][0] - t1 < 0.45, f"neutral {neutral[0][0] - t1:.2f} s (host) after the images stopped"
 
