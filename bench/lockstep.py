@@ -20,6 +20,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from shared import topics  # noqa: E402
@@ -27,15 +29,6 @@ from shared.bus import open_bus  # noqa: E402
 from shared.launcher import Launcher, free_port  # noqa: E402
 from shared.registry import discover  # noqa: E402
 from shared.settings import BusSettings  # noqa: E402
-
-
-def percentile(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    if not ordered:
-        return float("nan")
-    k = (len(ordered) - 1) * q
-    lo, hi = int(k), min(int(k) + 1, len(ordered) - 1)
-    return ordered[lo] + (ordered[hi] - ordered[lo]) * (k - lo)
 
 
 def measure(lockstep: bool, seconds: float, speedup: float, camera_hz: float) -> dict:
@@ -84,7 +77,8 @@ def measure(lockstep: bool, seconds: float, speedup: float, camera_hz: float) ->
     return {
         "lockstep": lockstep, "speedup": speedup, "camera_hz": camera_hz, "answers": len(got),
         "answers_per_wall_s": round(len(got) / seconds, 1),
-        "lag_p50_s": round(percentile(got, 0.5), 3), "lag_p95_s": round(percentile(got, 0.95), 3),
+        "lag_p50_s": round(float(np.percentile(got, 50)), 3) if got else None,
+        "lag_p95_s": round(float(np.percentile(got, 95)), 3) if got else None,
         "lag_max_s": round(max(got), 3) if got else None,
         "real_time_factor": round(sim_s / seconds, 2),
         "pauses": ls1.get("pauses", 0) - ls0.get("pauses", 0) if ls1 else None,

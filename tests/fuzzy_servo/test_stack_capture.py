@@ -4,7 +4,6 @@ mission switches to autonomous capture through the API and counts capture events
 
 from __future__ import annotations
 
-import json
 import secrets
 import time
 
@@ -20,7 +19,7 @@ from missions.demo import STACK_ENV
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 from shared.settings import BusSettings
-from tests.helpers import wait_until
+from tests.helpers import capture_stack_env, disarm_quietly, wait_until
 
 SERVICES = ("simulator", "vehicle_gateway", "control_plane", "detector", "fuzzy_servo")
 
@@ -38,18 +37,9 @@ def test_autonomous_capture_through_the_whole_stack(router_endpoint, tmp_path, v
     specs = discover()
     port, mav = free_port(), free_port()
     token = secrets.token_urlsafe(16)
-    env = {
-        "TREPANG_CONTROL_PLANE_PORT": str(port),
-        "TREPANG_CONTROL_PLANE_TOKEN": token,
-        "TREPANG_STATE_DIR": str(tmp_path / "state"),
-        "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mav}"]),
-        "TREPANG_SIMULATOR_CAMERA_HZ": "10",
-        "TREPANG_SIMULATOR_SEED": "8",
-        "TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{mav}",
-        "TREPANG_DETECTOR_THREADS": "1",
-        # the servo acquires at 0.5 and keeps tracking down to 0.25 (hysteresis): let those boxes through
-        "TREPANG_DETECTOR_SCORE_THRESHOLD": STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"],
-    }
+    # the servo acquires at 0.5 and keeps tracking down to 0.25 (hysteresis): let those boxes through
+    env = capture_stack_env(port, mav, token, tmp_path / "state", 8,
+                            STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"])
     launcher = Launcher([specs[n] for n in SERVICES], router_endpoint, start_router=False, env=env,
                         vehicle=vehicle, quiet=True, output=open(tmp_path / "stack.log", "w"))
     launcher.start()
@@ -76,9 +66,6 @@ def test_autonomous_capture_through_the_whole_stack(router_endpoint, tmp_path, v
         # handed back to the pilot at the end
         wait_until(lambda: api.get("/api/v1/mode").json()["mode"] == "pilot", 5, message="pilot mode after")
     finally:
-        try:
-            httpx.post(f"{base}/api/v1/disarm", headers={"Authorization": f"Bearer {token}"}, timeout=3)
-        except httpx.HTTPError:
-            pass
+        disarm_quietly(base, token)
         bus.close()
         launcher.stop()

@@ -15,7 +15,6 @@ the world while it is not waiting, and that is what the test compares."""
 
 from __future__ import annotations
 
-import json
 import secrets
 import time
 
@@ -31,7 +30,7 @@ from missions.demo import STACK_ENV
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 from shared.settings import BusSettings
-from tests.helpers import wait_until
+from tests.helpers import capture_stack_env, disarm_quietly, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -44,17 +43,9 @@ def capture_once(router_endpoint: str, vehicle: str, tmp_path, speedup: float) -
     specs = discover()
     port, mav = free_port(), free_port()
     token = secrets.token_urlsafe(16)
-    env = {
-        "TREPANG_CONTROL_PLANE_PORT": str(port),
-        "TREPANG_CONTROL_PLANE_TOKEN": token,
-        "TREPANG_STATE_DIR": str(tmp_path / f"state-{speedup:g}"),
-        "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mav}"]),
-        "TREPANG_SIMULATOR_CAMERA_HZ": "10",
-        "TREPANG_SIMULATOR_SEED": str(SEED),
-        "TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{mav}",
-        "TREPANG_DETECTOR_THREADS": "1",
-        "TREPANG_DETECTOR_SCORE_THRESHOLD": STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"],
-    }
+    # the servo acquires at 0.5 and keeps tracking down to 0.25 (hysteresis): let those boxes through
+    env = capture_stack_env(port, mav, token, tmp_path / f"state-{speedup:g}", SEED,
+                            STACK_ENV["TREPANG_DETECTOR_SCORE_THRESHOLD"])
     launcher = Launcher([specs[n] for n in SERVICES], router_endpoint, start_router=False, env=env,
                         vehicle=vehicle, quiet=True, output=open(tmp_path / f"stack-{speedup:g}.log", "w"),
                         speedup=speedup)
@@ -99,10 +90,7 @@ def capture_once(router_endpoint: str, vehicle: str, tmp_path, speedup: float) -
         result["lockstep"] = stats1["lockstep"]
         return result
     finally:
-        try:
-            httpx.post(f"{base}/api/v1/disarm", headers={"Authorization": f"Bearer {token}"}, timeout=3)
-        except httpx.HTTPError:
-            pass
+        disarm_quietly(base, token)
         bus.close()
         launcher.stop()
 
