@@ -48,6 +48,9 @@ def _demo(args: argparse.Namespace) -> int:
     return demo.main(args)
 
 
+EVALUATION_COMMANDS = ("evaluation.servo.cli",)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from shared import launcher
     from shared.registry import discover
@@ -81,6 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
     router = sub.add_parser("router", help="run the Zenoh router alone (see `trepang router --help`)", add_help=False)
     router.add_argument("rest", nargs=argparse.REMAINDER)
     router.set_defaults(func=_router)
+
+    # Evaluation harnesses (evaluation/) may import several services, so they register
+    # here rather than through one service's spec.
+    for module_name in EVALUATION_COMMANDS:
+        try:
+            importlib.import_module(module_name).register(sub)
+        except Exception as exc:  # a broken harness must not take the whole command down
+            print(f"trepang: the commands of {module_name} are unavailable ({exc})", file=sys.stderr)
 
     for spec in discover().values():
         if spec.cli:

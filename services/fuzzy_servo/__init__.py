@@ -10,7 +10,6 @@ SERVICE = ServiceSpec(
     module="services.fuzzy_servo.service",
     description="IT2 fuzzy visual servo: detections + telemetry -> cmd/servo (autonomous capture)",
     order=60,
-    cli="services.fuzzy_servo.cli:register",
     # Timeouts are the settings' defaults (detections/telemetry/mode_stale_s).
     inputs=(
         Input("detector/detections", "latest", timeout_s=0.6),

@@ -41,6 +41,7 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
+from shared.angles import wrap_pi
 from shared.jpeg import encode_jpeg
 from shared.schemas import BoundingBox
 from services.simulator.camera import Camera, CameraConfig, down_camera_config
@@ -296,7 +297,7 @@ def lawnmower_path(distance_m: np.ndarray, half_extent_m: float, spacing_m: floa
         if reverse:
             h += math.pi
         points[i] = (n, e)
-        heading[i] = math.atan2(math.sin(h), math.cos(h))
+        heading[i] = wrap_pi(h)
     return points, heading
 
 

@@ -6,6 +6,9 @@
   lives in ``shared/`` or travels over the bus.
 * ``missions/`` (scripted missions such as the demo) are clients of the API and the bus:
   they import ``shared`` and no service's modules.
+* ``evaluation/`` (harnesses such as ``trepang servo eval``) may import several services'
+  plain modules and ``shared``; nothing in ``shared/``, ``services/`` or ``missions/``
+  imports it (``shared/cli.py`` registers its commands by name).
 * Only ``shared/bus.py`` imports Zenoh.
 """
 
@@ -19,12 +22,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 # Known leaks, each with what remains to move. A leak not listed here fails the test,
 # and so does an entry here that no longer leaks (delete it when the move is done).
-ALLOWED = {
-    # `trepang servo eval` runs the detector and the simulated world in-process to score
-    # episodes; the evaluation harness moves to a package that may import both.
-    ("services/fuzzy_servo/cli.py", "services.detector.inference"),
-    ("services/fuzzy_servo/episodes.py", "services.simulator.world"),
-}
+ALLOWED: set[tuple[str, str]] = set()
 
 
 def imported_modules(path: Path) -> list[str]:
@@ -51,16 +49,18 @@ def leaks(path: Path) -> set[tuple[str, str]]:
             found.add((where, name))  # relative imports hide which package is meant
         elif chunks[0] == "zenoh" and where != "shared/bus.py":
             found.add((where, "zenoh"))
-        elif chunks[0] == "services" and len(chunks) > 1:
+        elif chunks[0] == "evaluation" and parts[0] != "evaluation":
+            found.add((where, name))  # the harness imports the product, never the reverse
+        elif chunks[0] == "services" and len(chunks) > 1 and parts[0] != "evaluation":
             if parts[0] in ("shared", "missions") or chunks[1] != parts[1]:
                 found.add((where, ".".join(chunks[:3])))
-        elif chunks[0] == "tests" and parts[0] in ("shared", "services", "missions"):
+        elif chunks[0] == "tests" and parts[0] in ("shared", "services", "missions", "evaluation"):
             found.add((where, name))  # test tools live under tests/, never imported by the product
     return found
 
 
 def test_the_layers_hold():
-    files = sorted(p for top in ("shared", "services", "missions") for p in (REPO / top).rglob("*.py"))
+    files = sorted(p for top in ("shared", "services", "missions", "evaluation") for p in (REPO / top).rglob("*.py"))
     assert len(files) > 40
     found = set().union(*(leaks(p) for p in files))
     # `from services.x import y` yields services.x and services.x.y: keep the most precise one
@@ -81,3 +81,16 @@ def test_the_walk_sees_a_leak(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "REPO", tmp_path)
     assert leaks(fake) == {("services/alpha/service.py", "zenoh"),
                            ("services/alpha/service.py", "services.beta.model")}
+
+
+def test_the_harness_may_import_services_but_not_be_imported(tmp_path, monkeypatch):
+    harness = tmp_path / "evaluation" / "servo" / "episodes.py"
+    harness.parent.mkdir(parents=True)
+    harness.write_text("from services.simulator.world import World\nfrom services.detector import inference\n")
+    service = tmp_path / "services" / "alpha" / "service.py"
+    service.parent.mkdir(parents=True)
+    service.write_text("from evaluation.servo.episodes import run_episode\n")
+    monkeypatch.setattr(sys.modules[__name__], "REPO", tmp_path)
+    assert leaks(harness) == set()
+    assert leaks(service) == {("services/alpha/service.py", "evaluation.servo.episodes"),
+                              ("services/alpha/service.py", "evaluation.servo.episodes.run_episode")}

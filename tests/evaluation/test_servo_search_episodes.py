@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from services.fuzzy_servo.controller import FuzzyPolicy
-from services.fuzzy_servo.episodes import EpisodeSettings, run_episode
+from evaluation.servo.episodes import EpisodeSettings, run_episode
 from services.fuzzy_servo.rules import RuleSet
 from services.fuzzy_servo.search import SearchConfig, WorkArea
 from services.fuzzy_servo.controller import ServoConfig

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.fuzzy_servo.controller import FuzzyPolicy, ProportionalPolicy
-from services.fuzzy_servo.episodes import EpisodeSettings, episode_fitness, run_episode, summarise
+from evaluation.servo.episodes import EpisodeSettings, episode_fitness, run_episode, summarise
 from services.fuzzy_servo.rules import RuleSet, fixed_rules
 
 

@@ -139,7 +139,7 @@ def format_table(summaries: dict[str, dict], detections: str, max_time_s: float,
 def _eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from services.fuzzy_servo.episodes import EpisodeSettings, run_episode, summarise
+    from evaluation.servo.episodes import EpisodeSettings, run_episode, summarise
 
     if args.episodes < 1:
         print("servo eval: --episodes must be at least 1", file=sys.stderr)
@@ -195,7 +195,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _plot(directory: Path, name: str, result, settings) -> None:
-    from services.fuzzy_servo.plot import plot_search
+    from evaluation.servo.plot import plot_search
 
     trace, result.trace = result.trace, None   # the JSON keeps the metrics, the PNG the trace
     times = ", ".join(f"{t:.0f}" for t in result.capture_times_s) or "none"
@@ -205,7 +205,7 @@ def _plot(directory: Path, name: str, result, settings) -> None:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    from services.fuzzy_servo.tuning import tune
+    from evaluation.servo.tuning import tune
 
     rules, report = tune(population=args.population, iterations=args.iterations,
                          episodes_per_particle=args.episodes_per_particle, q_episodes=args.q_episodes,

@@ -93,7 +93,7 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
                 detector_name: str = "detector", world_factory=None, trace: bool = False) -> EpisodeResult:
     """Run one seeded capture episode. ``detect(image_bgr) -> boxes`` is used when
     ``settings.truth`` is False. ``trace``: keep the true and the planning track, the sightings
-    and the captures in ``result.trace`` (for :func:`services.fuzzy_servo.plot.plot_search`)."""
+    and the captures in ``result.trace`` (for :func:`evaluation.servo.plot.plot_search`)."""
     from services.simulator.world import World, WorldConfig
 
     s = settings or EpisodeSettings()

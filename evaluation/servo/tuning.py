@@ -7,7 +7,7 @@ gains (surge, sway, heave, yaw) that scale the columns of the rule template
 (``rules.template_consequents``), so the swarm searches four dimensions as the
 paper's does. The swarm starts random (the paper's randomly generated rules)
 with one particle at the hand-written gains. Fitness of a particle: the mean
-:func:`~services.fuzzy_servo.episodes.episode_fitness` over a fixed set of
+:func:`~evaluation.servo.episodes.episode_fitness` over a fixed set of
 training seeds (the same seeds for every particle and iteration, so P_best and
 P_worst compare like with like).
 
@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 from services.fuzzy_servo.controller import FuzzyPolicy
-from services.fuzzy_servo.episodes import EpisodeSettings, episode_fitness, run_episode
+from evaluation.servo.episodes import EpisodeSettings, episode_fitness, run_episode
 from services.fuzzy_servo.learning import ImprovedPSO
 from services.fuzzy_servo.rules import TEMPLATE_GAINS, RuleSet, fixed_rules, template_consequents
 
