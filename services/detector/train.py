@@ -26,7 +26,7 @@ import random
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -38,7 +38,7 @@ from torch.utils.data import DataLoader, Dataset
 from services.detector.data import AugmentConfig, VOCDataset, photometric
 from services.detector.train_args import add_arguments  # noqa: F401  (the options live without torch)
 from services.detector.inference import PAD, CheckpointError, float_state, load_checkpoint, save_checkpoint
-from services.detector.models import MEAN, STD, ModelConfig, build_model
+from services.detector.models import MEAN, STD, ModelConfig, build_model, config_from_dict
 
 
 @dataclass
@@ -80,11 +80,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "TrainConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown train config keys {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**data)
+        return config_from_dict(cls, data, "train")
 
 
 def load_config(path: Path | None) -> tuple[ModelConfig, TrainConfig]:

@@ -25,7 +25,7 @@ import os
 import signal
 import sys
 import threading
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 from pydantic import Field, field_validator, model_validator
 
@@ -256,57 +256,33 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
                         "a missing router turns the bus off until one starts)")
 
 
+# How each command-line option becomes a TREPANG_SIMULATOR_* setting: (argument, setting,
+# value). Flags that turn a default off write "false"; absent options write nothing, so the
+# environment or the config file still decide.
+_ARG_SETTINGS: tuple[tuple[str, str, Callable[[Any], str]], ...] = (
+    ("seed", "SEED", str), ("speedup", "SPEEDUP", str), ("mavlink", "MAVLINK", json.dumps),
+    ("no_camera", "CAMERA", lambda _: "false"), ("camera_hz", "CAMERA_HZ", str),
+    ("down_camera", "DOWN_CAMERA", lambda _: "true"), ("frame", "FRAME", str),
+    ("no_currents", "CURRENTS", lambda _: "false"), ("pushes", "PUSHES", lambda _: "true"),
+    ("start_near", "START_NEAR", str), ("start_altitude", "START_ALTITUDE_M", str),
+    ("start_depth", "START_DEPTH_M", str), ("seabed_depth", "SEABED_DEPTH_M", str),
+    ("cage_size", "CAGE_SIZE_M", str), ("push_rate", "PUSH_RATE_PER_MIN", str),
+    ("no_dvl", "DVL", lambda _: "false"), ("no_boot_banner", "BOOT_BANNER", lambda _: ""),
+    ("boot_critical", "BOOT_CRITICAL_S", str), ("origin_delay", "ORIGIN_DELAY_S", str),
+    ("prearm_failure", "PREARM_FAILURE", str), ("lockstep", "LOCKSTEP", lambda _: "true"),
+    ("lockstep_lead", "LOCKSTEP_LEAD_S", str), ("lockstep_timeout", "LOCKSTEP_TIMEOUT_S", str),
+    ("refuse_mode", "REFUSE_MODES", json.dumps),
+)
+
+
 def env_from_args(args: argparse.Namespace) -> dict[str, str]:
+    """The simulator's settings that the command line sets, as environment variables."""
     env: dict[str, str] = {}
-    prefix = "TREPANG_SIMULATOR_"
-    if args.seed is not None:
-        env[prefix + "SEED"] = str(args.seed)
-    if args.speedup is not None:
-        env[prefix + "SPEEDUP"] = str(args.speedup)
-    if args.mavlink:
-        env[prefix + "MAVLINK"] = json.dumps(args.mavlink)
-    if args.no_camera:
-        env[prefix + "CAMERA"] = "false"
-    if args.camera_hz is not None:
-        env[prefix + "CAMERA_HZ"] = str(args.camera_hz)
-    if args.down_camera:
-        env[prefix + "DOWN_CAMERA"] = "true"
-    if args.frame:
-        env[prefix + "FRAME"] = args.frame
-    if args.no_currents:
-        env[prefix + "CURRENTS"] = "false"
-    if args.pushes:
-        env[prefix + "PUSHES"] = "true"
-    if args.start_near:
-        env[prefix + "START_NEAR"] = args.start_near
-    if args.start_altitude is not None:
-        env[prefix + "START_ALTITUDE_M"] = str(args.start_altitude)
-    if args.start_depth is not None:
-        env[prefix + "START_DEPTH_M"] = str(args.start_depth)
-    if args.seabed_depth is not None:
-        env[prefix + "SEABED_DEPTH_M"] = str(args.seabed_depth)
-    if args.cage_size is not None:
-        env[prefix + "CAGE_SIZE_M"] = str(args.cage_size)
-    if args.push_rate is not None:
-        env[prefix + "PUSH_RATE_PER_MIN"] = str(args.push_rate)
-    if args.no_dvl:
-        env[prefix + "DVL"] = "false"
-    if args.no_boot_banner:
-        env[prefix + "BOOT_BANNER"] = ""
-    if args.boot_critical is not None:
-        env[prefix + "BOOT_CRITICAL_S"] = str(args.boot_critical)
-    if args.origin_delay is not None:
-        env[prefix + "ORIGIN_DELAY_S"] = str(args.origin_delay)
-    if args.prearm_failure is not None:
-        env[prefix + "PREARM_FAILURE"] = args.prearm_failure
-    if args.lockstep:
-        env[prefix + "LOCKSTEP"] = "true"
-    if args.lockstep_lead is not None:
-        env[prefix + "LOCKSTEP_LEAD_S"] = str(args.lockstep_lead)
-    if args.lockstep_timeout is not None:
-        env[prefix + "LOCKSTEP_TIMEOUT_S"] = str(args.lockstep_timeout)
-    if args.refuse_mode:
-        env[prefix + "REFUSE_MODES"] = json.dumps(args.refuse_mode)
+    for arg, setting, text in _ARG_SETTINGS:
+        value = getattr(args, arg)
+        if value is None or value is False or value == [] or value == "":
+            continue   # not given: bool flags default False, value options None
+        env["TREPANG_SIMULATOR_" + setting] = text(value)
     return env
 
 

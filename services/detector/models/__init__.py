@@ -28,6 +28,16 @@ MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
 
 
+def config_from_dict(cls, data: dict, what: str):
+    """A config dataclass from a dict, refusing keys it does not have (a typo in a TOML file
+    must fail, not be ignored)."""
+    known = {f.name for f in fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise ValueError(f"unknown {what} config keys {sorted(unknown)}; known: {sorted(known)}")
+    return cls(**data)
+
+
 @dataclass
 class ModelConfig:
     arch: str = "centernet"
@@ -47,11 +57,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "ModelConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown model config keys {sorted(unknown)}; known: {sorted(known)}")
-        cfg = cls(**data)
+        cfg = config_from_dict(cls, data, "model")
         if cfg.arch not in ARCHS:
             raise ValueError(f"unknown arch {cfg.arch!r}; choose one of {ARCHS}")
         if not cfg.classes:
