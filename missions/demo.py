@@ -9,8 +9,9 @@ model, the fuzzy servo with the shipped rule set, the recorder):
 
 1. start the router and the services;
 2. arm (``POST /api/v1/arm``);
-3. hybrid mode at 2.0 m (``PUT /api/v1/mode``): the gateway brings the vehicle
-   to depth and holds it (ArduSub ALT_HOLD) and holds the heading;
+3. hybrid mode 3.5 m above the seabed (the depth from the DVL's altitude, 2.0 m without
+   one; ``PUT /api/v1/mode``): the gateway brings the vehicle to depth and holds it
+   (ArduSub ALT_HOLD) and holds the heading;
 4. forward 5 m on pilot commands (``PUT /api/v1/pilot`` at 10 Hz). The vehicle,
    like paper 002's, has no horizontal position sensor: the mission drives for
    the time the distance takes at the cruise speed, as a pilot would;
@@ -70,7 +71,13 @@ STACK_ENV = {
 MIN_CAPTURES = 3
 CAPTURE_TIMEOUT_S = 240.0  # measured 62-132 s for three captures on 2 cores
 
-TARGET_DEPTH_M = 2.0
+# The hybrid leg cruises CRUISE_ALTITUDE_M above the seabed, as a pilot surveys a net cage (and
+# as `trepang servo eval --start-altitude 3.5` starts its episodes), at the depth that the DVL's
+# altitude gives when the leg starts; the scene's seabed lies 4-8 m deep by seed. Without an
+# altitude (no DVL) the leg holds FALLBACK_DEPTH_M. Never shallower than MIN_CRUISE_DEPTH_M.
+CRUISE_ALTITUDE_M = 3.5
+FALLBACK_DEPTH_M = 2.0
+MIN_CRUISE_DEPTH_M = 1.0
 DISTANCE_M = 5.0
 TURN_DEG = 90.0
 # Steady forward speed of the simulated BlueROV2 at CRUISE_SURGE in hybrid mode,
@@ -224,9 +231,25 @@ def phase_arm(m: Mission) -> str:
     return f"armed ({reply['result']})"
 
 
+def cruise_depth(m: Mission, wait_s: float = 8.0) -> tuple[float, str]:
+    """The hybrid leg's depth: CRUISE_ALTITUDE_M above the seabed that the telemetry's altitude
+    shows (waiting up to ``wait_s`` simulated seconds for one: the autopilot reports none until
+    its origin is set), else FALLBACK_DEPTH_M."""
+    deadline = m.sim_now() + wait_s
+    while m.sim_now() < deadline:
+        t = m.tele()
+        if t.altitude_m is not None and t.altitude_m > 0.3 and t.depth_m is not None:
+            seabed = t.depth_m + t.altitude_m
+            return max(MIN_CRUISE_DEPTH_M, seabed - CRUISE_ALTITUDE_M), f"seabed at {seabed:.1f} m"
+        m.pause(0.2)
+    return FALLBACK_DEPTH_M, "no altitude reported"
+
+
 def phase_hybrid(m: Mission) -> str:
     heading = m.tele().heading_deg
-    m.ok("PUT", "mode", {"mode": "hybrid", "depth_m": TARGET_DEPTH_M, "heading_deg": round(heading, 1) % 360.0})
+    target, why = cruise_depth(m)
+    m.results["cruise_depth_m"] = target
+    m.ok("PUT", "mode", {"mode": "hybrid", "depth_m": round(target, 2), "heading_deg": round(heading, 1) % 360.0})
     m.results["heading_start_deg"] = heading
     wait_for(m, lambda: m.tele().mode == "hybrid", 3.0, "the gateway to follow the mode to hybrid")
     deadline = m.sim_now() + 30.0
@@ -237,14 +260,14 @@ def phase_hybrid(m: Mission) -> str:
         t = m.tele()
         if t.mode != "hybrid":
             raise PhaseFailed(f"the gateway left hybrid mode: mode {t.mode}, failsafe {t.failsafe!r}")
-        if t.depth_m is not None and abs(t.depth_m - TARGET_DEPTH_M) <= 0.1:
+        if t.depth_m is not None and abs(t.depth_m - target) <= 0.1:
             settled_since = settled_since or m.sim_now()
             if m.sim_now() - settled_since >= 1.5:
-                return f"holding {t.depth_m:.2f} m (setpoint {TARGET_DEPTH_M:.1f} m) in {t.ardusub_mode}"
+                return f"holding {t.depth_m:.2f} m (setpoint {target:.2f} m, {why}) in {t.ardusub_mode}"
         else:
             settled_since = None
         m.pause(PILOT_PERIOD_S)
-    raise PhaseFailed(f"did not reach {TARGET_DEPTH_M} m in 30 s (depth {m.tele().depth_m})")
+    raise PhaseFailed(f"did not reach {target:.2f} m in 30 s (depth {m.tele().depth_m})")
 
 
 def phase_forward(m: Mission) -> str:
@@ -261,7 +284,7 @@ def phase_forward(m: Mission) -> str:
         if t.mode != "hybrid":
             raise PhaseFailed(f"the gateway left hybrid mode while driving: {t.mode}, failsafe {t.failsafe!r}")
         if m.sim_now() - began > 2.0:  # past the acceleration
-            depth_errors.append(abs(t.depth_m - TARGET_DEPTH_M))
+            depth_errors.append(abs(t.depth_m - m.results["cruise_depth_m"]))
             heading_errors.append(abs(heading_error(target_heading, t.heading_deg)))
         if m.sim_now() - last_report >= 2.0:
             last_report = m.sim_now()
@@ -334,7 +357,7 @@ Phase = tuple[str, Callable[[Mission], str]]
 PHASES: list[Phase] = [
     ("stack", phase_stack),
     ("arm", phase_arm),
-    ("hybrid 2.0 m", phase_hybrid),
+    ("hybrid", phase_hybrid),
     ("forward 5 m", phase_forward),
     ("turn 90 deg", phase_turn),
     ("record", phase_record),

@@ -26,7 +26,7 @@ def test_demo_mission_succeeds(tmp_path):
     assert "result: SUCCESS" in out
     assert "[demo] scene seed 0" in out and f"{'scene seed':<28}0" in out   # at the start and in the summary
     assert "time (simulated, s)" in out
-    for phase in ("arm: armed", "hybrid 2.0 m: holding", "forward 5 m: travelled", "turn 90 deg: heading",
+    for phase in ("arm: armed", "hybrid: holding", "forward 5 m: travelled", "turn 90 deg: heading",
                   "record: recording", "autonomous capture: captured 3", "disarm: disarmed"):
         assert phase in out, phase
     recording = next(Path(tmp_path).glob("demo-*/demo.mcap"))
