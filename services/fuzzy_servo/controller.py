@@ -123,7 +123,7 @@ class ServoConfig:
     depth_band_m: float = 0.15        # depth error that gives full heave authority
     depth_tolerance_m: float = 0.1    # |e_d| below this counts as at capture depth
     seabed_min_samples: int = 8
-    # Touchdown: heave demanded at or below contact_heave (sent as -0.26 by the output stage,
+    # Touchdown: heave demanded at or below contact_heave (sent as -0.23 by the output stage,
     # sticks.py) for contact_s while the depth changes less than contact_depth_change_m means the
     # hull rests on the seabed; the floor is then hull_bottom_below_center_m below the depth
     # sensor (BlueROV2 Heavy frame: 0.254 m high). See SeabedEstimator.touch. The threshold is
@@ -131,13 +131,14 @@ class ServoConfig:
     # the DVL's floor (frozen within 0.3 m of the sand, where it loses lock) lies deeper than the
     # sand, and a -0.17 demand held the hull pressed on the sand for 70 s in a stack demo:
     # ALT_HOLD's target depth runs on down, the thrust saturates and the friction stops a full
-    # surge. A free hull sinks 8 cm in 1.5 s at -0.08 (0.03 at -0.03), 4x contact_depth_change_m.
+    # surge. A free hull sinks 6.5 cm in contact_s at -0.05 (the simulated ArduSub: 4.5 cm in
+    # 1.5 s, 2 cm at -0.03), three times contact_depth_change_m.
     hull_bottom_below_center_m: float = 0.127
     # The DVL's transducer under the frame (its altitude is from there): BlueROV2 DVL mount.
     altitude_sensor_below_center_m: float = 0.127
     measure_max_rate_mps: float = 0.15   # the DVL's floor is taken only while the depth changes slower
-    contact_heave: float = -0.08
-    contact_s: float = 1.5
+    contact_heave: float = -0.05
+    contact_s: float = 2.0
     contact_depth_change_m: float = 0.02
     absorb_speed_mps: float = 0.171   # steady speed at absorb_surge (measured on the simulator)
     absorb_lag_s: float = 0.5

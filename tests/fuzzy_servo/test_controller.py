@@ -387,3 +387,24 @@ def test_a_touchdown_bounds_a_measured_floor_that_is_too_deep():
     assert seabed.estimate(8) == 7.51
     seabed.measure(7.40)                  # a shallower measured floor still stands
     assert seabed.estimate(8) == 7.40
+
+
+def test_a_hull_pressed_on_the_sand_by_the_approachs_small_corrections_finds_the_floor():
+    """Over sand that rises towards the target the DVL's last floor (it loses lock within 0.3 m
+    of the sand) lies deeper than the sand: eq. 8 then asks for a few centimetres more depth,
+    a small downward demand that ALT_HOLD turns into a saturated push and friction into a
+    stop. A hull that does not sink under such a demand rests on the seabed: the floor is
+    measured there and the push ends."""
+    c = controller()
+    c.seabed.measure(6.60)                           # 0.2 m below the sand under the hull
+    resting = VehicleView(6.27, 90.0, 0.0)            # the hull's bottom at 6.40 m: on the sand
+    clock = Clock(c)
+    heaves = []
+    for _ in range(30):                              # 3 s of frames, the target ahead
+        out = clock.frame([box(325, 60, size=24)], vehicle=resting)
+        heaves.append(c._commanded_heave)
+    assert out.phase == "approach"
+    assert min(heaves[:10]) < c.config.contact_heave < 0.0 and max(heaves[:10]) > -0.24   # small pushes
+    assert c.touchdowns == 1
+    assert c.seabed.estimate(8) == pytest.approx(6.27 + c.config.hull_bottom_below_center_m)
+    assert heaves[-1] >= 0.0                          # no longer pushing into the sand
