@@ -12,9 +12,10 @@ model, the fuzzy servo with the shipped rule set, the recorder):
 3. hybrid mode 3.5 m above the seabed (the depth from the DVL's altitude, 2.0 m without
    one; ``PUT /api/v1/mode``): the gateway brings the vehicle to depth and holds it
    (ArduSub ALT_HOLD) and holds the heading;
-4. forward 5 m on pilot commands (``PUT /api/v1/pilot`` at 10 Hz). The vehicle,
-   like paper 002's, has no horizontal position sensor: the mission drives for
-   the time the distance takes at the cruise speed, as a pilot would;
+4. forward 5 m on pilot commands (``PUT /api/v1/pilot`` at 10 Hz), until the
+   vehicle's DVL position estimate says 5 m, as a pilot with a DVL reads it; a
+   vehicle without one (paper 002's, ``--no-dvl``) drives for the time the
+   distance takes at the cruise speed;
 5. turn 90 degrees right on the pilot's yaw stick, using the compass heading in
    the telemetry; the gateway holds the new heading once the stick is released;
 6. start recording every topic (``POST /api/v1/recording/start``);
@@ -84,6 +85,7 @@ TURN_DEG = 90.0
 # measured on the simulator (see docs/vehicle_gateway.md); the mission dead-reckons with it.
 CRUISE_SURGE = 0.8
 CRUISE_SPEED_MPS = 0.46
+COAST_M = 0.3       # how far the vehicle coasts after the sticks are centred at cruise speed
 DEPTH_TOLERANCE_M = 0.25
 HEADING_TOLERANCE_DEG = 8.0
 DISTANCE_TOLERANCE_M = 1.0
@@ -270,14 +272,33 @@ def phase_hybrid(m: Mission) -> str:
     raise PhaseFailed(f"did not reach {target:.2f} m in 30 s (depth {m.tele().depth_m})")
 
 
+def estimated_position(t) -> tuple[float, float] | None:
+    """The vehicle's own horizontal position estimate (DVL dead reckoning), when it trusts one."""
+    p = t.position
+    return None if p is None or not p.valid or p.age_s > 1.0 else (p.north_m, p.east_m)
+
+
+def leg_done(m: Mission, began: float, start_estimate: tuple[float, float] | None) -> bool:
+    """With a position estimate the leg ends when it says DISTANCE_M less the coast after the
+    sticks are released, as a pilot with a DVL reads it; without one after the time the
+    distance takes at the cruise speed (paper 002's vehicle has no position sensor), which a
+    current along the track lengthens or shortens."""
+    now = estimated_position(m.tele()) if start_estimate is not None else None
+    if now is not None:
+        return math.dist(start_estimate, now) >= DISTANCE_M - COAST_M
+    return m.sim_now() - began >= DISTANCE_M / CRUISE_SPEED_MPS
+
+
 def phase_forward(m: Mission) -> str:
     start = m.position()
-    drive_s = DISTANCE_M / CRUISE_SPEED_MPS
+    start_estimate = estimated_position(m.tele())
     depth_errors, heading_errors = [], []
     target_heading = m.tele().heading_setpoint_deg or m.results["heading_start_deg"]
     began = m.sim_now()
     last_report = began
-    while m.sim_now() - began < drive_s:
+    while not leg_done(m, began, start_estimate):
+        if m.sim_now() - began > 3.0 * DISTANCE_M / CRUISE_SPEED_MPS:
+            raise PhaseFailed(f"the {DISTANCE_M:.0f} m leg took over three times its time at cruise speed")
         m.check_time()
         m.pilot(surge=CRUISE_SURGE)
         t = m.tele()
@@ -298,9 +319,10 @@ def phase_forward(m: Mission) -> str:
     m.results["distance_m"] = distance
     m.results["depth_error_max_m"] = max(depth_errors) if depth_errors else None
     m.results["heading_error_max_drive_deg"] = max(heading_errors) if heading_errors else None
+    by = "by the DVL's estimate" if start_estimate is not None else "by time at cruise speed"
     if distance is None:
-        return "drove forward (no simulator truth to report the distance)"
-    return f"travelled {distance:.2f} m (truth) for a {DISTANCE_M:.1f} m leg"
+        return f"drove forward {by} (no simulator truth to report the distance)"
+    return f"travelled {distance:.2f} m (truth) for a {DISTANCE_M:.1f} m leg, ended {by}"
 
 
 def phase_turn(m: Mission) -> str:
