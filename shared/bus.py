@@ -17,7 +17,10 @@ What it gives a service:
   against its :class:`~shared.registry.ServiceSpec`. An undeclared one is logged
   as an error once and counted (:meth:`Bus.undeclared`); with
   ``TREPANG_DATAFLOW_STRICT=1`` it raises :class:`UndeclaredTopic` instead.
-* The router: :class:`RouterSession`, a Zenoh session in router mode.
+* The router: :class:`RouterSession`, a Zenoh session in router mode; with
+  :class:`RouterSecurity` it authenticates every session (user and password), applies
+  an access-control list (:mod:`shared.acl`) and listens on TLS. A client's
+  credentials and the CA it trusts come from :class:`~shared.settings.BusSettings`.
 * Request/reply on ``query`` topics (arming, crop detection).
 * Health: one liveliness token per service instance, and :meth:`Bus.alive`.
 
@@ -38,7 +41,8 @@ import threading
 import time
 import uuid
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Generic, Iterable, Literal, TypeVar
 
 import zenoh
@@ -92,25 +96,86 @@ def zenoh_config(settings: BusSettings, keep_dialling: bool = False) -> zenoh.Co
     if mode == "peer":
         # Peers learn of each other through the router's gossip, never by multicast.
         config.insert_json5("scouting/gossip/enabled", "true")
+    if settings.user is not None:
+        _insert_credentials(config, settings.user, settings.password())
+    if settings.tls_ca is not None:
+        _insert_tls(config, ca=settings.tls_ca)
     return config
 
 
-def router_config(listen: Iterable[str], connect: Iterable[str] = ()) -> zenoh.Config:
+def _insert_credentials(config: zenoh.Config, user: str, password: str | None) -> None:
+    """The user name and password this session presents to the router it connects to."""
+    config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+    config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+
+
+def _insert_tls(config: zenoh.Config, ca: Path | None = None, cert: Path | None = None,
+                key: Path | None = None) -> None:
+    """TLS: the CA that verifies the other side's certificate, and this side's own (a listener)."""
+    for name, path in (("root_ca_certificate", ca), ("listen_certificate", cert), ("listen_private_key", key)):
+        if path is not None:
+            config.insert_json5(f"transport/link/tls/{name}", json.dumps(str(path)))
+
+
+@dataclass(frozen=True)
+class RouterSecurity:
+    """What locks a router down (``trepang router --acl/--users/--tls-*``); empty: an open bus.
+
+    ``acl`` is the ``access_control`` object as JSON5 text (:mod:`shared.acl`);
+    ``users_file`` the ``user:password`` dictionary every session must match; ``user`` and
+    ``password`` what this router presents to the routers it connects to; ``tls_cert`` and
+    ``tls_key`` its certificate on ``tls/`` listeners, ``tls_ca`` the CA that verifies the
+    routers it connects to over ``tls/``."""
+
+    acl: str | None = None
+    users_file: Path | None = None
+    user: str | None = None
+    password: str | None = field(default=None, repr=False)
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    tls_ca: Path | None = None
+
+
+def router_config(listen: Iterable[str], connect: Iterable[str] = (),
+                  security: RouterSecurity | None = None) -> zenoh.Config:
     """Configuration of a Zenoh session in router mode (Trepang's own zenohd)."""
     config = zenoh.Config()
     config.insert_json5("mode", '"router"')
     config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     config.insert_json5("scouting/multicast/enabled", "false")
+    security = security or RouterSecurity()
+    if security.users_file is not None:
+        config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(security.users_file)))
+    if security.user is not None:
+        _insert_credentials(config, security.user, security.password)
+    _insert_tls(config, security.tls_ca, security.tls_cert, security.tls_key)
+    if security.acl is not None:
+        config.insert_json5("access_control", security.acl)
     return config
+
+
+def enable_zenoh_log(directives: str) -> None:
+    """Zenoh's own log to stderr, by ``RUST_LOG``-style directives (the router's
+    ``--log-denials``: its access-control decisions). Off unless called: Zenoh's debug
+    log prints the whole configuration, credentials included."""
+    zenoh.init_log_from_env_or(directives)
 
 
 class RouterSession:
     """A Zenoh session in router mode (what ``trepang router`` runs); :meth:`close` ends it."""
 
-    def __init__(self, listen: Iterable[str], connect: Iterable[str] = ()) -> None:
-        self._session = zenoh.open(router_config(listen, connect))
+    def __init__(self, listen: Iterable[str], connect: Iterable[str] = (),
+                 security: RouterSecurity | None = None) -> None:
+        try:
+            self._session = zenoh.open(router_config(listen, connect, security))
+        except Exception as exc:
+            raise BusError(f"cannot start the Zenoh router on {', '.join(listen)}: {exc}") from exc
         self.id = str(self._session.zid())
+
+    def linked_routers(self) -> int:
+        """How many other routers this one is linked to now."""
+        return len(list(self._session.info.routers_zid()))
 
     def close(self) -> None:
         self._session.close()
@@ -394,12 +459,13 @@ class Bus:
         return self._dataflow
 
     def undeclared(self) -> dict[str, int]:
-        """Uses of topics the ServiceSpec does not declare, e.g. ``{"publish sim/contact": 1}``."""
+        """Uses the ServiceSpec does not declare, e.g. ``{"publish sim/contact": 1}``."""
         with self._lock:
             return dict(self._undeclared)
 
     def _hold_to_declaration(self, use: str, topic: str) -> None:
-        """Check one use (publish, subscribe, serve, call) of ``topic`` against the spec."""
+        """Check one use (publish, subscribe, serve, call) of ``topic`` (or the health of the
+        service ``topic`` names) against the spec."""
         spec = self._dataflow
         if spec is None:
             return
@@ -408,6 +474,7 @@ class Bus:
             "subscribe": (spec.input(topic) is not None, "inputs"),
             "serve": (topic in spec.serves, "serves"),
             "call": (topic in spec.calls, "calls"),
+            "watch the health of": (spec.watches_health_of(topic), "watches"),
         }[use]
         if declared:
             return
@@ -686,6 +753,7 @@ class Bus:
 
     def alive(self, service: str = "*", timeout_s: float = 1.0) -> list[Alive]:
         """Service instances whose liveliness token is present now."""
+        self._hold_to_declaration("watch the health of", service)
         found: dict[str, Alive] = {}
         for reply in self.session.liveliness().get(t.health_key(self.vehicle, service), timeout=timeout_s):
             if reply.ok is None:
@@ -699,6 +767,7 @@ class Bus:
     def watch_health(self, callback: Callable[[Alive, bool], None], service: str = "*") -> Any:
         """``callback(alive, appeared)`` for every token that appears or disappears
         (including the ones already present when called)."""
+        self._hold_to_declaration("watch the health of", service)
 
         def on_sample(sample: Any) -> None:
             key = str(sample.key_expr)
@@ -730,8 +799,12 @@ def open_bus(settings: BusSettings | None = None, vehicle: str = "rov1", service
     try:
         session = zenoh.open(zenoh_config(settings, keep_dialling))
     except Exception as exc:
+        refused = (f" Or the router refused bus user {settings.user!r}: check TREPANG_BUS__USER and the password "
+                   "in TREPANG_BUS__PASSWORD_FILE against the router's --users file." if settings.user else
+                   " A router started with --users refuses a session without TREPANG_BUS__USER.")
         raise BusError(f"cannot open the Zenoh session ({settings.mode} to {settings.connect}): {exc}. "
-                       "Is the router running? (`trepang up` starts one, or run `trepang router`)") from exc
+                       "Is the router running? (`trepang up` starts one, or run `trepang router`)"
+                       + refused) from exc
     return Bus(session, settings, vehicle, service, instance, dataflow, strict)
 
 

@@ -104,6 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["router"]:
+        # The router parses its own options (and its `acl` subcommand): argparse's REMAINDER
+        # would not pass on `trepang router --listen ...`, whose first word is an option.
+        from shared import router
+
+        return router.main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

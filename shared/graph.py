@@ -11,7 +11,8 @@ a running bus.
   query topic as a stream (or a stream as a query);
 * a consumed topic has no producer (an input marked ``optional`` is only noted),
   or a called query has no server;
-* a declaration and the code disagree. The code of a service is its
+* a declaration and the code disagree (health reads included: ``bus.alive`` or
+  ``bus.watch_health`` in the code, and ``watches`` in the spec, go together). The code of a service is its
   ``service.py`` (``ServiceSpec.module``) and the modules of its own package
   that it imports, transitively. Every topic declared in ``outputs``,
   ``serves``, ``calls`` or ``inputs`` must be referred to there
@@ -76,6 +77,7 @@ class CodeUse:
     files: list[Path]
     topics: dict[str, str]      # topic name -> first "file:line" that refers to it
     raw: str | None             # "file:line" of a subscribe_raw call, or None
+    watch: str | None = None    # "file:line" of a bus.alive / bus.watch_health call, or None
 
 
 def _module_file(module: str, root: Path) -> Path | None:
@@ -118,6 +120,16 @@ def _topic_aliases(tree: ast.AST) -> tuple[set[str], dict[str, str]]:
     return modules, members
 
 
+def _is_health_read(node: ast.AST) -> bool:
+    """``bus.alive(...)``, ``self.bus.watch_health(...)``: a read of health tokens."""
+    if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+            and node.func.attr in ("alive", "watch_health")):
+        return False
+    owner = node.func.value
+    return (isinstance(owner, ast.Name) and owner.id == "bus") or (
+        isinstance(owner, ast.Attribute) and owner.attr == "bus")
+
+
 def scan_service_code(spec: ServiceSpec, root: Path = REPO) -> CodeUse | None:
     """The topics the service's code refers to (None if its module is not found)."""
     start = _module_file(spec.module, root)
@@ -146,6 +158,8 @@ def scan_service_code(spec: ServiceSpec, root: Path = REPO) -> CodeUse | None:
             elif (use.raw is None and isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
                   and node.func.attr == "subscribe_raw"):
                 use.raw = f"{where}:{node.lineno}"
+            elif use.watch is None and _is_health_read(node):
+                use.watch = f"{where}:{node.lineno}"
             if constant in constants:
                 use.topics.setdefault(constants[constant], f"{where}:{node.lineno}")
     return use
@@ -197,6 +211,10 @@ def _check_code(spec: ServiceSpec, root: Path) -> list[Problem]:
         if name not in declared and name not in RUNTIME_OUTPUTS:
             problems.append(Problem("error", f"{spec.name}: {where} uses topic {name!r}, which its ServiceSpec "
                                              "does not declare"))
+    if bool(spec.watches) != (use.watch is not None):
+        problems.append(Problem("error", f"{spec.name}: " + (
+            f"{use.watch} reads health tokens without declaring watches=(...)" if use.watch else
+            f"declares watches={spec.watches!r} but never calls bus.alive or bus.watch_health")))
     if (EVERY_TOPIC in declared) != (use.raw is not None):
         problems.append(Problem("error", f"{spec.name}: " + (
             f"{use.raw} subscribes raw to every topic without declaring Input({EVERY_TOPIC!r})" if use.raw else
@@ -393,6 +411,11 @@ def _installed() -> tuple[list[ServiceSpec], list[ExternalSource]]:
 
 def main(args: argparse.Namespace) -> int:
     specs, sources = _installed()
+    if args.acl:
+        from shared import acl
+
+        print(acl.render(acl.generate(specs)), end="")
+        return 0
     if args.check:
         problems = check(specs, sources)
         for problem in problems:
@@ -423,6 +446,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                              "published, or code and declarations disagree; writes nothing")
     parser.add_argument("--out", default="dataflow.svg", help="the picture to write (.svg or .png; default %(default)s)")
     parser.add_argument("--no-picture", action="store_true", help="print the text only")
+    parser.add_argument("--acl", action="store_true",
+                        help="print the bus access control `trepang router --acl auto` generates from these "
+                             "declarations (JSON5; the same as `trepang router acl --print`)")
     parser.add_argument("--docs", action="store_true",
                         help=f"regenerate {PICTURE} and the README's dataflow block in the checkout")
     parser.set_defaults(func=main)

@@ -25,6 +25,11 @@ gateway connects there and the simulator is not started) are checked when they a
 (:mod:`shared.cli_options`), so a wrong one stops ``trepang up`` with exit status 2, naming
 the option, before any process starts.
 
+Locked down (``secure=DIR``, ``trepang up --secure DIR``): the launcher makes a password
+for each service it starts in DIR (kept across runs), starts the router with ``--acl auto
+--users DIR/users.txt`` and gives each child its own user (the service's name) and password
+file: the bus as compose runs it, on loopback (docs/bus.md).
+
 Supervision: each service's :class:`~shared.registry.RestartPolicy` (backoff
 doubling from 0.5 s to 10 s, reset after 30 s of stable running). Children get
 PR_SET_PDEATHSIG so they die with the launcher even if it is killed with -9;
@@ -44,6 +49,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import IO, Iterable
 
 import psutil
@@ -100,6 +106,7 @@ class Child:
     backoff: float = 0.0
     last_exit: int | None = None
     ps: psutil.Process | None = field(default=None, repr=False)
+    env: dict[str, str] = field(default_factory=dict)   # this child's own additions (its bus user)
 
     @property
     def pid(self) -> int | None:
@@ -110,7 +117,8 @@ class Launcher:
     def __init__(self, specs: Iterable[ServiceSpec], router_endpoint: str | None = None,
                  start_router: bool = True, env: dict[str, str] | None = None,
                  output: IO[str] | None = None, vehicle: str = "rov1", quiet: bool = False,
-                 speedup: float | None = None, lockstep: bool | None = None) -> None:
+                 speedup: float | None = None, lockstep: bool | None = None, secure: Path | None = None,
+                 router_args: Iterable[str] = ()) -> None:
         self.router_endpoint = router_endpoint or f"tcp/127.0.0.1:{7447}"
         self.start_router = start_router
         self.vehicle = vehicle
@@ -129,14 +137,29 @@ class Launcher:
         self.env.update(lockstep_env([s.name for s in specs], lockstep, self.env))
         self.env.update(env or {})
         self.children: list[Child] = []
+        self.credentials = None
+        if secure is not None:
+            from shared.acl import make_credentials   # not for `trepang --help`: it imports pydantic
+
+            # every installed service, so that one started by hand later finds its password too
+            self.credentials = make_credentials(secure, list(dict.fromkeys([*discover(), *(s.name for s in specs)])))
+        router_args = list(router_args)
+        if self.credentials is not None:
+            router_args += ["--acl", "auto", "--users", str(self.credentials.users_file)]
         if start_router:
             self.children.append(Child(ROUTER_SPEC, [sys.executable, "-m", ROUTER_SPEC.module,
-                                                     "--listen", self.router_endpoint]))
+                                                     "--listen", self.router_endpoint, *router_args]))
         for spec in specs:
-            self.children.append(Child(spec, [sys.executable, "-m", spec.module, *spec.args]))
+            self.children.append(Child(spec, [sys.executable, "-m", spec.module, *spec.args],
+                                       env=self._bus_user_env(spec.name)))
         self._stopping = threading.Event()
         self._lock = threading.Lock()
         self._supervisor: threading.Thread | None = None
+
+    def _bus_user_env(self, name: str) -> dict[str, str]:
+        if self.credentials is None:
+            return {}
+        return {"TREPANG_BUS__USER": name, "TREPANG_BUS__PASSWORD_FILE": str(self.credentials.password_file(name))}
 
     # ------------------------------------------------------------------ output
     def say(self, text: str) -> None:
@@ -157,7 +180,7 @@ class Launcher:
 
     # ------------------------------------------------------------------ processes
     def _spawn(self, child: Child) -> None:
-        child.process = subprocess.Popen(child.argv, env=self.env, stdout=subprocess.PIPE,
+        child.process = subprocess.Popen(child.argv, env={**self.env, **child.env}, stdout=subprocess.PIPE,
                                          stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
         child.ps = psutil.Process(child.process.pid)
         try:
@@ -350,7 +373,8 @@ def up(args) -> int:
     port = free_port() if args.router_port == 0 else args.router_port
     endpoint = args.router or f"tcp/127.0.0.1:{port}"
     launcher = Launcher(chosen, endpoint, start_router=args.router is None, vehicle=vehicle,
-                        quiet=args.quiet, speedup=args.speedup, lockstep=args.lockstep, env=env)
+                        quiet=args.quiet, speedup=args.speedup, lockstep=args.lockstep, env=env,
+                        secure=args.secure)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -391,4 +415,7 @@ def add_parser(sub) -> None:
     parser.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
                         help="hold the simulated world to the detector's pace (default: on when both the "
                              "simulator and a detector are started; --no-lockstep: off)")
+    parser.add_argument("--secure", type=Path, metavar="DIR",
+                        help="lock the bus down: a password per service in DIR (made if missing, kept), the router "
+                             "with --acl auto --users DIR/users.txt, each service logged in as its own user")
     parser.set_defaults(func=up, up_parser=parser)

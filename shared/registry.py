@@ -8,11 +8,13 @@ service is adding a folder; neither the launcher nor the CLI is edited.
 The restart and health policies are declared here, per service, not implied by
 the launcher (dora-rs style), and so is the dataflow: the topics a service reads
 (:class:`Input`: queue, drop policy, timeout, as a dora-rs node's ``inputs``), the
-topics it publishes, the queries it answers and the queries it asks. Topics are
+topics it publishes, the queries it answers, the queries it asks and whose health
+(liveliness tokens) it reads. Topics are
 named as in :mod:`shared.topics` (``Topic.name``: ``"camera/forward"``) so that
 this module and the ``__init__.py`` files stay free of pydantic; ``trepang graph
---check`` (:mod:`shared.graph`) resolves and checks the names, and the bus holds a
-running service to its declaration (:meth:`shared.bus.Bus.input`).
+--check`` (:mod:`shared.graph`) resolves and checks the names, the bus holds a
+running service to its declaration (:meth:`shared.bus.Bus.input`), and a locked-down
+router lets each service do exactly what it declares (:mod:`shared.acl`).
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ RUNTIME_OUTPUTS: tuple[str, ...] = ("log", "stats")
 
 # The input name of "every topic, as raw bytes" (the recorder's subscribe_raw).
 EVERY_TOPIC = "**"
+# The ``watches`` entry of "the health of every service".
+EVERY_SERVICE = "*"
 
 
 @dataclass(frozen=True)
@@ -126,6 +130,10 @@ class ServiceSpec:
     outputs: tuple[str, ...] = ()        # topics it publishes (log and stats are implied)
     serves: tuple[str, ...] = ()         # query topics it answers
     calls: tuple[str, ...] = ()          # query topics it asks
+    watches: tuple[str, ...] = ()        # services whose health (liveliness tokens) it reads; "*": all
+
+    def watches_health_of(self, service: str) -> bool:
+        return EVERY_SERVICE in self.watches or service in self.watches
 
     def input(self, topic: str) -> Input | None:
         """The declaration of input ``topic``, or None."""

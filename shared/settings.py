@@ -31,7 +31,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from pydantic import AliasChoices, BaseModel, ConfigDict, Field
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
@@ -54,6 +54,47 @@ class BusSettings(BaseModel):
     listen: list[str] = Field(default_factory=list, description="Zenoh endpoints to listen on (peer mode)")
     multicast_scouting: bool = Field(default=False, description="never on in tests or the local launcher")
     connect_timeout_s: float = Field(default=5.0, gt=0.0)
+    user: str | None = Field(default=None, description="user name this process authenticates with on a "
+                             "locked-down bus (a service's is its name: vehicle_gateway)")
+    password_file: Path | None = Field(default=None, description="file holding that user's password (a "
+                                       "secret, e.g. /run/secrets/bus_vehicle_gateway); read when the "
+                                       "session opens, never logged")
+    tls_ca: Path | None = Field(default=None, description="CA certificate that verifies the router on "
+                                "tls/HOST:PORT endpoints")
+
+    @model_validator(mode="after")
+    def _credentials_readable(self) -> "BusSettings":
+        # Said when the settings are read, naming the variable, not as a refused session later.
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("TREPANG_BUS__USER and TREPANG_BUS__PASSWORD_FILE go together: give both "
+                             "(the user name and the file of its password) or neither")
+        if self.password_file is not None:
+            self.password()
+        if self.tls_ca is not None and not os.access(self.tls_ca, os.R_OK):
+            raise ValueError(f"TREPANG_BUS__TLS_CA={self.tls_ca} cannot be read: give the CA certificate "
+                             "(PEM) that signed the router's")
+        return self
+
+    def password(self) -> str | None:
+        """The password in ``password_file``, or None without one. Kept out of every dump of
+        the settings: only the file's name is a setting."""
+        if self.password_file is None:
+            return None
+        return read_password_file(self.password_file, f"TREPANG_BUS__PASSWORD_FILE={self.password_file}",
+                                  f"bus user {self.user!r}")
+
+
+def read_password_file(path: Path, what: str, whose: str) -> str:
+    """The password a secret file holds (its first line, spaces stripped): a ValueError that
+    names ``what`` (the setting or option) when it cannot be read or is empty."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ValueError(f"{what} cannot be read ({exc.strerror}): it must hold the password of {whose}") from None
+    password = text.splitlines()[0].strip() if text.strip() else ""
+    if not password:
+        raise ValueError(f"{what} is empty: it must hold the password of {whose}")
+    return password
 
 
 def default_state_dir() -> Path:

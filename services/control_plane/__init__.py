@@ -14,4 +14,5 @@ SERVICE = ServiceSpec(
     ),
     outputs=("control/mode", "cmd/pilot"),
     calls=("vehicle/request", "recorder/control"),
+    watches=("*",),   # every service's health, for GET /status and the modes' preconditions
 )

@@ -20,4 +20,5 @@ SERVICE = ServiceSpec(
     ),
     outputs=("detector/detections",),
     serves=("detector/detect_crop",),
+    watches=("detector",),   # the other detector instances, to share frames between them
 )
