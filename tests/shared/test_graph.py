@@ -139,3 +139,27 @@ def test_bus_input_builds_the_declared_reader(make_bus):
     assert len(pilot) <= 3
     sender.publish(t.TELEMETRY, s.Telemetry(link=s.LinkState.up))
     assert wait_until(lambda: telemetry.fresh(), message="telemetry within its declared timeout").link == s.LinkState.up
+
+
+def test_health_reads_and_watches_go_together():
+    spec = discover()["control_plane"]
+    blind = ServiceSpec(spec.name, spec.module, spec.description, inputs=spec.inputs, outputs=spec.outputs,
+                        calls=spec.calls)
+    others = [v for k, v in discover().items() if k != spec.name]
+    assert any("reads health tokens without declaring watches" in m for m in errors(graph.check([*others, blind])))
+    gateway = discover()["vehicle_gateway"]
+    nosy = ServiceSpec(gateway.name, gateway.module, gateway.description, inputs=gateway.inputs,
+                       outputs=gateway.outputs, serves=gateway.serves, watches=("*",))
+    others = [v for k, v in discover().items() if k != gateway.name]
+    assert any("declares watches=('*',) but never calls bus.alive" in m for m in errors(graph.check([*others, nosy])))
+
+
+def test_a_health_read_the_spec_does_not_declare_is_held_at_run_time(make_bus):
+    spec = ServiceSpec("watcher", CONTROL_PLANE, "x", watches=("detector",))
+    bus = make_bus("watcher", dataflow=spec)
+    bus.alive("detector", timeout_s=0.1)
+    assert bus.undeclared() == {}
+    bus.alive(timeout_s=0.1)
+    assert bus.undeclared() == {"watch the health of *": 1}
+    with pytest.raises(UndeclaredTopic, match="watches"):
+        make_bus("watcher", dataflow=spec, strict=True).watch_health(lambda *_: None, service="recorder")
