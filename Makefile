@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 SEED ?= 0
 SPEEDUP ?= 1
 
-.PHONY: demo test bench bench-bus bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo clean
+.PHONY: demo test bench bench-bus bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo bench-tether clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,3 +49,6 @@ bench-crop: $(STAMP)
 
 bench-lockstep: $(STAMP)
 	@$(PY) bench/lockstep.py --lockstep both
+
+bench-tether: $(STAMP)   # needs root: two network namespaces joined by a veth pair
+	@$(PY) bench/tether.py
