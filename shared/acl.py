@@ -126,18 +126,15 @@ def service_rules(spec: ServiceSpec, vehicle: str = EVERY_VEHICLE) -> list[Rule]
     watched = tuple(_key(vehicle, f"health/{w}/*") for w in spec.watches)
     rules = [Rule(f"{name} publishes", "ingress", PUBLISH, outputs),
              Rule(f"{name} holds its health token", "ingress", TOKEN, (_key(vehicle, f"health/{name}/*"),))]
-    if inputs:
-        rules += [Rule(f"{name} subscribes", "ingress", SUBSCRIBE_IN, inputs),
-                  Rule(f"{name} receives", "egress", SUBSCRIBE_OUT, inputs)]
-    if serves:
-        rules += [Rule(f"{name} serves", "ingress", SERVE_IN, serves),
-                  Rule(f"{name} is asked", "egress", SERVE_OUT, serves)]
-    if calls:
-        rules += [Rule(f"{name} calls", "ingress", CALL_IN, calls),
-                  Rule(f"{name} is answered", "egress", CALL_OUT, calls)]
-    if watched:
-        rules += [Rule(f"{name} asks for health", "ingress", WATCH_IN, watched),
-                  Rule(f"{name} sees health", "egress", WATCH_OUT, watched)]
+    # each use: the keys, what the session sends (ingress) and what it is sent (egress)
+    for keys, sends, is_sent in (
+            (inputs, ("subscribes", SUBSCRIBE_IN), ("receives", SUBSCRIBE_OUT)),
+            (serves, ("serves", SERVE_IN), ("is asked", SERVE_OUT)),
+            (calls, ("calls", CALL_IN), ("is answered", CALL_OUT)),
+            (watched, ("asks for health", WATCH_IN), ("sees health", WATCH_OUT))):
+        if keys:
+            rules += [Rule(f"{name} {sends[0]}", "ingress", sends[1], keys),
+                      Rule(f"{name} {is_sent[0]}", "egress", is_sent[1], keys)]
     return rules
 
 

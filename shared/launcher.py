@@ -378,6 +378,9 @@ def up(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    if launcher.credentials is not None:
+        launcher.say(f"[up] locked bus: access control from the ServiceSpecs, each service's password in "
+                     f"{launcher.credentials.folder}")
     launcher.say(f"[up] router {endpoint}; services: {', '.join(s.name for s in chosen) or '(none)'}"
                  + ("; simulator in lockstep with the detector" if launcher.env.get(LOCKSTEP_ENV) == "true"
                     and "simulator" in {s.name for s in chosen} else ""))
