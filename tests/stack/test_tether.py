@@ -33,8 +33,8 @@ from tests.helpers import wait_port, wait_until
 from tests.stack import netns
 from tests.vehicle_gateway.wiretap import WireTap
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(netns.unavailable() is not None,
-                                                    reason=str(netns.unavailable()))]
+UNAVAILABLE = netns.unavailable()
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(UNAVAILABLE is not None, reason=str(UNAVAILABLE))]
 
 REPO = Path(__file__).resolve().parents[2]
 ROUTER = "tcp/127.0.0.1:7447"
