@@ -5,7 +5,7 @@ Sessions without credentials, with an unknown user or a wrong password are refus
 an authenticated user may use only what its service declares (the recorder's user
 publishing cmd/pilot reaches nobody, and the router names the refusal); a client
 verifies a TLS router by the CA of deploy/make-test-ca.sh and refuses one another CA
-signed."""
+signed; two locked routers linked over TLS recognise each other."""
 
 from __future__ import annotations
 
@@ -170,3 +170,32 @@ def test_make_test_ca_writes_a_ca_and_a_router_pair_for_the_names_given(tmp_path
     assert oct((folder / "router.key").stat().st_mode & 0o777) == "0o600"
     usage = subprocess.run(["bash", str(MAKE_CA)], capture_output=True, text=True)
     assert usage.returncode == 2 and "make-test-ca.sh DIR" in usage.stdout
+
+
+def test_two_locked_routers_linked_over_tls_know_each_other(tmp_path, vehicle):
+    """The topside router dials the onboard one over TLS and knows it by its certificate's
+    common name; the onboard one knows the topside one as user ``router``."""
+    ca = make_ca(tmp_path / "ca")
+    credentials = acl.make_credentials(tmp_path / "secrets", [*USERS, acl.ROUTER_USER])
+    users = str(credentials.users_file)
+    onboard_tls = f"tls/127.0.0.1:{free_port()}"
+    onboard, _, _ = start_router(tmp_path, "--listen", onboard_tls, "--tls-cert", str(ca / "router.pem"),
+                                 "--tls-key", str(ca / "router.key"), "--acl", "auto", "--users", users,
+                                 name="onboard")
+    topside, topside_endpoint, topside_log = start_router(
+        tmp_path, "--connect", onboard_tls, "--tls-ca", str(ca / "ca.pem"), "--acl", "auto", "--users", users,
+        "--password-file", str(credentials.password_file(acl.ROUTER_USER)), "--log-denials", name="topside")
+    try:
+        wait_until(lambda: "router linked to 1 router(s)" in topside_log.read_text(), 15, message="the TLS link")
+        onboard_settings = settings_of(onboard_tls, credentials, "vehicle_gateway", tls_ca=ca / "ca.pem")
+        with open_bus(onboard_settings, vehicle, "gw") as gateway, \
+                open_bus(settings_of(topside_endpoint, credentials, "control_plane"), vehicle, "cp") as plane:
+            received: list[Command] = []
+            gateway.subscribe(t.CMD_PILOT, received.append)
+            wait_until(lambda: (plane.publish(t.CMD_PILOT, Command(surge=0.6)), received)[1], 10,
+                       message="a pilot command from the topside router's client to the onboard one's")
+        assert "access denied" not in topside_log.read_text()
+    finally:
+        for proc in (topside, onboard):
+            proc.terminate()
+            proc.wait(timeout=10)
