@@ -35,7 +35,9 @@ Failsafes (DESIGN.md "Safety rules"):
 * a source silent for longer than its timeout (300 ms) is neutral on every axis,
   pump off: an old command is never repeated. The timeout is measured on the
   vehicle clock (DESIGN.md "Clocks"; :func:`command_age_s`), with a host-clock
-  bound so that a frozen vehicle clock cannot keep an old command alive;
+  bound so that a frozen vehicle clock cannot keep an old command alive, and from
+  when the command was sent: a command queued on the way (a link cut) is stale on
+  arrival, never applied, and one on time ages by its lateness too (:mod:`.lateness`);
 * the autonomous controller silent for ``autonomous_suspend_s`` (it crashed, it
   was killed) ends autonomous mode: control goes back to the pilot;
 * the vehicle link lost ends hybrid and autonomous (they need the vehicle's
@@ -76,11 +78,14 @@ class ArbiterConfig:
 
 @dataclass
 class Received:
-    """A command as it arrived: the vehicle clock (s) and the host's monotonic clock at receipt."""
+    """A command as it arrived: the vehicle clock (s) and the host's monotonic clock at receipt,
+    and how late it was then by its sender's stamp (:mod:`.lateness`): seconds it spent queued
+    beyond the quickest path, already part of its age."""
 
     command: Command
     vehicle_s: float | None
     host_s: float
+    late_s: float = 0.0
 
 
 def command_age_s(received: Received | None, vehicle_now_s: float | None, host_now_s: float,
@@ -98,15 +103,18 @@ def command_age_s(received: Received | None, vehicle_now_s: float | None, host_n
       stale (inf) whatever the vehicle clock says — a frozen clock, a silent bus or a
       stopped simulator can never keep the vehicle moving.
     * Without a vehicle clock (a vehicle that sends no ``time_boot_ms``), the host age.
+    * Each starts at the command's lateness on arrival (``received.late_s``, on the sender's
+      clock: a real vehicle's runs at the same rate), so a command queued on the way is as
+      old as the time since it was sent, not since it arrived.
     """
     if received is None:
         return math.inf
-    host_age = host_now_s - received.host_s
+    host_age = host_now_s - received.host_s + received.late_s
     if host_age > host_bound_s:
         return math.inf
     if vehicle_now_s is None or received.vehicle_s is None:
         return host_age
-    age = vehicle_now_s - received.vehicle_s
+    age = vehicle_now_s - received.vehicle_s + received.late_s
     if stamped and vehicle_now_ns is not None and received.command.stamp_ns > 0:
         age = max(age, (vehicle_now_ns - received.command.stamp_ns) / 1e9)
     return age

@@ -16,7 +16,9 @@ retries), :mod:`.mode_follow` (ArduSub's mode following Trepang's) and :mod:`.ar
 Clocks (DESIGN.md "Clocks", docs/vehicle_gateway.md): the vehicle clock is the
 autopilot's ``time_boot_ms`` (:class:`shared.clock.VehicleClock`). Source timeouts and
 the hold timers run on it (:func:`.arbitration.command_age_s`), bounded by the host
-clock (``host_timeout_s``); telemetry is stamped with it. The control loop runs
+clock (``host_timeout_s``); telemetry is stamped with it. A command's age starts when
+its sender stamped it, not when it arrived: one queued on the way (a tether cut) is
+stale on arrival and dropped (:mod:`.lateness`, ``sender_clock_window_s``). The control loop runs
 ``output_hz`` times per vehicle second (``TREPANG_SPEEDUP`` times faster on the host
 when the simulator runs faster). The link's heartbeat and loss detection stay on the host
 clock: they watch the wire, not the vehicle.
@@ -39,6 +41,7 @@ from pydantic import AliasChoices, Field, field_validator
 from services.vehicle_gateway import ardusub
 from services.vehicle_gateway.arbitration import (Arbiter, ArbiterConfig, Decision, Inputs, ModeChange, Received,
                                                   command_age_s)
+from services.vehicle_gateway.lateness import ON_TIME, Lateness, LatenessFilter
 from services.vehicle_gateway.link import MavlinkLink, mavlink2
 from services.vehicle_gateway.mode_follow import ArduSubModeFollower
 from services.vehicle_gateway.pump import PumpConfig, PumpDriver
@@ -91,6 +94,10 @@ class GatewaySettings(ServiceSettings):
     vehicle_stamped_sources: list[Literal["pilot", "servo", "policy"]] = Field(
         default_factory=lambda: ["servo", "policy"], description=(
             "sources that stamp commands on the vehicle clock: their stamp's age counts too"))
+    sender_clock_window_s: float = Field(5.0, gt=0, le=600, description=(
+        "how much of a source's recent traffic the estimate of its clock's offset spans (the least arrival "
+        "minus stamp in it): a command later than that by more than its timeout (queued during a link cut) "
+        "is dropped; a sender whose clock steps back is refused for at most this long of its traffic"))
     override_dead_band: float = Field(0.15, ge=0, lt=1, description=(
         "pilot input beyond this (any axis) in autonomous mode hands control back to the pilot"))
     yaw_dead_band: float = Field(0.05, ge=0, lt=1, description="hybrid: yaw stick inside this is centred (hold)")
@@ -179,11 +186,16 @@ class VehicleGatewayService(Service):
                                                   OperatingMode.autonomous: cfg.autonomous_ardusub_mode},
                                                  enabled=cfg.manage_ardusub_mode)
         self._mode_worker: threading.Thread | None = None
-        self.counters = {"mode_events": 0, "warnings": 0, "neutral_failsafes": 0, "requests": 0}
+        self.counters = {"mode_events": 0, "warnings": 0, "neutral_failsafes": 0, "requests": 0,
+                         "stale_commands": 0, "unstamped_commands": 0}
 
         self.clock = VehicleClock()
         self._host_started = time.monotonic()
         self._received: dict[str, Received | None] = {"pilot": None, "servo": None, "policy": None}
+        self._lateness = {name: LatenessFilter(timeout, cfg.sender_clock_window_s,
+                                               same_clock=name in cfg.vehicle_stamped_sources)
+                          for name, timeout in self.arbiter.config.timeouts_s.items()}
+        self._lateness_lock = threading.Lock()
         bus = self.bus
         self._mode = bus.latest(topics.MODE)
         for name, topic in (("pilot", topics.CMD_PILOT), ("servo", topics.CMD_SERVO), ("policy", topics.CMD_POLICY)):
@@ -205,8 +217,39 @@ class VehicleGatewayService(Service):
     # ------------------------------------------------------------------ clocks
     def _receiver(self, name: str):
         def receive(command: Command) -> None:  # on a Zenoh thread: stamp the arrival on both clocks
-            self._received[name] = Received(command, self.clock.now(), time.monotonic())
+            host_s, vehicle_s = time.monotonic(), self.clock.now()
+            lateness = self._lateness_of(name, command, host_s)
+            if lateness is not None:  # the newest on-time command replaces the one held
+                self._received[name] = Received(command, vehicle_s, host_s, lateness.late_s)
         return receive
+
+    def _lateness_of(self, name: str, command: Command, host_s: float) -> Lateness | None:
+        """The command's lateness by its stamp (:mod:`.lateness`), or None: stale on arrival or
+        unstamped, so never applied (counted; logged once per burst)."""
+        if command.stamp_ns <= 0:
+            self.counters["unstamped_commands"] += 1
+            if self.counters["unstamped_commands"] == 1:
+                self.log.warning("%s: a command without stamp_ns dropped (it cannot be aged); "
+                                 "publish commands through shared.bus, which stamps them", name)
+            return None
+        check = self._lateness[name]
+        if check.same_clock:  # stamped on the vehicle clock: late by its stamp's age on arrival
+            with self._lock:
+                arrival_ns = self.vehicle.stamp_ns()
+            if arrival_ns is None:
+                return ON_TIME
+        else:
+            arrival_ns = round(host_s * 1e9)
+        with self._lateness_lock:
+            lateness = check.check(command.stamp_ns, arrival_ns)
+        if lateness.stale:
+            self.counters["stale_commands"] += 1
+            if lateness.burst_started:
+                self.log.warning("%s: a command %.2f s late on arrival by its stamp (timeout %.2f s): dropped, and "
+                                 "the rest of this burst with it (queued during a link or bus outage, or the "
+                                 "sender's clock stepped back); counted in stale_commands", name,
+                                 lateness.late_s, check.timeout_s)
+        return None if lateness.stale else lateness
 
     def _control_now(self) -> float:
         """The arbiter's clock: the vehicle clock once the vehicle has reported one, else the host's."""

@@ -226,6 +226,10 @@ def test_a_source_ages_on_the_vehicle_clock_bounded_by_the_host_clock():
     assert command_age_s(got, 10.0, 501.01, 1.0) == INF
     # no vehicle clock at all: the host age
     assert command_age_s(Received(cmd, None, 500.0), None, 500.2, 1.0) == pytest.approx(0.2)
+    # a command that arrived 0.2 s late by its stamp (queued on the way) is that much older on both clocks
+    late = Received(cmd, vehicle_s=10.0, host_s=500.0, late_s=0.2)
+    assert command_age_s(late, 10.15, 500.15, 1.0) == pytest.approx(0.35)
+    assert command_age_s(late, 10.0, 500.85, 1.0) == INF
 
 
 def test_a_command_stamped_on_the_vehicle_clock_is_as_old_as_its_stamp():
