@@ -10,14 +10,15 @@ The mission runs across the link: arming and the mode are the control plane's, o
 topside; the depth hold and the pilot's commands act on the vehicle onboard. Cutting the
 tether (its link down) drops the vehicle to neutral within the gateway's pilot timeout;
 when the tether returns the pilot's commands drive it again, and neither router refused
-anything on the way. Skipped, with the reason, where namespaces cannot be made.
-
-(What the link held while it was down arrives when it returns, and the gateway ages a
-pilot command from its arrival: docs/bus.md, "Known limits".)"""
+anything on the way. What the link held while it was down arrives when it returns: a
+command the pilot sent during a cut, seconds old by then, never moves the vehicle (the
+gateway ages a command from its sender's stamp: services/vehicle_gateway/lateness.py).
+Skipped, with the reason, where namespaces cannot be made."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import sys
@@ -50,6 +51,8 @@ class Pilot:
         self.axes: dict[str, float] = {}
         self.stop = threading.Event()
         self.errors = 0
+        self.sent = 0                   # commands the control plane took
+        self.last_sent = -math.inf      # when the last of them was taken (host clock)
         self._client = (api, token)
         tether.thread("topside", self._run)
 
@@ -59,7 +62,8 @@ class Pilot:
             while not self.stop.wait(0.1):
                 if self.axes:
                     try:
-                        client.put("/api/v1/pilot", json=self.axes)
+                        client.put("/api/v1/pilot", json=self.axes).raise_for_status()
+                        self.sent, self.last_sent = self.sent + 1, time.monotonic()
                     except httpx.HTTPError:
                         self.errors += 1
 
@@ -100,6 +104,15 @@ def start_stack(tether: netns.Tether, tmp: Path, token: str) -> tuple[WireTap, P
     return tap, tmp
 
 
+def is_neutral(m) -> bool:
+    return (m.x, m.y, m.z, m.r) == (0, 0, 500, 0)
+
+
+def late_lines(tmp: Path) -> list[str]:
+    """The gateway's log lines about commands stale on arrival (one per burst)."""
+    return [line for line in (tmp / "vehicle_gateway.log").read_text().splitlines() if "late on arrival" in line]
+
+
 def denials(tmp: Path) -> list[str]:
     return [line for name in ("router-onboard.log", "router-topside.log")
             for line in (tmp / name).read_text().splitlines() if "access denied" in line]
@@ -118,6 +131,11 @@ def test_the_mission_runs_across_the_tether_and_a_cut_goes_neutral_then_recovers
         def telemetry() -> dict:
             status = topside("get", "status").json()
             return status["telemetry"] or {}
+
+        def stale_commands() -> int:
+            """The gateway's count of commands stale on arrival, from its stats in the topside's status."""
+            rows = [row for row in topside("get", "status").json()["services"] if row["service"] == "vehicle_gateway"]
+            return sum((row.get("detail") or {}).get("stale_commands", 0) for row in rows)
 
         pilot = None
         try:
@@ -151,8 +169,36 @@ def test_the_mission_runs_across_the_tether_and_a_cut_goes_neutral_then_recovers
             tether.restore()
             back = wait_until(lambda: [t for t, m in tap.sent("MANUAL_CONTROL", restored) if m.x == 600], 15,
                               interval=0.02, message="the pilot's surge at the wire after the tether returned")[0]
+
+            # a second cut: the pilot sends surge 0.3 during it, then lets go. Zenoh holds those commands
+            # and delivers them when the tether returns: seconds old, they must not move the vehicle.
+            cut = time.monotonic()
+            tether.cut()
+            wait_until(lambda: [t for t, m in tap.sent("MANUAL_CONTROL", cut) if is_neutral(m)], 2, interval=0.01,
+                       message="neutral at the wire after the second cut")
+            sent = pilot.sent
+            pilot.axes = {"surge": 0.3}
+            wait_until(lambda: pilot.sent >= sent + 5, 5, message="surge 0.3 taken by the topside during the cut")
+            pilot.axes = {}
+            time.sleep(max(0.0, pilot.last_sent + 1.0 - time.monotonic()))   # the pilot silent for 1 s
+            lines_before = late_lines(tmp)
+            returned = time.monotonic()
+            tether.restore()
+            wait_until(lambda: len(late_lines(tmp)) > len(lines_before)
+                       or any(m.x == 300 for _, m in tap.sent("MANUAL_CONTROL", returned)), 15, interval=0.05,
+                       message="the commands held during the cut delivered (the gateway logs them late)")
+            pilot.axes = {"surge": 0.6}
+            again = wait_until(lambda: [t for t, m in tap.sent("MANUAL_CONTROL", returned) if m.x == 600], 10,
+                               interval=0.02, message="the pilot's surge at the wire after the second cut")[0]
+            burst = [m for t, m in tap.sent("MANUAL_CONTROL", returned) if t < again]
+            assert burst and all(is_neutral(m) for m in burst), \
+                f"a command sent during the cut moved the vehicle: x {sorted({m.x for m in burst})}"
+            logged = late_lines(tmp)[len(lines_before):]
+            assert len(logged) == 1 and "pilot:" in logged[0], f"one log line for the burst, not {logged}"
+            stale = wait_until(stale_commands, 5, message="stale_commands in the gateway's stats on the topside")
             print(f"\ntether cut: neutral at the wire {after * 1000:.0f} ms after the cut; "
-                  f"driving again {back - restored:.2f} s after the link returned")
+                  f"driving again {back - restored:.2f} s after the link returned; second cut: "
+                  f"{logged[0].split('pilot: ')[1].split(' by its')[0]}, dropped; {stale} stale commands in all")
             assert denials(tmp) == [], "a router refused what the declarations allow"
         finally:
             if pilot is not None:
