@@ -129,9 +129,8 @@ class ServoConfig:
     # sensor (BlueROV2 Heavy frame: 0.254 m high). See SeabedEstimator.touch. The threshold is
     # the approach's small depth corrections too: over a seabed that rises towards the target,
     # the DVL's floor (frozen within 0.3 m of the sand, where it loses lock) lies deeper than the
-    # sand, and a -0.17 demand held the hull pressed on the sand for 70 s in a stack demo:
-    # ALT_HOLD's target depth runs on down, the thrust saturates and the friction stops a full
-    # surge. A free hull sinks 6.5 cm in contact_s at -0.05 (the simulated ArduSub: 4.5 cm in
+    # sand, and a -0.17 demand holds the hull pressed on the sand: ALT_HOLD's target depth runs
+    # on down, the thrust saturates and the friction stops a full surge. A free hull sinks 6.5 cm in contact_s at -0.05 (the simulated ArduSub: 4.5 cm in
     # 1.5 s, 2 cm at -0.03), three times contact_depth_change_m.
     hull_bottom_below_center_m: float = 0.127
     # The DVL's transducer under the frame (its altitude is from there): BlueROV2 DVL mount.
