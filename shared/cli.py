@@ -1,6 +1,6 @@
 """The ``trepang`` command.
 
-Core subcommands live here (``up``, ``router``, ``run``, ``services``, ``demo``);
+Core subcommands live here (``up``, ``router``, ``health``, ``run``, ``services``, ``demo``);
 each service adds its own (``sim``, ``record``, ``detector`` ...) through the
 ``cli`` entry of its :class:`~shared.registry.ServiceSpec`, so a new service
 never edits this file. Subcommand modules import heavy libraries only inside
@@ -52,7 +52,7 @@ EVALUATION_COMMANDS = ("evaluation.servo.cli",)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from shared import launcher
+    from shared import health, launcher
     from shared.registry import discover
 
     parser = argparse.ArgumentParser(
@@ -84,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     router = sub.add_parser("router", help="run the Zenoh router alone (see `trepang router --help`)", add_help=False)
     router.add_argument("rest", nargs=argparse.REMAINDER)
     router.set_defaults(func=_router)
+
+    health_parser = sub.add_parser("health", help="say whether a service is alive on the bus, exit 0/1 "
+                                                  "(a container's HEALTHCHECK)",
+                                   description=health.DESCRIPTION, epilog=health.EPILOG)
+    health.add_arguments(health_parser)
+    health_parser.set_defaults(func=lambda args: health.run(args, health_parser))
 
     # Evaluation harnesses (evaluation/) may import several services, so they register
     # here rather than through one service's spec.

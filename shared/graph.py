@@ -304,7 +304,11 @@ def render_text(specs: Iterable[ServiceSpec], sources: Iterable[ExternalSource] 
 # ---------------------------------------------------------------------- picture
 def draw(specs: Iterable[ServiceSpec], path: Path, sources: Iterable[ExternalSource] = ()) -> Path:
     """Producers on the left, topics in the middle, consumers on the right (SVG or PNG by suffix)."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise SystemExit("trepang graph: the picture needs matplotlib (pip install 'trepang[plots]'); "
+                         "--no-picture prints the table alone") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
 
+from shared import health
 from shared.bus import RouterSession
+from shared.cli_options import DEFAULT_VEHICLE_ID
 from shared.settings import DEFAULT_ROUTER_ENDPOINT
 
 log = logging.getLogger("trepang.router")
@@ -23,11 +26,16 @@ log = logging.getLogger("trepang.router")
 def serve(listen: list[str], connect: list[str] | None = None, stop: threading.Event | None = None) -> None:
     stop = stop or threading.Event()
     session = RouterSession(listen, connect or [])
+    announced = None
     try:
         log.info("zenoh router %s listening on %s", session.id, ", ".join(listen))
         print(f"router ready on {', '.join(listen)}", flush=True)
+        # the router has no liveliness token: `trepang health` asks whether a client reaches it
+        announced = health.announce(health.ROUTER, session.id, os.environ.get("TREPANG_VEHICLE", DEFAULT_VEHICLE_ID),
+                                    health.local_endpoints(listen))
         stop.wait()
     finally:
+        health.withdraw(announced)
         session.close()
 
 

@@ -6,7 +6,8 @@ A service is a subclass of :class:`Service` with a settings class; its
 * settings from ``TREPANG_*`` environment variables and an optional config file
   (``--config``), listed with their variable names by ``--help``;
 * logs to stderr and to the bus as ``foxglove.Log`` records;
-* the bus session, with one liveliness token for this instance (its health);
+* the bus session, with one liveliness token for this instance (its health; where
+  ``TREPANG_HEALTH_DIR`` is set, its bus identity is written there for ``trepang health``);
 * :class:`~shared.schemas.ServiceStats` once a second (RSS, CPU, dropped bad
   messages per key), which the control plane and ``trepang up`` show;
 * a service whose own job does not need the bus (``bus_off_note``, the simulator)
@@ -36,7 +37,7 @@ from typing import Any, ClassVar
 
 import psutil
 
-from shared import topics
+from shared import health, topics
 from shared.bus import Bus, BusError, open_bus
 from shared.cli_options import add_vehicle_id_options, zenoh_endpoint
 from shared.logs import attach_bus, detach, setup_logging
@@ -228,11 +229,13 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
             return 3
     handler = attach_bus(bus, service_cls.name(), settings.log_level)
     service: Service | None = None
+    announced = None
     code = 0
     try:
         service = service_cls(settings, bus)
         service.start()
         bus.declare_health()
+        announced = health.announce(service_cls.name(), bus.instance, settings.vehicle, settings.bus.connect)
         _Stats(service, bus, stop).start()
         log.info("%s started (instance %s, pid %d)", service_cls.name(), bus.instance, os.getpid())
         service.run(stop)
@@ -241,6 +244,7 @@ def run_service(service_cls: type[Service], argv: list[str] | None = None) -> in
         code = 1
     finally:
         stop.set()
+        health.withdraw(announced)
         if service is not None:
             try:
                 service.close()

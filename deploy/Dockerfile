@@ -1,0 +1,100 @@
+# Trepang's container images, built from the repository root (`make images`):
+#
+#   trepang     the lean image: every service that runs no neural network (no torch)
+#   trepang-ml  the same plus torch and torchvision (the detector; CUDA-capable)
+#
+# No stage reads a package index: the wheels come from deploy/wheelhouse/ (deploy/wheelhouse.py,
+# the versions of deploy/constraints.txt) and torch from the trepang-torch image
+# (deploy/torch.Dockerfile). BASE_IMAGE is python:3.11-slim where a registry is reachable, or
+# the local Debian bookworm base that deploy/make-base.sh makes.
+#
+# Layers: runtime (user, tini, venv) | dependency wheels | [torch] | Trepang's source, so a
+# change of the source rebuilds only the last, small layer.
+
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+ARG BUILD_IMAGE=python:3.11-bookworm
+ARG TORCH_IMAGE=trepang-torch:2.14.1
+
+# ---------------------------------------------------------------- runtime: user, tini
+FROM ${BASE_IMAGE} AS runtime
+# python:3.11-slim has no tini (apt gets it); the local base has it already, and no index.
+RUN set -eu; \
+    if ! command -v tini >/dev/null; then \
+        apt-get update; apt-get install -y --no-install-recommends tini; rm -rf /var/lib/apt/lists/*; \
+    fi; \
+    groupadd --gid 1000 trepang; \
+    useradd --uid 1000 --gid trepang --home-dir /var/lib/trepang --no-create-home --shell /usr/sbin/nologin trepang; \
+    mkdir -p /var/lib/trepang/recordings; \
+    chown -R trepang:trepang /var/lib/trepang
+ENV PATH=/opt/trepang/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    TREPANG_STATE_DIR=/var/lib/trepang \
+    TREPANG_HEALTH_DIR=/tmp/trepang-health
+
+# ---------------------------------------------------------------- the dependencies (lean wheels)
+# In BUILD_IMAGE (the same Python as BASE_IMAGE, and binutils to strip the extensions).
+FROM ${BUILD_IMAGE} AS lean-deps
+COPY deploy/wheelhouse/lean/ /wheels/
+COPY pyproject.toml deploy/constraints.txt deploy/trim-venv.sh /build/
+RUN set -eu; \
+    python3 -c "import tomllib; print('\\n'.join(tomllib.load(open('/build/pyproject.toml', 'rb'))['project']['dependencies']))" \
+        > /build/requirements.txt; \
+    python3 -m venv /opt/trepang/venv; \
+    /opt/trepang/venv/bin/pip install --quiet --no-index --find-links /wheels --disable-pip-version-check \
+        -c /build/constraints.txt -r /build/requirements.txt; \
+    /opt/trepang/venv/bin/pip check
+
+# ---------------------------------------------------------------- Trepang itself, as a wheel
+FROM lean-deps AS build
+COPY . /src/
+# --no-compile: the final stage compiles it where it lies (a .pyc names its source's path)
+RUN set -eu; \
+    /opt/trepang/venv/bin/pip wheel --quiet --no-deps --no-index --find-links /wheels \
+        --disable-pip-version-check -w /dist /src; \
+    /opt/trepang/venv/bin/pip install --quiet --no-deps --no-index --no-compile --disable-pip-version-check \
+        --prefix /install /dist/*.whl
+
+# ---------------------------------------------------------------- the dependencies, trimmed
+FROM lean-deps AS lean-venv
+RUN sh /build/trim-venv.sh /opt/trepang/venv
+
+# ---------------------------------------------------------------- trepang: the lean image
+FROM runtime AS trepang
+COPY --from=lean-venv /opt/trepang/venv/ /opt/trepang/venv/
+COPY --from=build /install/ /opt/trepang/venv/
+# compiled in place; and the lean-process rule held at build time: no neural network here
+RUN python3 -m compileall -q -j 0 /opt/trepang/venv/lib/python3*/site-packages \
+    && ! python3 -c "import torch" 2>/dev/null && trepang services >/dev/null
+USER trepang
+WORKDIR /var/lib/trepang
+LABEL org.opencontainers.image.title="trepang" \
+      org.opencontainers.image.description="Trepang autonomy stack for small ROVs: the services without a neural network" \
+      org.opencontainers.image.licenses="Apache-2.0"
+# The health of the service in this container: its liveliness token, asked over the bus
+# (each process writes its bus identity into $TREPANG_HEALTH_DIR once its token is declared).
+HEALTHCHECK --interval=10s --timeout=8s --start-period=60s --retries=3 CMD ["python3", "-m", "shared.health"]
+ENTRYPOINT ["tini", "-g", "--", "trepang"]
+CMD ["--help"]
+
+# ---------------------------------------------------------------- torch, from its own image
+FROM ${TORCH_IMAGE} AS torch
+
+# ---------------------------------------------------------------- trepang-ml: + torch
+FROM runtime AS trepang-ml
+COPY --from=lean-venv /opt/trepang/venv/ /opt/trepang/venv/
+COPY --from=torch /opt/trepang/ml/ /opt/trepang/ml/
+# torch's folder joins the venv's import path
+RUN echo /opt/trepang/ml > "$(python3 -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/trepang-ml.pth"
+COPY --from=build /install/ /opt/trepang/venv/
+RUN python3 -m compileall -q -j 0 /opt/trepang/venv/lib/python3*/site-packages \
+    && python3 -c "import torch, torchvision; print('torch', torch.__version__, 'torchvision', torchvision.__version__)" \
+    && trepang services >/dev/null
+USER trepang
+WORKDIR /var/lib/trepang
+LABEL org.opencontainers.image.title="trepang-ml" \
+      org.opencontainers.image.description="Trepang autonomy stack for small ROVs, with torch: the detector" \
+      org.opencontainers.image.licenses="Apache-2.0"
+HEALTHCHECK --interval=10s --timeout=8s --start-period=60s --retries=3 CMD ["python3", "-m", "shared.health"]
+ENTRYPOINT ["tini", "-g", "--", "trepang"]
+CMD ["--help"]
