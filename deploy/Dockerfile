@@ -12,7 +12,6 @@
 # change of the source rebuilds only the last, small layer.
 
 ARG BASE_IMAGE=python:3.11-slim-bookworm
-ARG BUILD_IMAGE=python:3.11-bookworm
 ARG TORCH_IMAGE=trepang-torch:2.14.1
 
 # ---------------------------------------------------------------- runtime: user, tini
@@ -33,10 +32,9 @@ ENV PATH=/opt/trepang/venv/bin:$PATH \
     TREPANG_HEALTH_DIR=/tmp/trepang-health
 
 # ---------------------------------------------------------------- the dependencies (lean wheels)
-# In BUILD_IMAGE (the same Python as BASE_IMAGE, and binutils to strip the extensions).
-FROM ${BUILD_IMAGE} AS lean-deps
+FROM ${BASE_IMAGE} AS lean-deps
 COPY deploy/wheelhouse/lean/ /wheels/
-COPY pyproject.toml deploy/constraints.txt deploy/trim-venv.sh /build/
+COPY pyproject.toml deploy/constraints.txt deploy/trim-venv.sh deploy/check-image.py /build/
 RUN set -eu; \
     python3 -c "import tomllib; print('\\n'.join(tomllib.load(open('/build/pyproject.toml', 'rb'))['project']['dependencies']))" \
         > /build/requirements.txt; \
@@ -63,9 +61,10 @@ RUN sh /build/trim-venv.sh /opt/trepang/venv
 FROM runtime AS trepang
 COPY --from=lean-venv /opt/trepang/venv/ /opt/trepang/venv/
 COPY --from=build /install/ /opt/trepang/venv/
-# compiled in place; and the lean-process rule held at build time: no neural network here
+COPY --from=lean-deps /build/check-image.py /opt/trepang/
+# compiled in place; every service imports, and the lean-process rule holds: no torch here
 RUN python3 -m compileall -q -j 0 /opt/trepang/venv/lib/python3*/site-packages \
-    && ! python3 -c "import torch" 2>/dev/null && trepang services >/dev/null
+    && python3 /opt/trepang/check-image.py lean
 USER trepang
 WORKDIR /var/lib/trepang
 LABEL org.opencontainers.image.title="trepang" \
@@ -87,9 +86,9 @@ COPY --from=torch /opt/trepang/ml/ /opt/trepang/ml/
 # torch's folder joins the venv's import path
 RUN echo /opt/trepang/ml > "$(python3 -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/trepang-ml.pth"
 COPY --from=build /install/ /opt/trepang/venv/
+COPY --from=lean-deps /build/check-image.py /opt/trepang/
 RUN python3 -m compileall -q -j 0 /opt/trepang/venv/lib/python3*/site-packages \
-    && python3 -c "import torch, torchvision; print('torch', torch.__version__, 'torchvision', torchvision.__version__)" \
-    && trepang services >/dev/null
+    && python3 /opt/trepang/check-image.py ml
 USER trepang
 WORKDIR /var/lib/trepang
 LABEL org.opencontainers.image.title="trepang-ml" \

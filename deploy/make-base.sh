@@ -1,24 +1,17 @@
 #!/usr/bin/env bash
-# Make the local base images with debootstrap, for a Docker engine that cannot pull
-# python:3.11-slim-bookworm / python:3.11-bookworm from a registry:
+# Make the local base image with debootstrap, for a Docker engine that cannot pull
+# python:3.11-slim-bookworm from a registry: trepang-base:bookworm, Debian bookworm (minbase)
+# with python3.11, python3-venv, tini and CA certificates, what deploy/Dockerfile's stages
+# need, so that a build from it needs no package index.
 #
-#   trepang-base:bookworm    Debian bookworm (minbase) + python3.11, python3-venv, tini, CA
-#                            certificates: the runtime stages (BASE_IMAGE)
-#   trepang-build:bookworm   the same + binutils (strip): the stages that install the wheels
-#                            (BUILD_IMAGE); the same Python, so the venv they make runs on the base
+#   deploy/make-base.sh [TAG] [MIRROR]      (root; debootstrap and a Docker engine installed)
 #
-# A build from them needs no package index.
-#
-#   deploy/make-base.sh [MIRROR]     (root; debootstrap and a Docker engine installed)
-#
-# `make images` runs it when the images are missing and no registry answers.
+# `make images` runs it when BASE_IMAGE is this tag and the image is missing.
 set -euo pipefail
 
-MIRROR="${1:-http://deb.debian.org/debian}"
-BASE_TAG="${TREPANG_BASE_TAG:-trepang-base:bookworm}"
-BUILD_TAG="${TREPANG_BUILD_TAG:-trepang-build:bookworm}"
+TAG="${1:-trepang-base:bookworm}"
+MIRROR="${2:-http://deb.debian.org/debian}"
 PACKAGES="python3,python3-venv,tini,ca-certificates"
-BUILD_PACKAGES="binutils"   # apt-get install list
 
 if ! command -v debootstrap >/dev/null; then
     echo "make-base: debootstrap is not installed (apt-get install -y debootstrap)" >&2
@@ -31,22 +24,12 @@ fi
 
 ROOT="$(mktemp -d /tmp/trepang-base.XXXXXX)"
 trap 'rm -rf "$ROOT"' EXIT
-
-import_root() {  # TAG: the root folder as an image, without package lists, caches and docs
-    chroot "$ROOT" apt-get clean
-    rm -rf "$ROOT"/var/lib/apt/lists/* "$ROOT"/usr/share/doc/* "$ROOT"/usr/share/man/* \
-        "$ROOT"/usr/share/locale/* "$ROOT"/var/log/*.log "$ROOT"/var/cache/debconf/*-old
-    echo "make-base: importing $1"
-    tar -C "$ROOT" -c . | docker import --change 'CMD ["/bin/bash"]' --change 'ENV LANG=C.UTF-8' - "$1" >/dev/null
-}
-
 echo "make-base: debootstrap bookworm ($PACKAGES) from $MIRROR into $ROOT"
 debootstrap --variant=minbase --include="$PACKAGES" bookworm "$ROOT" "$MIRROR"
-import_root "$BASE_TAG"
-echo "make-base: + $BUILD_PACKAGES"
-cp /etc/resolv.conf "$ROOT/etc/resolv.conf"
-chroot "$ROOT" apt-get update -q >/dev/null
-chroot "$ROOT" env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends $BUILD_PACKAGES >/dev/null
-rm -f "$ROOT/etc/resolv.conf"
-import_root "$BUILD_TAG"
-docker image ls --filter=reference="$BASE_TAG" --filter=reference="$BUILD_TAG"
+# what an image needs no copy of: package lists, caches, docs, logs
+chroot "$ROOT" apt-get clean
+rm -rf "$ROOT"/var/lib/apt/lists/* "$ROOT"/usr/share/doc/* "$ROOT"/usr/share/man/* \
+    "$ROOT"/usr/share/locale/* "$ROOT"/var/log/*.log "$ROOT"/var/cache/debconf/*-old
+echo "make-base: importing $TAG"
+tar -C "$ROOT" -c . | docker import --change 'CMD ["/bin/bash"]' --change 'ENV LANG=C.UTF-8' - "$TAG" >/dev/null
+docker image ls "$TAG"

@@ -19,8 +19,10 @@ from the running interpreter's environment (``.venv/bin/python deploy/wheelhouse
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
+import tempfile
 import tomllib
 from pathlib import Path
 
@@ -70,16 +72,38 @@ def pip_download(requirements: list[str], dest: Path, platform: str | None) -> N
                          "pip's find-links must hold these wheels")
 
 
+def resolved(requirements: list[str], folders: list[Path], platform: str | None) -> set[str]:
+    """The file names of the wheels pip installs for ``requirements`` from ``folders`` alone."""
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / "report.json"
+        cmd = [sys.executable, "-m", "pip", "install", "--dry-run", "--ignore-installed", "--no-index",
+               "--disable-pip-version-check", "--quiet", "--report", str(report), "-c", str(CONSTRAINTS)]
+        for folder in folders:
+            cmd += ["--find-links", str(folder)]
+        if platform:
+            cmd += ["--platform", platform, "--python-version", "3.11", "--implementation", "cp",
+                    "--only-binary=:all:", "--target", str(Path(tmp) / "target")]
+        subprocess.run(cmd + requirements, check=True)
+        return {Path(item["download_info"]["url"]).name for item in json.loads(report.read_text())["install"]}
+
+
+def keep_only(folder: Path, names: set[str]) -> None:
+    """Delete the wheels of ``folder`` not in ``names`` (left by an earlier set of pins)."""
+    for wheel in folder.glob("*.whl"):
+        if wheel.name not in names:
+            print(f"[wheelhouse] {folder.name}/{wheel.name}: not needed now, removed")
+            wheel.unlink()
+
+
 def build(out: Path, platform: str | None) -> None:
     runtime, ml, build_requires = project_requirements()
     lean_dir, ml_dir = out / "lean", out / "ml"
     pip_download(runtime + build_requires, lean_dir, platform)
     pip_download(ml, ml_dir, platform)
-    # the ml layer holds only what the lean layer lacks (numpy, pillow ... are there already)
-    lean = {p.name for p in lean_dir.glob("*.whl")}
-    for wheel in ml_dir.glob("*.whl"):
-        if wheel.name in lean:
-            wheel.unlink()
+    lean = resolved(runtime, [lean_dir], platform) | resolved(build_requires, [lean_dir], platform)
+    keep_only(lean_dir, lean)
+    # the ml layer holds only what the lean layer lacks (numpy, typing-extensions ... are there already)
+    keep_only(ml_dir, resolved(runtime + ml, [lean_dir, ml_dir], platform) - lean)
     for folder in (lean_dir, ml_dir):
         wheels = list(folder.glob("*.whl"))
         size = sum(w.stat().st_size for w in wheels) / 2**20

@@ -1,9 +1,12 @@
 """The control plane's bearer token.
 
 Mutating calls need ``Authorization: Bearer <token>``. The token comes from
-settings (``TREPANG_CONTROL_PLANE_TOKEN``); if none is set, one is generated at
-first start, stored in the state directory with mode 0600 and printed once, on
-the terminal only (never logged, never published on the bus).
+settings (``TREPANG_CONTROL_PLANE_TOKEN``), or from the file that
+``TREPANG_CONTROL_PLANE_TOKEN_FILE`` names (a Docker or compose secret,
+``/run/secrets/control_plane_token``: the token stays out of the environment); if
+neither is set, one is generated at first start, stored in the state directory with
+mode 0600 and printed once, on the terminal only (never logged, never published on
+the bus).
 """
 
 from __future__ import annotations
@@ -36,6 +39,23 @@ def load_or_create_token(configured: str | None, state_dir: Path) -> tuple[str, 
         handle.write(token + "\n")
     os.chmod(path, 0o600)
     return token, path, True
+
+
+class TokenFileError(ValueError):
+    """A token file that cannot serve (missing, unreadable, empty)."""
+
+
+def read_token_file(path: Path) -> str:
+    """The token a file holds (its first line, whitespace stripped)."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise TokenFileError(f"the token file {path} cannot be read ({exc.strerror or exc}): "
+                             "create it, or give the token in TREPANG_CONTROL_PLANE_TOKEN") from exc
+    token = text.strip().splitlines()[0].strip() if text.strip() else ""
+    if not token:
+        raise TokenFileError(f"the token file {path} is empty: write the token into it")
+    return token
 
 
 def token_matches(expected: str, given: str | None) -> bool:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any, ClassVar
 
 import uvicorn
@@ -16,7 +17,7 @@ from fastapi import FastAPI
 from pydantic import Field, SecretStr
 
 from services.control_plane.api import ControlPlane, VehicleUnavailable, create_app
-from services.control_plane.auth import load_or_create_token
+from services.control_plane.auth import load_or_create_token, read_token_file
 from shared import topics
 from shared.bus import BusError
 from shared.runtime import Service, run_service
@@ -30,6 +31,8 @@ class ControlPlaneSettings(ServiceSettings):
     host: str = Field("127.0.0.1", description="address to serve on; keep loopback unless behind a firewall")
     port: int = Field(8000, ge=0, le=65535, description="HTTP port")
     token: SecretStr | None = Field(None, description="bearer token for mutating calls; generated if unset")
+    token_file: Path | None = Field(None, description="file holding the bearer token, e.g. a compose secret "
+                                    "(/run/secrets/control_plane_token); used when token is unset")
     telemetry_stale_s: float = Field(2.0, gt=0, description="telemetry older than this means no vehicle link")
     mode_republish_s: float = Field(1.0, gt=0, description="the mode is republished this often for late joiners")
     vehicle_timeout_s: float = Field(5.0, gt=0, description="how long to wait for the gateway's answer")
@@ -115,6 +118,8 @@ class ControlPlaneService(Service):
     def start(self) -> None:
         settings: ControlPlaneSettings = self.settings
         configured = settings.token.get_secret_value() if settings.token else None
+        if configured is None and settings.token_file is not None:
+            configured = read_token_file(settings.token_file)
         token, path, created = load_or_create_token(configured, settings.state_dir)
         if created:
             # Printed once, on the terminal: never logged, never on the bus.

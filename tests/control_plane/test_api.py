@@ -191,3 +191,28 @@ def test_token_generated_once_stored_0600(spawn, service_env, tmp_path):
         proc.wait(5)
         printed = proc.log_path.read_text()
         assert printed.count(token) == (1 if run == 0 else 0), "the token is printed once, at creation"
+
+
+def test_token_from_a_file_as_a_compose_secret_gives_it(spawn, tmp_path):
+    secret = tmp_path / "control_plane_token"
+    secret.write_text("token-from-the-secret-file\n")
+    port = free_port()
+    proc = spawn(["services.control_plane.service"],
+                 env={"TREPANG_CONTROL_PLANE_PORT": str(port), "TREPANG_CONTROL_PLANE_TOKEN_FILE": str(secret)})
+    wait_port("127.0.0.1", port, 20)
+    with httpx.Client(base_url=f"http://127.0.0.1:{port}/api/v1") as client:
+        good = {"Authorization": "Bearer token-from-the-secret-file"}
+        assert client.put("/mode", json={"mode": "pilot"}, headers=good).status_code == 200
+        assert client.put("/mode", json={"mode": "pilot"}, headers=AUTH).status_code == 401
+    proc.terminate()
+    proc.wait(5)
+    assert "token-from-the-secret-file" not in proc.log_path.read_text()
+    assert not (tmp_path / "state" / "control_plane.token").exists(), "no token generated beside the secret"
+
+
+def test_a_missing_token_file_stops_it_saying_which(spawn, tmp_path):
+    proc = spawn(["services.control_plane.service"],
+                 env={"TREPANG_CONTROL_PLANE_PORT": str(free_port()),
+                      "TREPANG_CONTROL_PLANE_TOKEN_FILE": str(tmp_path / "absent")})
+    assert proc.wait(30) != 0
+    assert f"the token file {tmp_path / 'absent'} cannot be read" in proc.log_path.read_text()
