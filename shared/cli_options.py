@@ -107,6 +107,19 @@ def zenoh_endpoint(text: str) -> str:
     return text.strip()
 
 
+def loopback_endpoints(listen: list[str]) -> list[str]:
+    """Where a client on the same machine reaches a Zenoh listener on ``listen``: a wildcard
+    address (``tcp/0.0.0.0:7447``) is reached on loopback."""
+    out = []
+    for endpoint in listen:
+        proto, _, address = endpoint.partition("/")
+        host, _, port = address.rpartition(":")
+        if host in ("0.0.0.0", "[::]", "::"):
+            host = "127.0.0.1"
+        out.append(f"{proto}/{host}:{port}")
+    return out
+
+
 def _check_port(text: str, port: str) -> None:
     if not port.isdigit() or not 0 < int(port) <= 65535:
         raise argparse.ArgumentTypeError(f"{text!r}: port {port!r} is not 1-65535")

@@ -84,19 +84,6 @@ def withdraw(path: Path | None) -> None:
         path.unlink(missing_ok=True)
 
 
-def local_endpoints(listen: list[str]) -> list[str]:
-    """Where a client in the same container reaches a router listening on ``listen``
-    (a wildcard address is reached on loopback)."""
-    out = []
-    for endpoint in listen:
-        proto, _, address = endpoint.partition("/")
-        host, _, port = address.rpartition(":")
-        if host in ("0.0.0.0", "[::]", "::"):
-            host = "127.0.0.1"
-        out.append(f"{proto}/{host}:{port}")
-    return out
-
-
 def identities(folder: Path) -> list[Identity]:
     """The identities of the processes of this container that still run; the files of
     processes that are gone are removed."""

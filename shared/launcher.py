@@ -48,7 +48,8 @@ from typing import IO, Iterable
 
 import psutil
 
-from shared.cli_options import add_vehicle_id_options, mavlink_address, vehicle_id_from_environment, zenoh_endpoint
+from shared.cli_options import (add_vehicle_id_options, loopback_endpoints, mavlink_address,
+                                vehicle_id_from_environment, zenoh_endpoint)
 from shared.registry import RestartPolicy, ServiceSpec, discover
 
 _PR_SET_PDEATHSIG = 1
@@ -110,7 +111,11 @@ class Launcher:
     def __init__(self, specs: Iterable[ServiceSpec], router_endpoint: str | None = None,
                  start_router: bool = True, env: dict[str, str] | None = None,
                  output: IO[str] | None = None, vehicle: str = "rov1", quiet: bool = False,
-                 speedup: float | None = None, lockstep: bool | None = None) -> None:
+                 speedup: float | None = None, lockstep: bool | None = None,
+                 router_listen: list[str] | None = None) -> None:
+        """``router_endpoint``: where the services reach the router; ``router_listen``: where
+        the router it starts listens, when not only there (``tcp/0.0.0.0:7447``: other
+        machines may join; the services still connect over loopback)."""
         self.router_endpoint = router_endpoint or f"tcp/127.0.0.1:{7447}"
         self.start_router = start_router
         self.vehicle = vehicle
@@ -130,8 +135,8 @@ class Launcher:
         self.env.update(env or {})
         self.children: list[Child] = []
         if start_router:
-            self.children.append(Child(ROUTER_SPEC, [sys.executable, "-m", ROUTER_SPEC.module,
-                                                     "--listen", self.router_endpoint]))
+            listen = [arg for endpoint in (router_listen or [self.router_endpoint]) for arg in ("--listen", endpoint)]
+            self.children.append(Child(ROUTER_SPEC, [sys.executable, "-m", ROUTER_SPEC.module, *listen]))
         for spec in specs:
             self.children.append(Child(spec, [sys.executable, "-m", spec.module, *spec.args]))
         self._stopping = threading.Event()
@@ -348,9 +353,13 @@ def up(args) -> int:
     vehicle = args.vehicle_id or vehicle_id_from_environment(args.up_parser)
     chosen, env = vehicle_address_env(chosen, args.mavlink, args.only, args.up_parser)
     port = free_port() if args.router_port == 0 else args.router_port
-    endpoint = args.router or f"tcp/127.0.0.1:{port}"
+    if args.router and args.router_listen:
+        args.up_parser.error("--router-listen is for the router `trepang up` starts; --router names one already running")
+    endpoint = args.router or (loopback_endpoints(args.router_listen)[0] if args.router_listen
+                               else f"tcp/127.0.0.1:{port}")
     launcher = Launcher(chosen, endpoint, start_router=args.router is None, vehicle=vehicle,
-                        quiet=args.quiet, speedup=args.speedup, lockstep=args.lockstep, env=env)
+                        quiet=args.quiet, speedup=args.speedup, lockstep=args.lockstep, env=env,
+                        router_listen=args.router_listen)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -379,6 +388,10 @@ def add_parser(sub) -> None:
     parser.add_argument("--router-port", type=_port, default=7447, help="port of the router on 127.0.0.1 (0: any free)")
     parser.add_argument("--router", metavar="ENDPOINT", type=zenoh_endpoint,
                         help="use this existing router (zenohd), e.g. tcp/127.0.0.1:7447, instead of starting one")
+    parser.add_argument("--router-listen", action="append", metavar="ENDPOINT", type=zenoh_endpoint,
+                        help="where the router it starts listens instead of 127.0.0.1 (repeatable), e.g. "
+                             "tcp/0.0.0.0:7447 so that a topside router or a GPU host can join; the services "
+                             "connect over loopback")
     add_vehicle_id_options(parser)
     parser.add_argument("--mavlink", type=mavlink_address, metavar="ADDRESS",
                         help="the vehicle's MAVLink address, e.g. tcp:127.0.0.1:5760 for ArduSub SITL: the gateway "

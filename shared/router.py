@@ -17,7 +17,7 @@ import threading
 
 from shared import health
 from shared.bus import RouterSession
-from shared.cli_options import DEFAULT_VEHICLE_ID
+from shared.cli_options import DEFAULT_VEHICLE_ID, loopback_endpoints
 from shared.settings import DEFAULT_ROUTER_ENDPOINT
 
 log = logging.getLogger("trepang.router")
@@ -32,7 +32,7 @@ def serve(listen: list[str], connect: list[str] | None = None, stop: threading.E
         print(f"router ready on {', '.join(listen)}", flush=True)
         # the router has no liveliness token: `trepang health` asks whether a client reaches it
         announced = health.announce(health.ROUTER, session.id, os.environ.get("TREPANG_VEHICLE", DEFAULT_VEHICLE_ID),
-                                    health.local_endpoints(listen))
+                                    loopback_endpoints(listen))
         stop.wait()
     finally:
         health.withdraw(announced)

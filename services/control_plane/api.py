@@ -115,6 +115,7 @@ def create_app(plane: ControlPlane) -> FastAPI:
     _add_pilot_routes(app, plane, require_token)
     _add_telemetry_stream(app, plane)
     _add_console(app)
+    _add_blueos_registration(app)
     plane.backend.extra_routes(app, require_token)
     return app
 
@@ -277,6 +278,27 @@ def _add_telemetry_stream(app: FastAPI, plane: ControlPlane) -> None:
                 await asyncio.sleep(0.02)
         except (WebSocketDisconnect, RuntimeError):
             return
+
+
+def blueos_registration() -> dict[str, Any]:
+    """What BlueOS's web interface reads at ``GET /register_service`` of a page it finds on
+    a port (the Trepang BlueOS extension, docs/deploy.md): the sidebar entry of the console."""
+    from importlib import metadata
+
+    try:
+        version = metadata.version("trepang")
+    except metadata.PackageNotFoundError:
+        version = "0.0.0"
+    return {"name": "Trepang", "description": "Autonomous capture of sea cucumbers, urchins and scallops: "
+            "modes, arming, the pilot's console", "icon": "mdi-fish", "company": "Trepang",
+            "version": version, "new_page": False, "works_in_relative_paths": False, "webpage": "",
+            "api": "/docs"}
+
+
+def _add_blueos_registration(app: FastAPI) -> None:
+    @app.get("/register_service", include_in_schema=False)
+    def register_service() -> dict[str, Any]:
+        return blueos_registration()
 
 
 def _add_console(app: FastAPI) -> None:

@@ -46,6 +46,8 @@ def test_read_only_calls_need_no_token_and_status_lists_services(plane):
     assert client.get("/../../docs").status_code == 200
     assert "paths" in client.get("/../../openapi.json").json()
     assert "operator console" in client.get("/../../").text
+    blueos = client.get("/../../register_service").json()     # BlueOS's sidebar entry (docs/deploy.md)
+    assert blueos["name"] == "Trepang" and blueos["api"] == "/docs" and blueos["version"]
 
 
 @pytest.mark.parametrize("method,path,body", [

@@ -205,3 +205,10 @@ def test_up_mavlink_points_the_gateway_at_that_vehicle_and_starts_no_simulator(s
     assert "services: vehicle_gateway" in log and "simulator: started" not in log
     up.send_signal(signal.SIGINT)
     assert up.wait(timeout=15) == 0
+
+
+def test_a_wildcard_listener_is_reached_on_loopback():
+    from shared.cli_options import loopback_endpoints
+
+    assert loopback_endpoints(["tcp/0.0.0.0:7447", "tcp/192.168.2.2:7448", "udp/[::]:7449"]) == [
+        "tcp/127.0.0.1:7447", "tcp/192.168.2.2:7448", "udp/127.0.0.1:7449"]

@@ -52,12 +52,12 @@ def test_this_containers_processes_from_their_identities(spawn, service_env, tmp
     endpoint = f"tcp/127.0.0.1:{port}"
     env["TREPANG_BUS__CONNECT"] = json.dumps([endpoint])
     assert health(env=env).returncode == 1       # nothing declared yet
-    spawn(["shared.router", "--listen", f"tcp/0.0.0.0:{port}"], env=env, name="own_router")
+    spawn(["shared.router", "--listen", endpoint], env=env, name="own_router")
     servo = spawn(["services.fuzzy_servo.service"], env=env)
     wait_until(lambda: {i["service"] for i in identities(folder)} == {"router", "fuzzy_servo"}, 30,
                message="the router's and the servo's identities")
     router_identity = next(i for i in identities(folder) if i["service"] == "router")
-    assert router_identity["connect"] == [f"tcp/127.0.0.1:{port}"]     # its wildcard listen, on loopback
+    assert router_identity["connect"] == [endpoint]
 
     result = health(env=env)
     assert result.returncode == 0, result.stdout + result.stderr

@@ -103,3 +103,22 @@ def test_unknown_service_is_a_clear_error():
     out = subprocess.run([sys.executable, "-m", "shared.cli", "up", "--only", "warp_drive"],
                          capture_output=True, text=True, timeout=30)
     assert out.returncode != 0 and "unknown service 'warp_drive'" in out.stderr
+
+
+def test_the_router_it_starts_listens_where_told_and_the_services_join_it(tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ, TREPANG_STATE_DIR=str(tmp_path), TREPANG_VEHICLE="listentest")
+    with open(tmp_path / "up.log", "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "up", "--only", "fuzzy_servo",
+                                 "--router-listen", endpoint], env=env, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            def alive() -> bool:
+                return subprocess.run([sys.executable, "-m", "shared.cli", "health", "fuzzy_servo", "--router",
+                                       endpoint, "--vehicle-id", "listentest", "--timeout", "1"],
+                                      capture_output=True, timeout=30).returncode == 0
+            wait_until(alive, 40, interval=0.2, message=f"the servo alive through the router on {endpoint}")
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=10)
+    assert f"router {endpoint}" in (tmp_path / "up.log").read_text()
