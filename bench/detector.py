@@ -93,13 +93,59 @@ def accuracy(path: Path, data: Path, split: str, limit: int | None) -> dict:
             "images": r["images"]}
 
 
+def measure_detectors(bus, n_proc: int, jpegs: list[bytes], seconds: float, hz: float,
+                      come_up_s: float = 120.0) -> dict:
+    """Once ``n_proc`` detector instances on ``bus`` count each other as members, publish the
+    camera at ``hz`` for ``seconds`` and measure: detections/s (after the first second),
+    frames processed twice, stale drops, latency, detections per instance."""
+    from shared import topics
+    from shared.schemas import ImageHeader
+
+    got, stats = [], {}
+    lock = threading.Lock()
+
+    def on_det(msg):
+        with lock:
+            got.append((time.monotonic(), msg))
+
+    bus.subscribe(topics.DETECTIONS, on_det)
+    bus.subscribe(topics.STATS, lambda st: stats.__setitem__(st.instance, st), "detector", "*")
+    deadline = time.monotonic() + come_up_s
+    while time.monotonic() < deadline:
+        if len(stats) == n_proc and all(s.detail.get("members") == n_proc for s in stats.values()):
+            break
+        time.sleep(0.2)
+    else:
+        raise RuntimeError(f"{n_proc} detectors did not come up")
+    dropped_before = sum(int(s.detail.get("dropped_stale", 0)) for s in stats.values())
+    pub = bus.publisher(topics.CAMERA_FORWARD)
+    t0 = time.monotonic()
+    i = 0
+    while time.monotonic() - t0 < seconds:
+        pub.put_image(ImageHeader(width=640, height=480), jpegs[i % len(jpegs)])
+        i += 1
+        time.sleep(max(0.0, t0 + i / hz - time.monotonic()))
+    time.sleep(1.5)
+    with lock:
+        window = [m for t, m in got if t0 + 1.0 <= t <= t0 + seconds]
+        seqs = [m.image_seq for _, m in got]
+    lat = np.asarray([m.latency_ms for m in window]) if window else np.zeros(1)
+    drops = sum(int(s.detail.get("dropped_stale", 0)) for s in stats.values()) - dropped_before
+    per_instance: dict[str, int] = {}
+    for m in window:
+        per_instance[m.detector] = per_instance.get(m.detector, 0) + 1
+    return {"published": i, "published_hz": i / seconds,
+            "detections_per_s": len(window) / max(1e-9, seconds - 1.0),
+            "duplicates": len(seqs) - len(set(seqs)), "stale_drops": drops,
+            "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p99_ms": float(np.percentile(lat, 99)),
+            "per_instance": sorted(per_instance.values(), reverse=True)}
+
+
 def service_throughput(n_proc: int, model: Path, jpegs: list[bytes], seconds: float, hz: float) -> dict:
     import psutil
 
-    from shared import topics
     from shared.bus import open_bus
     from shared.launcher import free_port
-    from shared.schemas import ImageHeader
     from shared.settings import BusSettings
 
     port = free_port()
@@ -117,41 +163,9 @@ def service_throughput(n_proc: int, model: Path, jpegs: list[bytes], seconds: fl
             procs.append(subprocess.Popen([sys.executable, "-m", "services.detector.service"], cwd=REPO, env=env,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         bus = open_bus(BusSettings(connect=[endpoint]), vehicle, "bench")
-        got, stats = [], {}
-        lock = threading.Lock()
-
-        def on_det(msg):
-            with lock:
-                got.append((time.monotonic(), msg))
-
-        bus.subscribe(topics.DETECTIONS, on_det)
-        bus.subscribe(topics.STATS, lambda st: stats.__setitem__(st.instance, st), "detector", "*")
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            if len(stats) == n_proc and all(s.detail.get("members") == n_proc for s in stats.values()):
-                break
-            time.sleep(0.2)
-        else:
-            raise RuntimeError(f"{n_proc} detectors did not come up")
-        pub = bus.publisher(topics.CAMERA_FORWARD)
-        t0 = time.monotonic()
-        i = 0
-        while time.monotonic() - t0 < seconds:
-            pub.put_image(ImageHeader(width=640, height=480), jpegs[i % len(jpegs)])
-            i += 1
-            time.sleep(max(0.0, t0 + i / hz - time.monotonic()))
-        time.sleep(1.5)
-        with lock:
-            window = [m for t, m in got if t0 + 1.0 <= t <= t0 + seconds]
+        result = measure_detectors(bus, n_proc, jpegs, seconds, hz)
         rss = [psutil.Process(p.pid).memory_info().rss / 2**20 for p in procs[1:]]
-        lat = np.asarray([m.latency_ms for m in window]) if window else np.zeros(1)
-        seqs = [m.image_seq for _, m in got]
-        drops = sum(int(s.detail.get("dropped_stale", 0)) for s in stats.values())
-        return {"processes": n_proc, "published": i, "published_hz": i / seconds,
-                "detections_per_s": len(window) / max(1e-9, seconds - 1.0),
-                "duplicates": len(seqs) - len(set(seqs)), "stale_drops": drops,
-                "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p99_ms": float(np.percentile(lat, 99)),
-                "rss_mb_max": max(rss), "rss_mb_each": [round(r) for r in rss]}
+        return {"processes": n_proc, **result, "rss_mb_max": max(rss), "rss_mb_each": [round(r) for r in rss]}
     finally:
         if bus is not None:
             bus.close()

@@ -14,6 +14,8 @@ IMAGES="${IMAGES:-trepang trepang-ml trepang-blueos}"
 VERSION="$("$PY" -c 'import tomllib; print(tomllib.load(open("pyproject.toml", "rb"))["project"]["version"])')"
 TORCH_IMAGE="trepang-torch:$(grep -m1 -o '"torch==[^"]*"' pyproject.toml | tr -d '"' | cut -d= -f3)"
 say() { echo "[images] $*"; }
+# the engine's legacy builder (no buildx here) says it is deprecated at every build
+quiet_build() { docker build -q "$@" 2> >(grep -v -e 'legacy builder is deprecated' -e 'buildx' -e '^ *$' >&2) >/dev/null; }
 
 deploy/check-engine.sh "$PY" >/dev/null
 
@@ -43,21 +45,20 @@ built_hash="$(docker image inspect -f '{{index .Config.Labels "org.trepang.wheel
 built_base="$(docker image inspect -f '{{index .Config.Labels "org.trepang.base"}}' "$TORCH_IMAGE" 2>/dev/null || true)"
 if [[ " $IMAGES " == *" trepang-ml "* ]] && { [ "$wheels_hash" != "$built_hash" ] || [ "$BASE_IMAGE" != "$built_base" ]; }; then
     say "building $TORCH_IMAGE from deploy/wheelhouse/ml (a few minutes)"
-    docker build -q -f deploy/torch.Dockerfile --build-arg BASE_IMAGE="$BASE_IMAGE" \
+    quiet_build -f deploy/torch.Dockerfile --build-arg BASE_IMAGE="$BASE_IMAGE" \
         --label org.trepang.wheels="$wheels_hash" --label org.trepang.base="$BASE_IMAGE" \
-        -t "$TORCH_IMAGE" deploy/wheelhouse/ml >/dev/null
+        -t "$TORCH_IMAGE" deploy/wheelhouse/ml
 fi
 
 build() {  # TARGET [docker build arguments]
     local target="$1"; shift
     say "building $target:$VERSION"
-    docker build -q --build-arg BASE_IMAGE="$BASE_IMAGE" --build-arg TORCH_IMAGE="$TORCH_IMAGE" \
-        --label org.opencontainers.image.version="$VERSION" \
-        -t "$target:$VERSION" -t "$target:latest" "$@" >/dev/null
+    quiet_build --label org.opencontainers.image.version="$VERSION" -t "$target:$VERSION" -t "$target:latest" "$@"
 }
 for image in $IMAGES; do
     case "$image" in
-        trepang|trepang-ml) build "$image" -f deploy/Dockerfile --target "$image" . ;;
+        trepang|trepang-ml) build "$image" -f deploy/Dockerfile --target "$image" --build-arg BASE_IMAGE="$BASE_IMAGE" \
+                                --build-arg TORCH_IMAGE="$TORCH_IMAGE" . ;;
         trepang-blueos) build "$image" -f deploy/blueos/Dockerfile --build-arg VERSION="$VERSION" deploy/blueos ;;
         *) echo "build-images: unknown image $image" >&2; exit 2 ;;
     esac

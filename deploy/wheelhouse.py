@@ -60,7 +60,7 @@ def normalise(name: str) -> str:
 
 def pip_download(requirements: list[str], dest: Path, platform: str | None) -> None:
     dest.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--disable-pip-version-check",
+    cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:", "--disable-pip-version-check",
            "-d", str(dest), "-c", str(CONSTRAINTS)]
     if platform:
         cmd += ["--platform", platform, "--python-version", "3.11", "--implementation", "cp"]
