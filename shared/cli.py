@@ -36,12 +36,6 @@ def _services(args: argparse.Namespace) -> int:
     return 0
 
 
-def _router(args: argparse.Namespace) -> int:
-    from shared import router
-
-    return router.main(args.rest)
-
-
 def _demo(args: argparse.Namespace) -> int:
     from missions import demo
 
@@ -52,7 +46,7 @@ EVALUATION_COMMANDS = ("evaluation.servo.cli",)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from shared import health, launcher
+    from shared import health, launcher, router
     from shared.registry import discover
 
     parser = argparse.ArgumentParser(
@@ -81,9 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
     services = sub.add_parser("services", help="list the services this installation has")
     services.set_defaults(func=_services)
 
-    router = sub.add_parser("router", help="run the Zenoh router alone (see `trepang router --help`)", add_help=False)
-    router.add_argument("rest", nargs=argparse.REMAINDER)
-    router.set_defaults(func=_router)
+    router_parser = sub.add_parser("router", help="run the Zenoh router alone (see `trepang router --help`)",
+                                   description=router.DESCRIPTION)
+    router.add_arguments(router_parser)
+    router_parser.set_defaults(func=router.run)
 
     health_parser = sub.add_parser("health", help="say whether a service is alive on the bus, exit 0/1 "
                                                   "(a container's HEALTHCHECK)",

@@ -16,14 +16,15 @@ import sys
 import threading
 
 from shared import health
-from shared.bus import RouterSession
-from shared.cli_options import DEFAULT_VEHICLE_ID, loopback_endpoints
+from shared.cli_options import DEFAULT_VEHICLE_ID, loopback_endpoints, zenoh_endpoint
 from shared.settings import DEFAULT_ROUTER_ENDPOINT
 
 log = logging.getLogger("trepang.router")
 
 
 def serve(listen: list[str], connect: list[str] | None = None, stop: threading.Event | None = None) -> None:
+    from shared.bus import RouterSession   # here: `trepang --help` builds this parser without Zenoh
+
     stop = stop or threading.Event()
     session = RouterSession(listen, connect or [])
     announced = None
@@ -39,15 +40,24 @@ def serve(listen: list[str], connect: list[str] | None = None, stop: threading.E
         session.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="trepang router",
-        description="Run Trepang's Zenoh router (router mode, multicast scouting off).")
-    parser.add_argument("--listen", action="append", default=None,
+DESCRIPTION = "Run Trepang's Zenoh router (router mode, multicast scouting off)."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", type=zenoh_endpoint,
                         help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER_ENDPOINT})")
-    parser.add_argument("--connect", action="append", default=[],
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=zenoh_endpoint,
                         help="another router to link to, e.g. the onboard computer's (repeatable)")
-    args = parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m shared.router", description=DESCRIPTION)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
+    """The router in the foreground until SIGTERM or SIGINT."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(levelname)s %(message)s", stream=sys.stderr)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -76,7 +76,7 @@ def stack(tmp_path_factory):
         logs = compose("logs", "--no-color", "--tail", "40", check=False).stdout
         compose("down", "--volumes", "--remove-orphans", "--timeout", "10", check=False)
         left = compose.leftovers()
-        if any(left.values()):
+        if any(left.values()) or s.healthy_after_s is None:
             print(logs)
         assert not any(left.values()), f"`compose down` left {left}"
 

@@ -52,7 +52,7 @@ def test_this_containers_processes_from_their_identities(spawn, service_env, tmp
     endpoint = f"tcp/127.0.0.1:{port}"
     env["TREPANG_BUS__CONNECT"] = json.dumps([endpoint])
     assert health(env=env).returncode == 1       # nothing declared yet
-    spawn(["shared.router", "--listen", endpoint], env=env, name="own_router")
+    spawn(["shared.cli", "router", "--listen", endpoint], env=env, name="own_router")   # `trepang router`
     servo = spawn(["services.fuzzy_servo.service"], env=env)
     wait_until(lambda: {i["service"] for i in identities(folder)} == {"router", "fuzzy_servo"}, 30,
                message="the router's and the servo's identities")
