@@ -23,9 +23,9 @@ services:
       #   TREPANG_BUS__USER: detector
       #   TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_detector
     healthcheck:
-      test: ["CMD", "python3", "-m", "shared.health"]
+      test: ["CMD", "python3", "-m", "shared.health", "--timeout", "25"]
       interval: 10s
-      timeout: 8s
+      timeout: 30s
       retries: 3
       start_period: 60s
     cap_drop: [ALL]

@@ -23,9 +23,9 @@ x-service: &service
   # The images' HEALTHCHECK, spelt out: the liveliness token of the service in the container,
   # asked over the bus (`trepang health`, docs/deploy.md#health).
   healthcheck:
-    test: ["CMD", "python3", "-m", "shared.health"]
+    test: ["CMD", "python3", "-m", "shared.health", "--timeout", "25"]
     interval: 10s
-    timeout: 8s
+    timeout: 30s
     retries: 3
     start_period: 60s
   cap_drop: [ALL]

@@ -71,8 +71,10 @@ LABEL org.opencontainers.image.title="trepang" \
       org.opencontainers.image.description="Trepang autonomy stack for small ROVs: the services without a neural network" \
       org.opencontainers.image.licenses="Apache-2.0"
 # The health of the service in this container: its liveliness token, asked over the bus
-# (each process writes its bus identity into $TREPANG_HEALTH_DIR once its token is declared).
-HEALTHCHECK --interval=10s --timeout=8s --start-period=60s --retries=3 CMD ["python3", "-m", "shared.health"]
+# (each process writes its bus identity into $TREPANG_HEALTH_DIR once its token is declared; a
+# check that starts before that waits for it, up to 25 s, so a slow start is seen at once).
+HEALTHCHECK --interval=10s --timeout=30s --start-period=60s --retries=3 \
+    CMD ["python3", "-m", "shared.health", "--timeout", "25"]
 ENTRYPOINT ["tini", "-g", "--", "trepang"]
 CMD ["--help"]
 
@@ -94,6 +96,7 @@ WORKDIR /var/lib/trepang
 LABEL org.opencontainers.image.title="trepang-ml" \
       org.opencontainers.image.description="Trepang autonomy stack for small ROVs, with torch: the detector" \
       org.opencontainers.image.licenses="Apache-2.0"
-HEALTHCHECK --interval=10s --timeout=8s --start-period=60s --retries=3 CMD ["python3", "-m", "shared.health"]
+HEALTHCHECK --interval=10s --timeout=30s --start-period=60s --retries=3 \
+    CMD ["python3", "-m", "shared.health", "--timeout", "25"]
 ENTRYPOINT ["tini", "-g", "--", "trepang"]
 CMD ["--help"]

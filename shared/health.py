@@ -34,6 +34,7 @@ from shared.cli_options import add_vehicle_id_options, zenoh_endpoint
 HEALTH_DIR_ENV = "TREPANG_HEALTH_DIR"
 ROUTER = "router"
 DEFAULT_TIMEOUT_S = 5.0
+MIN_BUS_CHECK_S = 2.0   # what a check that waited for the identity still gives the bus
 
 
 @dataclass(frozen=True)
@@ -159,10 +160,17 @@ def describe(service: str, instance: str | None, vehicle: str, via: str, seen: b
 
 
 def check_this_container(folder: Path, timeout_s: float, say=print) -> bool:
-    found = identities(folder)
-    if not found:
-        say(f"no process in this container has declared its health yet (nothing in {folder})")
-        return False
+    """Every process of this container alive on the bus; where none has declared itself yet
+    (the container is starting), wait for one within ``timeout_s``: a HEALTHCHECK that starts
+    while the service still loads (the detector's torch) then passes as soon as it is up,
+    instead of an interval later."""
+    deadline = time.monotonic() + timeout_s
+    while not (found := identities(folder)):
+        if time.monotonic() >= deadline:
+            say(f"no process in this container has declared its health within {timeout_s:g} s (nothing in {folder})")
+            return False
+        time.sleep(0.2)
+    timeout_s = max(MIN_BUS_CHECK_S, deadline - time.monotonic())
     healthy = True
     groups: dict[tuple[tuple[str, ...], str], list[tuple[str, str | None]]] = {}
     for identity in found:
@@ -176,8 +184,8 @@ def check_this_container(folder: Path, timeout_s: float, say=print) -> bool:
 DESCRIPTION = ("Say whether a service is alive on the bus (its liveliness token) and exit 0 if it is, 1 if not: "
                "a container's HEALTHCHECK.")
 EPILOG = (f"Without SERVICE: the processes of this container, from the identities they wrote into "
-          f"${HEALTH_DIR_ENV} (the images set it). The bus is joined through --router, else "
-          "TREPANG_BUS__CONNECT, else tcp/127.0.0.1:7447.")
+          f"${HEALTH_DIR_ENV} (the images set it), waiting up to --timeout for the first to appear. The bus is "
+          "joined through --router, else TREPANG_BUS__CONNECT, else tcp/127.0.0.1:7447.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -188,7 +196,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--router", action="append", metavar="ENDPOINT", type=zenoh_endpoint,
                         help="Zenoh endpoint to ask through, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
-                        help=f"seconds to wait for the token (default {DEFAULT_TIMEOUT_S:g})")
+                        help=f"seconds to wait for the token, and without SERVICE for a process to declare "
+                             f"itself (default {DEFAULT_TIMEOUT_S:g})")
 
 
 def run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:

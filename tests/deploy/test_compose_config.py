@@ -92,8 +92,8 @@ def test_the_token_is_a_compose_secret_never_inline(render):
 def test_every_service_has_the_bus_healthcheck(render):
     for name, service in render()["services"].items():
         check = service["healthcheck"]
-        assert check["test"] == ["CMD", "python3", "-m", "shared.health"], name
-        assert check["interval"] == "10s" and check["start_period"] == "1m0s", name
+        assert check["test"] == ["CMD", "python3", "-m", "shared.health", "--timeout", "25"], name
+        assert check["interval"] == "10s" and check["timeout"] == "30s" and check["start_period"] == "1m0s", name
 
 
 def test_the_detector_runs_the_ml_image_and_scales_the_others_are_lean(render):

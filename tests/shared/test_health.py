@@ -51,7 +51,8 @@ def test_this_containers_processes_from_their_identities(spawn, service_env, tmp
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env["TREPANG_BUS__CONNECT"] = json.dumps([endpoint])
-    assert health(env=env).returncode == 1       # nothing declared yet
+    nothing = health(env=env, timeout_s=0.5)
+    assert nothing.returncode == 1 and "no process in this container has declared its health within" in nothing.stdout
     spawn(["shared.cli", "router", "--listen", endpoint], env=env, name="own_router")   # `trepang router`
     servo = spawn(["services.fuzzy_servo.service"], env=env)
     wait_until(lambda: {i["service"] for i in identities(folder)} == {"router", "fuzzy_servo"}, 30,
@@ -79,5 +80,19 @@ def test_a_stopped_service_withdraws_its_identity(spawn, service_env, tmp_path):
     servo.send_signal(signal.SIGTERM)
     assert servo.wait(timeout=5) == 0
     assert identities(folder) == []
-    result = health(env=env)
-    assert result.returncode == 1 and "no process in this container has declared its health yet" in result.stdout
+    result = health(env=env, timeout_s=1)
+    assert result.returncode == 1 and "no process in this container has declared its health within 1 s" in result.stdout
+
+
+def test_a_check_begun_before_the_service_declares_waits_for_it(spawn, service_env, tmp_path, vehicle):
+    """A container's first HEALTHCHECK may start while its service still loads: it waits."""
+    env = dict(service_env, TREPANG_HEALTH_DIR=str(tmp_path / "health"))
+    check = subprocess.Popen([sys.executable, "-m", "shared.cli", "health", "--timeout", "40"], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        spawn(["services.fuzzy_servo.service"], env=env)
+        out, _ = check.communicate(timeout=60)
+    finally:
+        if check.poll() is None:
+            check.kill()
+    assert check.returncode == 0 and f"fuzzy_servo: alive on vehicle {vehicle}" in out, out
