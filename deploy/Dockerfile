@@ -8,7 +8,7 @@
 # (deploy/torch.Dockerfile). BASE_IMAGE is python:3.11-slim where a registry is reachable, or
 # the local Debian bookworm base that deploy/make-base.sh makes.
 #
-# Layers: runtime (user, tini, venv) | dependency wheels | [torch] | Trepang's source, so a
+# Layers: runtime (user, tini) | dependency wheels | [torch] | Trepang's source, so a
 # change of the source rebuilds only the last, small layer.
 
 ARG BASE_IMAGE=python:3.11-slim-bookworm
@@ -30,6 +30,14 @@ ENV PATH=/opt/trepang/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
     TREPANG_STATE_DIR=/var/lib/trepang \
     TREPANG_HEALTH_DIR=/tmp/trepang-health
+WORKDIR /var/lib/trepang
+# The health of the service in the container: its liveliness token, asked over the bus
+# (each process writes its bus identity into $TREPANG_HEALTH_DIR once its token is declared; a
+# check that starts before that waits for it, up to 25 s, so a slow start is seen at once).
+HEALTHCHECK --interval=10s --timeout=30s --start-period=60s --retries=3 \
+    CMD ["python3", "-m", "shared.health", "--timeout", "25"]
+ENTRYPOINT ["tini", "-g", "--", "trepang"]
+CMD ["--help"]
 
 # ---------------------------------------------------------------- the dependencies (lean wheels)
 FROM ${BASE_IMAGE} AS lean-deps
@@ -63,20 +71,10 @@ COPY --from=lean-venv /opt/trepang/venv/ /opt/trepang/venv/
 COPY --from=build /install/ /opt/trepang/venv/
 COPY --from=lean-deps /build/check-image.py /opt/trepang/
 # compiled in place; every service imports, and the lean-process rule holds: no torch here
-RUN python3 -m compileall -q -j 0 /opt/trepang/venv/lib/python3*/site-packages \
-    && python3 /opt/trepang/check-image.py lean
+RUN python3 /opt/trepang/check-image.py lean
 USER trepang
-WORKDIR /var/lib/trepang
-LABEL org.opencontainers.image.title="trepang" \
-      org.opencontainers.image.description="Trepang autonomy stack for small ROVs: the services without a neural network" \
-      org.opencontainers.image.licenses="Apache-2.0"
-# The health of the service in this container: its liveliness token, asked over the bus
-# (each process writes its bus identity into $TREPANG_HEALTH_DIR once its token is declared; a
-# check that starts before that waits for it, up to 25 s, so a slow start is seen at once).
-HEALTHCHECK --interval=10s --timeout=30s --start-period=60s --retries=3 \
-    CMD ["python3", "-m", "shared.health", "--timeout", "25"]
-ENTRYPOINT ["tini", "-g", "--", "trepang"]
-CMD ["--help"]
+LABEL org.opencontainers.image.title="trepang" org.opencontainers.image.licenses="Apache-2.0"
+LABEL org.opencontainers.image.description="Trepang autonomy stack for small ROVs: the services without a neural network"
 
 # ---------------------------------------------------------------- torch, from its own image
 FROM ${TORCH_IMAGE} AS torch
@@ -89,14 +87,7 @@ COPY --from=torch /opt/trepang/ml/ /opt/trepang/ml/
 RUN echo /opt/trepang/ml > "$(python3 -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/trepang-ml.pth"
 COPY --from=build /install/ /opt/trepang/venv/
 COPY --from=lean-deps /build/check-image.py /opt/trepang/
-RUN python3 -m compileall -q -j 0 /opt/trepang/venv/lib/python3*/site-packages \
-    && python3 /opt/trepang/check-image.py ml
+RUN python3 /opt/trepang/check-image.py ml
 USER trepang
-WORKDIR /var/lib/trepang
-LABEL org.opencontainers.image.title="trepang-ml" \
-      org.opencontainers.image.description="Trepang autonomy stack for small ROVs, with torch: the detector" \
-      org.opencontainers.image.licenses="Apache-2.0"
-HEALTHCHECK --interval=10s --timeout=30s --start-period=60s --retries=3 \
-    CMD ["python3", "-m", "shared.health", "--timeout", "25"]
-ENTRYPOINT ["tini", "-g", "--", "trepang"]
-CMD ["--help"]
+LABEL org.opencontainers.image.title="trepang-ml" org.opencontainers.image.licenses="Apache-2.0"
+LABEL org.opencontainers.image.description="Trepang autonomy stack for small ROVs, with torch: the detector"

@@ -1,14 +1,21 @@
-"""Run at the end of an image build: every service module the image is for imports, and the
-lean image holds the lean-process rule (no torch is imported; none is even installed).
+"""Run at the end of an image build: Trepang's source is compiled where it lies (a .pyc names
+its source's path, so it is compiled in place, not in the build stage), every service module
+the image is for imports, and the lean image holds the lean-process rule (no torch is
+imported; none is even installed).
 
     python3 deploy/check-image.py lean|ml
 """
 
+import compileall
 import importlib
 import importlib.util
 import sys
+import sysconfig
 
-from shared.registry import discover
+if not compileall.compile_dir(sysconfig.get_paths()["purelib"], quiet=1, workers=0):
+    sys.exit("check-image: the installed source does not compile")
+
+from shared.registry import discover  # noqa: E402  (after compiling: its .pyc is written too)
 
 kind = sys.argv[1]
 specs = [s for s in discover().values() if kind == "ml" or not s.uses_torch]
