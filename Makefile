@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 SEED ?= 0
 SPEEDUP ?= 1
 
-.PHONY: demo test bench bench-bus bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo bench-detector-scale images secrets compose-test blueos-test clean
+.PHONY: demo test bench bench-bus bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo bench-detector-scale docker-engine images secrets compose-test blueos-test clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,23 +28,26 @@ bench-services: $(STAMP)
 
 # Containers (docs/deploy.md): they need a Docker engine; deploy/check-engine.sh says what to
 # install where none answers. The images come from deploy/wheelhouse/ and a local or pulled base.
-images: $(STAMP)
+docker-engine:
+	@deploy/check-engine.sh --engine-only
+
+images: docker-engine $(STAMP)
 	@deploy/build-images.sh $(PY)
 
 secrets:
 	@deploy/make-secrets.sh
 
-compose-test: $(STAMP)
+compose-test: docker-engine $(STAMP)
 	@deploy/check-engine.sh $(PY) >/dev/null
 	@IMAGES="trepang trepang-ml" deploy/build-images.sh $(PY)
 	@TREPANG_DOCKER_TESTS=1 $(PY) -m pytest -q -p no:cacheprovider tests/deploy/test_compose_stack.py
 
-blueos-test: $(STAMP)
+blueos-test: docker-engine $(STAMP)
 	@deploy/check-engine.sh $(PY) >/dev/null
 	@IMAGES="trepang trepang-blueos" deploy/build-images.sh $(PY)
 	@TREPANG_DOCKER_TESTS=1 $(PY) -m pytest -q -p no:cacheprovider tests/deploy/test_blueos.py
 
-bench-detector-scale: $(STAMP)
+bench-detector-scale: docker-engine $(STAMP)
 	@deploy/check-engine.sh $(PY) >/dev/null
 	@IMAGES="trepang trepang-ml" deploy/build-images.sh $(PY)
 	@$(PY) bench/detector_scale.py

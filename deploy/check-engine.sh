@@ -2,8 +2,10 @@
 # Is a Docker engine reachable, with a compose v2 client? Exit 0 if so; else say what is
 # missing and what to install, and exit 1. Prints the compose command to use on success
 # (`docker compose`, or the compose-go binary that .venv holds).
-#   deploy/check-engine.sh [VENV_PYTHON]
+#   deploy/check-engine.sh [VENV_PYTHON]     (--engine-only: the engine alone, before .venv exists)
 set -uo pipefail
+ENGINE_ONLY=0
+if [ "${1:-}" = --engine-only ]; then ENGINE_ONLY=1; shift; fi
 PY="${1:-.venv/bin/python}"
 
 if ! command -v docker >/dev/null; then
@@ -24,6 +26,7 @@ check-engine: no Docker engine answers at ${DOCKER_HOST:-unix:///var/run/docker.
 MSG
     exit 1
 fi
+[ "$ENGINE_ONLY" = 1 ] && exit 0
 if docker compose version >/dev/null 2>&1; then
     echo "docker compose"
     exit 0
