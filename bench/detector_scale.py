@@ -1,6 +1,6 @@
 """Detector scaling in containers (`make bench-detector-scale`): `docker compose up --scale
 detector=N` for N = 1, 2, 3 (one torch thread each, compose.yaml's default), the camera
-published from this host through the router's port faster than the replicas can take it.
+published from this host through the router's port faster than the replicas take it (60 Hz).
 
 For each N: detections/s, frames processed twice (must be 0: the replicas share the stream by
 liveliness rank), stale drops, latency, and each replica's share; and the speed-up over one
@@ -68,7 +68,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--replicas", default="1,2,3", help="comma-separated replica counts, in order")
     parser.add_argument("--seconds", type=float, default=20.0, help="measured window per replica count")
-    parser.add_argument("--hz", type=float, default=60.0, help="camera rate (above what the replicas can take)")
+    parser.add_argument("--hz", type=float, default=60.0, help="camera rate: above what the replicas take, so that "
+                        "their capacity is measured (the simulator's camera is 30 Hz)")
     parser.add_argument("--frames", type=int, default=40, help="distinct JPEG frames cycled through")
     parser.add_argument("--data", type=Path, help="VOC folder to take frames from (default: rendered now)")
     parser.add_argument("--json", type=Path, help="where the figures go "
