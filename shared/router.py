@@ -28,9 +28,9 @@ import threading
 import time
 from pathlib import Path
 
-from shared import acl
+from shared import acl, health
 from shared.bus import BusError, RouterSecurity, RouterSession, enable_zenoh_log
-from shared.cli_options import vehicle_id, zenoh_endpoint
+from shared.cli_options import DEFAULT_VEHICLE_ID, loopback_endpoints, vehicle_id, zenoh_endpoint
 from shared.settings import DEFAULT_ROUTER_ENDPOINT, read_password_file
 
 log = logging.getLogger("trepang.router")
@@ -44,14 +44,19 @@ def serve(listen: list[str], connect: list[str] | None = None, stop: threading.E
     stop = stop or threading.Event()
     connect = connect or []
     session = RouterSession(listen, connect, security)
+    announced = None
     try:
         log.info("zenoh router %s listening on %s", session.id, ", ".join(listen))
         print(f"router ready on {', '.join(listen)}", flush=True)
+        # the router has no liveliness token: `trepang health` asks whether a client reaches it
+        announced = health.announce(health.ROUTER, session.id, os.environ.get("TREPANG_VEHICLE", DEFAULT_VEHICLE_ID),
+                                    loopback_endpoints(listen))
         if connect:
             _report_links(session, connect, stop)
         else:
             stop.wait()
     finally:
+        health.withdraw(announced)
         session.close()
 
 
