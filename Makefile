@@ -34,8 +34,8 @@ docker-engine:
 images: docker-engine $(STAMP)
 	@deploy/build-images.sh $(PY)
 
-secrets:
-	@deploy/make-secrets.sh
+secrets: $(STAMP)
+	@deploy/make-secrets.sh $(PY)
 
 compose-test: docker-engine $(STAMP)
 	@deploy/check-engine.sh $(PY) >/dev/null

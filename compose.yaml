@@ -2,14 +2,20 @@
 # Zenoh client of the router by its service name (tcp/router:7447). docs/deploy.md has the
 # recipes; in short:
 #
-#   make images secrets                    # build trepang + trepang-ml; make secrets/control_plane_token
+#   make images secrets                    # build trepang + trepang-ml; make the secrets in ./secrets
 #   docker compose --profile sim up        # the stack on the simulated ROV (the containerised `make demo`)
 #   docker compose up --scale detector=3   # three detectors share the camera stream
 #   docker compose -f compose.yaml -f compose.gpu.yaml up     # the detector on an NVIDIA GPU
 #
 # Settings: TREPANG_* variables from the env file (deploy/trepang.env, or the one
 # TREPANG_ENV_FILE names); the variables below (${...}) from the shell or ./.env. The control
-# plane's token is a compose secret (a file, never this file nor the environment).
+# plane's token and the bus passwords are compose secrets (files, never this file nor the
+# environment).
+#
+# The bus is locked down (docs/bus.md): the router generates its access control from the
+# services' declarations (--acl auto) and checks each session's user and password against
+# the users file; each service logs in as itself (user = service name) with its own password,
+# the one secret it is given.
 
 name: trepang
 
@@ -40,20 +46,19 @@ x-bus: &bus
   TREPANG_BUS__MODE: client
   TREPANG_BUS__CONNECT: '["tcp/router:7447"]'
   TREPANG_BUS__CONNECT_TIMEOUT_S: "30"
-  # ACCESS CONTROL (placeholder, added with the router's ACL): each service's bus user and
-  # its password as a compose secret, e.g. for the fuzzy servo:
-  #   TREPANG_BUS__USER: fuzzy_servo
-  #   TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_fuzzy_servo
+  # each service adds its bus user and password file (its compose secret bus_<service>)
 
 services:
   router:
     <<: *service
     depends_on: {}
-    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
-    # ACCESS CONTROL (placeholder): the ACL generated from the ServiceSpecs and the users'
-    # passwords from a compose secret:
-    #   command: ["router", "--listen", "tcp/0.0.0.0:7447", "--acl", "auto", "--users", "/run/secrets/bus_users"]
-    #   secrets: [bus_users]
+    # the access control generated from the ServiceSpecs; the users' passwords from a secret
+    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--acl", "auto", "--users", "/run/secrets/bus_users"]
+    environment:
+      # its health check logs in as `health`, a user with no rights: it proves the router answers
+      TREPANG_BUS__USER: health
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_health
+    secrets: [bus_users, bus_health]
     ports:
       # tools on this host (trepang record, a second router) reach the bus here
       - "${TREPANG_ROUTER_BIND:-127.0.0.1}:${TREPANG_ROUTER_PORT:-7447}:7447"
@@ -64,26 +69,34 @@ services:
     command: ["run", "simulator"]
     environment:
       <<: *bus
+      TREPANG_BUS__USER: simulator
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_simulator
       TREPANG_SIMULATOR_MAVLINK: '["tcp:0.0.0.0:5760"]'
       # the world waits for the detector's answers (as `trepang up` runs it; README "Clocks")
       TREPANG_SIMULATOR_LOCKSTEP: "true"
+    secrets: [bus_simulator]
 
   vehicle_gateway:
     <<: *service
     command: ["run", "vehicle_gateway"]
     environment:
       <<: *bus
+      TREPANG_BUS__USER: vehicle_gateway
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_vehicle_gateway
       # the simulator by default; a ROV through BlueOS: TREPANG_MAVLINK=udpin:0.0.0.0:14550
       TREPANG_VEHICLE_GATEWAY_MAVLINK: ${TREPANG_MAVLINK:-tcp:simulator:5760}
+    secrets: [bus_vehicle_gateway]
 
   control_plane:
     <<: *service
     command: ["run", "control_plane"]
     environment:
       <<: *bus
+      TREPANG_BUS__USER: control_plane
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_control_plane
       TREPANG_CONTROL_PLANE_HOST: 0.0.0.0
       TREPANG_CONTROL_PLANE_TOKEN_FILE: /run/secrets/control_plane_token
-    secrets: [control_plane_token]
+    secrets: [control_plane_token, bus_control_plane]
     ports:
       # loopback only by default: the API arms the vehicle (TREPANG_API_BIND=0.0.0.0 behind a firewall)
       - "${TREPANG_API_BIND:-127.0.0.1}:${TREPANG_API_PORT:-8000}:8000"
@@ -93,12 +106,18 @@ services:
     command: ["run", "fuzzy_servo"]
     environment:
       <<: *bus
+      TREPANG_BUS__USER: fuzzy_servo
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_fuzzy_servo
+    secrets: [bus_fuzzy_servo]
 
   recorder:
     <<: *service
     command: ["run", "recorder"]
     environment:
       <<: *bus
+      TREPANG_BUS__USER: recorder
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_recorder
+    secrets: [bus_recorder]
     volumes:
       - recordings:/var/lib/trepang/recordings
 
@@ -109,11 +128,32 @@ services:
     command: ["run", "detector"]
     environment:
       <<: *bus
+      TREPANG_BUS__USER: detector
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_detector
       TREPANG_DETECTOR_THREADS: ${TREPANG_DETECTOR_THREADS:-1}
+    secrets: [bus_detector]
 
+# `make secrets` makes them (deploy/make-secrets.sh): the token, one password per service
+# and the router's users file (user:password lines), 0600 and owned by the containers' uid
 secrets:
   control_plane_token:
     file: ${TREPANG_SECRETS_DIR:-./secrets}/control_plane_token
+  bus_users:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/users.txt
+  bus_health:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_health
+  bus_simulator:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_simulator
+  bus_vehicle_gateway:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_vehicle_gateway
+  bus_control_plane:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_control_plane
+  bus_fuzzy_servo:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_fuzzy_servo
+  bus_recorder:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_recorder
+  bus_detector:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_detector
 
 volumes:
   recordings:

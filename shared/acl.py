@@ -11,8 +11,9 @@ default deny:
 * **reads** — subscribe to each declared input and receive its messages (the recorder's
   ``Input("**")``: every key of the vehicle);
 * **serves** / **calls** — answer / ask each declared query;
-* **health** — hold its own liveliness token ``health/<service>/<instance>``; **watches**
-  — see the tokens of the services it declares in ``watches``;
+* **health** — hold its own liveliness token ``health/<service>/<instance>`` and see it (a
+  container's health check logs in as its service); **watches** — see the tokens of the
+  services it declares in ``watches``;
 * every service **learns where readers are**: the router tells a publisher which keys have
   subscribers and queryables (Zenoh sends a publication only where one is declared). That
   names keys; it carries no data.
@@ -123,9 +124,11 @@ def service_rules(spec: ServiceSpec, vehicle: str = EVERY_VEHICLE) -> list[Rule]
     inputs = tuple(dict.fromkeys(_read_keys(vehicle, i.topic) for i in spec.inputs))
     serves = tuple(_key(vehicle, q) for q in spec.serves)
     calls = tuple(_key(vehicle, q) for q in spec.calls)
-    watched = tuple(_key(vehicle, f"health/{w}/*") for w in spec.watches)
+    # its own health is always readable: a container's health check logs in as the service
+    own_health = _key(vehicle, f"health/{name}/*")
+    watched = tuple(dict.fromkeys((own_health, *(_key(vehicle, f"health/{w}/*") for w in spec.watches))))
     rules = [Rule(f"{name} publishes", "ingress", PUBLISH, outputs),
-             Rule(f"{name} holds its health token", "ingress", TOKEN, (_key(vehicle, f"health/{name}/*"),))]
+             Rule(f"{name} holds its health token", "ingress", TOKEN, (own_health,))]
     # each use: the keys, what the session sends (ingress) and what it is sent (egress)
     for keys, sends, is_sent in (
             (inputs, ("subscribes", SUBSCRIBE_IN), ("receives", SUBSCRIBE_OUT)),

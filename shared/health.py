@@ -121,6 +121,14 @@ def wait_alive(bus, service: str, instance: str | None, deadline: float) -> tupl
         time.sleep(0.1)
 
 
+def bus_credentials() -> dict:
+    """The user and password file this process's environment gives (TREPANG_BUS__USER,
+    TREPANG_BUS__PASSWORD_FILE): on a locked-down bus the check logs in as the container's
+    service (the router's container: a user with no rights, which proves only that it answers)."""
+    user, password_file = os.environ.get("TREPANG_BUS__USER"), os.environ.get("TREPANG_BUS__PASSWORD_FILE")
+    return {"user": user, "password_file": password_file} if user or password_file else {}
+
+
 def check(connect: list[str], vehicle: str, targets: list[tuple[str, str | None]], timeout_s: float,
           say=print) -> bool:
     """Whether every ``(service, instance or None)`` of ``targets`` is alive on ``vehicle``,
@@ -131,8 +139,8 @@ def check(connect: list[str], vehicle: str, targets: list[tuple[str, str | None]
     deadline = time.monotonic() + timeout_s
     via = ", ".join(connect)
     try:
-        bus = open_bus(BusSettings(connect=connect, connect_timeout_s=max(0.5, timeout_s)), vehicle,
-                       "health-check", dataflow=None)
+        bus = open_bus(BusSettings(connect=connect, connect_timeout_s=max(0.5, timeout_s), **bus_credentials()),
+                       vehicle, "health-check", dataflow=None)
     except BusError:
         for service, _ in targets:
             say(f"{service}: no Zenoh router answers at {via} within {timeout_s:g} s")

@@ -66,6 +66,9 @@ def test_queries_and_health_follow_the_declarations(document):
             assert acl.may(document, spec.name, "ingress", "query", key(query)) == (query in spec.calls)
         assert acl.may(document, spec.name, "ingress", "liveliness_token", key(f"health/{spec.name}/x-1"))
         assert not acl.may(document, spec.name, "ingress", "liveliness_token", key("health/vehicle_gateway2/x-1"))
+        # its container's health check logs in as the service and asks for its own token
+        assert acl.may(document, spec.name, "ingress", "liveliness_query", key(f"health/{spec.name}/x-1"))
+        assert acl.may(document, spec.name, "egress", "liveliness_token", key(f"health/{spec.name}/x-1"))
     assert acl.may(document, "control_plane", "egress", "liveliness_token", key("health/fuzzy_servo/f-1"))
     assert acl.may(document, "detector", "egress", "liveliness_token", key("health/detector/d-2"))
     assert not acl.may(document, "detector", "egress", "liveliness_token", key("health/fuzzy_servo/f-1"))
