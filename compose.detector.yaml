@@ -5,7 +5,9 @@
 #   (and -f compose.gpu.yaml for the GPU; docs/deploy.md#the-detector-on-a-gpu-host)
 #
 # The vehicle's router must listen where this host reaches it (TREPANG_ROUTER_BIND=0.0.0.0 on
-# the vehicle, or its BlueOS extension, which listens on 7447).
+# the vehicle, or its BlueOS extension, which listens on 7447). That router is locked down
+# (docs/bus.md): copy the vehicle's secrets/bus_detector (made by `make secrets` there) into
+# ./secrets on this host (or $TREPANG_SECRETS_DIR), mode 0600, owned by uid 1000.
 name: trepang-detector
 
 services:
@@ -19,9 +21,10 @@ services:
       TREPANG_BUS__CONNECT: '["${TREPANG_VEHICLE_ROUTER:?set TREPANG_VEHICLE_ROUTER to the vehicle router endpoint, e.g. tcp/192.168.2.2:7447}"]'
       TREPANG_BUS__CONNECT_TIMEOUT_S: "30"
       TREPANG_DETECTOR_THREADS: ${TREPANG_DETECTOR_THREADS:-0}
-      # ACCESS CONTROL (placeholder, added with the router's ACL): the detector's bus user and password
-      #   TREPANG_BUS__USER: detector
-      #   TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_detector
+      # the vehicle's router is locked down: the detector logs in as itself
+      TREPANG_BUS__USER: detector
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_detector
+    secrets: [bus_detector]
     healthcheck:
       test: ["CMD", "python3", "-m", "shared.health", "--timeout", "25"]
       interval: 10s
@@ -30,3 +33,7 @@ services:
       start_period: 60s
     cap_drop: [ALL]
     security_opt: ["no-new-privileges:true"]
+
+secrets:
+  bus_detector:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_detector

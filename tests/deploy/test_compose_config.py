@@ -12,10 +12,13 @@ import uuid
 import pytest
 
 from missions.demo import STACK_ENV
+from shared.acl import make_credentials
 from shared.registry import discover
 from tests.deploy.docker import REPO, Compose
 
 LEAN_IMAGE, ML_IMAGE = "trepang:latest", "trepang-ml:latest"
+COMPOSE_SERVICES = [name for name, spec in discover().items() if spec.default]
+HEALTH_USER = "health"   # the router container's health check: a user with no rights
 API_PORT, ROUTER_PORT = "18123", "17557"
 
 
@@ -28,6 +31,7 @@ def render(tmp_path):
     (tmp_path / "secrets").mkdir()
     token = secrets.token_urlsafe(24)
     (tmp_path / "secrets" / "control_plane_token").write_text(token + "\n")
+    credentials = make_credentials(tmp_path / "secrets", [*COMPOSE_SERVICES, HEALTH_USER])
 
     def run(files=("compose.yaml",), profiles=("sim",), **env) -> dict:
         compose = Compose(f"cfg{uuid.uuid4().hex[:8]}", list(files), {
@@ -36,6 +40,8 @@ def render(tmp_path):
             "TREPANG_ROUTER_PORT": ROUTER_PORT, **env}, profiles)
         result = compose("config", "--format", "json")
         assert token not in result.stdout, "the token is in the rendered config"
+        for user, password in credentials.users.items():
+            assert password not in result.stdout, f"{user}'s bus password is in the rendered config"
         return json.loads(result.stdout)
 
     run.token_dir = tmp_path / "secrets"
@@ -56,7 +62,7 @@ def test_the_stack_has_the_router_and_every_default_service_the_simulator_only_i
 
 def test_every_service_is_a_client_of_the_router_by_its_name_with_the_env_file(render):
     services = render()["services"]
-    assert services["router"]["command"] == ["router", "--listen", "tcp/0.0.0.0:7447"]
+    assert services["router"]["command"][:3] == ["router", "--listen", "tcp/0.0.0.0:7447"]
     for name, service in services.items():
         env = env_of(service)
         assert env["TREPANG_VEHICLE"] == "testrov" and env["TREPANG_LOG_LEVEL"] == "DEBUG", name
@@ -83,10 +89,39 @@ def test_ports_are_published_on_loopback_only_by_default(render):
 def test_the_token_is_a_compose_secret_never_inline(render):
     config = render()
     plane = config["services"]["control_plane"]
-    assert [s["source"] for s in plane["secrets"]] == ["control_plane_token"]
+    assert [s["source"] for s in plane["secrets"]] == ["control_plane_token", "bus_control_plane"]
     assert env_of(plane)["TREPANG_CONTROL_PLANE_TOKEN_FILE"] == "/run/secrets/control_plane_token"
     assert not any("TOKEN" in k and not k.endswith("_FILE") for s in config["services"].values() for k in env_of(s))
     assert config["secrets"]["control_plane_token"]["file"] == str(render.token_dir / "control_plane_token")
+
+
+def test_the_router_is_locked_down_with_the_users_file_as_its_only_secret(render):
+    config = render()
+    router = config["services"]["router"]
+    command = router["command"]
+    assert command[command.index("--acl") + 1] == "auto", command
+    assert command[command.index("--users") + 1] == "/run/secrets/bus_users", command
+    assert sorted(s["source"] for s in router["secrets"]) == ["bus_health", "bus_users"]
+    assert config["secrets"]["bus_users"]["file"] == str(render.token_dir / "users.txt")
+    # its health check logs in as the user without rights (the users file lists it)
+    assert env_of(router)["TREPANG_BUS__USER"] == HEALTH_USER
+    assert env_of(router)["TREPANG_BUS__PASSWORD_FILE"] == "/run/secrets/bus_health"
+
+
+def test_each_service_logs_in_as_itself_with_only_its_own_secret(render):
+    config = render()
+    for name, service in config["services"].items():
+        if name == "router":
+            continue
+        env = env_of(service)
+        assert env["TREPANG_BUS__USER"] == name, name
+        assert env["TREPANG_BUS__PASSWORD_FILE"] == f"/run/secrets/bus_{name}", name
+        own = {s["source"] for s in service["secrets"]}
+        assert own - {"control_plane_token"} == {f"bus_{name}"}, f"{name} is given {own}"
+        assert config["secrets"][f"bus_{name}"]["file"] == str(render.token_dir / f"bus_{name}"), name
+    assert "control_plane_token" not in {s["source"] for n, svc in config["services"].items()
+                                         if n != "control_plane" for s in svc.get("secrets", [])}
+    assert not any("PASSWORD" in k and not k.endswith("_FILE") for s in config["services"].values() for k in env_of(s))
 
 
 def test_every_service_has_the_bus_healthcheck(render):
@@ -134,6 +169,10 @@ def test_the_detector_alone_joins_the_vehicles_router(render):
     assert set(config["services"]) == {"detector"}
     detector = config["services"]["detector"]
     assert json.loads(env_of(detector)["TREPANG_BUS__CONNECT"]) == ["tcp/192.168.2.2:7447"]
+    assert env_of(detector)["TREPANG_BUS__USER"] == "detector"
+    assert env_of(detector)["TREPANG_BUS__PASSWORD_FILE"] == "/run/secrets/bus_detector"
+    assert [s["source"] for s in detector["secrets"]] == ["bus_detector"]
+    assert config["secrets"]["bus_detector"]["file"] == str(render.token_dir / "bus_detector")
     assert detector["deploy"]["resources"]["reservations"]["devices"][0]["driver"] == "nvidia"
 
 
