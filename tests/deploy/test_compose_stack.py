@@ -1,16 +1,20 @@
 """`make compose-test`: the containerised `make demo` on a real Docker engine.
 
 compose.yaml with the `sim` profile, as a project of its own (its own name, network, volume,
-free host ports, a token secret in tmp): the stack comes up healthy, a capture mission through
+free host ports, its secrets made by deploy/make-secrets.sh in tmp): the stack comes up healthy, a capture mission through
 the API captures an organism, the detector scaled to 2 shares the camera stream (each frame
-once), the ACL refusals are checked where the router has access control, and `down` leaves
+once), the locked-down router refuses a client without credentials and a command published
+under a user that does not declare it (the test's own clients log in as the recorder, which
+reads every key), and `down` leaves
 nothing of the project on the engine. Runs only with TREPANG_DOCKER_TESTS=1 (the images are
 built first: `make compose-test`)."""
 
 from __future__ import annotations
 
 import collections
-import secrets
+import os
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -20,10 +24,11 @@ import pytest
 
 from missions.capture import run_capture_mission
 from shared import topics
-from shared.bus import open_bus
+from shared.bus import BusError, open_bus
 from shared.launcher import free_port
+from shared.schemas import Command, CommandSource
 from shared.settings import BusSettings
-from tests.deploy.docker import Compose, require_engine
+from tests.deploy.docker import REPO, Compose, require_engine
 from tests.helpers import disarm_quietly, wait_until
 
 HEALTHY_TARGET_S = 30.0      # `docker compose --profile sim up` to a healthy stack, images built
@@ -32,9 +37,15 @@ VEHICLE = "rov1"             # deploy/trepang.env's
 
 
 class Stack:
-    def __init__(self, compose: Compose, api: str, router: str, token: str) -> None:
+    def __init__(self, compose: Compose, api: str, router: str, token: str, secrets_dir) -> None:
         self.compose, self.api, self.router, self.token = compose, api, router, token
+        self.secrets_dir = secrets_dir
         self.healthy_after_s: float | None = None
+
+    def bus_as(self, user: str, name: str = "compose-test", **settings):
+        """A client of the stack's router logged in as ``user`` (its password from the secrets)."""
+        return open_bus(BusSettings(connect=[self.router], user=user,
+                                    password_file=self.secrets_dir / f"bus_{user}", **settings), VEHICLE, name)
 
     def status(self) -> dict | None:
         try:
@@ -52,16 +63,16 @@ def all_healthy(compose: Compose, expected: int) -> bool:
 def stack(tmp_path_factory):
     require_engine()
     tmp = tmp_path_factory.mktemp("compose")
-    (tmp / "secrets").mkdir()
-    token = secrets.token_urlsafe(24)
-    (tmp / "secrets" / "control_plane_token").write_text(token + "\n")
-    (tmp / "secrets" / "control_plane_token").chmod(0o644)   # read by uid 1000 in the container
+    # `make secrets` into tmp: the token, the bus passwords and the router's users file
+    subprocess.run([str(REPO / "deploy" / "make-secrets.sh"), sys.executable], check=True, cwd=REPO,
+                   env={**os.environ, "TREPANG_SECRETS_DIR": str(tmp / "secrets")}, capture_output=True)
+    token = (tmp / "secrets" / "control_plane_token").read_text().strip()
     api_port, router_port = free_port(), free_port()
     compose = Compose(f"trepang-test-{uuid.uuid4().hex[:8]}", ["compose.yaml"], {
         "TREPANG_API_PORT": str(api_port), "TREPANG_ROUTER_PORT": str(router_port),
         "TREPANG_SECRETS_DIR": str(tmp / "secrets")}, profiles=("sim",))
     services = len(compose.config()["services"])
-    s = Stack(compose, f"http://127.0.0.1:{api_port}", f"tcp/127.0.0.1:{router_port}", token)
+    s = Stack(compose, f"http://127.0.0.1:{api_port}", f"tcp/127.0.0.1:{router_port}", token, tmp / "secrets")
     started = time.monotonic()
     try:
         compose("up", "--detach", "--quiet-pull", timeout=300)
@@ -89,7 +100,7 @@ def test_the_stack_comes_up_healthy(stack):
 
 
 def test_a_capture_mission_through_the_api(stack):
-    bus = open_bus(BusSettings(connect=[stack.router]), VEHICLE, "compose-test")
+    bus = stack.bus_as("recorder")
     try:
         wait_until(lambda: (st := stack.status()) and st["vehicle_link"] == "up", 60, 0.5,
                    message="the vehicle link through the gateway container")
@@ -107,7 +118,7 @@ def test_the_detector_scaled_to_2_shares_the_camera_stream(stack):
     wait_until(lambda: all_healthy(stack.compose, len(stack.compose.health())) and
                sum("detector" in name for name in stack.compose.health()) == 2, HEALTHY_LIMIT_S, 0.5,
                message="two healthy detector containers")
-    bus = open_bus(BusSettings(connect=[stack.router]), VEHICLE, "compose-test")
+    bus = stack.bus_as("recorder")
     stats: dict[str, object] = {}
     seen: list[tuple[int, str]] = []
     lock = threading.Lock()
@@ -136,21 +147,37 @@ def test_the_detector_scaled_to_2_shares_the_camera_stream(stack):
         bus.close()
 
 
-def router_has_access_control(compose: Compose) -> bool:
-    command = compose.config()["services"]["router"].get("command") or []
-    return "--acl" in command
-
-
 def check_acl_refusals(stack: Stack) -> None:
-    """The refusals the router's access control must give: a bus client without credentials,
-    and a service publishing outside its declared outputs."""
-    if not router_has_access_control(stack.compose):
-        print("\n[compose-test] ACL refusals: skipped (the router runs without access control: "
-              "no --acl in compose.yaml)")
-        return
-    raise AssertionError("the router runs with --acl but check_acl_refusals has no refusal to check yet")
+    """The refusals of the router's access control: a bus client without credentials does not
+    open, and ``cmd/pilot`` published under the recorder's user (which may read it, not put it)
+    reaches nobody, while the control plane's (through the API) does: the check can fail."""
+    with pytest.raises(BusError):
+        open_bus(BusSettings(connect=[stack.router], connect_timeout_s=2.0), VEHICLE, "anonymous")
+    listener, forger = stack.bus_as("recorder", "acl-listener"), stack.bus_as("recorder", "acl-forger")
+    received: list[Command] = []
+    try:
+        listener.subscribe(topics.CMD_PILOT, received.append)
+        publisher = forger.publisher(topics.CMD_PILOT)
+        headers = {"Authorization": f"Bearer {stack.token}"}
+
+        def pilot_through_the_api() -> bool:   # the declared source; unarmed, nothing moves
+            httpx.put(f"{stack.api}/api/v1/pilot", json={"surge": 0.55}, headers=headers, timeout=5)
+            return any(abs(c.surge - 0.55) < 1e-3 for c in list(received))
+        wait_until(pilot_through_the_api, 20, 0.1, message="the control plane's cmd/pilot at the listener")
+        for _ in range(30):
+            publisher.put(Command(surge=0.77, source=CommandSource.pilot))
+            time.sleep(0.05)
+        # the forged commands would have arrived by now: the API's, sent after them, do
+        received.clear()
+        wait_until(pilot_through_the_api, 20, 0.1, message="the control plane's cmd/pilot after the forged ones")
+        forged = [c for c in list(received) if abs(c.surge - 0.77) < 1e-3]
+        assert not forged, f"{len(forged)} cmd/pilot of the recorder's user reached a subscriber"
+    finally:
+        httpx.put(f"{stack.api}/api/v1/pilot", json={}, headers={"Authorization": f"Bearer {stack.token}"},
+                  timeout=5)
+        listener.close()
+        forger.close()
 
 
 def test_the_acl_refusals(stack):
     check_acl_refusals(stack)
-
