@@ -70,7 +70,7 @@ STACK_ENV = {
     "TREPANG_DETECTOR_THREADS": "1",          # two cores: one for the detector, one for the rest
 }
 MIN_CAPTURES = 3
-CAPTURE_TIMEOUT_S = 240.0  # measured 62-132 s for three captures on 2 cores
+CAPTURE_TIMEOUT_S = 240.0  # simulated s; three captures took 19-44 s over ten seeds (bench/RESULTS.md)
 
 # The hybrid leg cruises CRUISE_ALTITUDE_M above the seabed, as a pilot surveys a net cage (and
 # as `trepang servo eval --start-altitude 3.5` starts its episodes), at the depth that the DVL's
