@@ -31,7 +31,7 @@ from pathlib import Path
 from shared import acl, health
 from shared.bus import BusError, RouterSecurity, RouterSession, enable_zenoh_log
 from shared.cli_options import DEFAULT_VEHICLE_ID, loopback_endpoints, vehicle_id, zenoh_endpoint
-from shared.settings import DEFAULT_ROUTER_ENDPOINT, read_password_file
+from shared.settings import DEFAULT_ROUTER_ENDPOINT, read_secret_file
 
 log = logging.getLogger("trepang.router")
 
@@ -170,8 +170,8 @@ def security_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser
     password = None
     if args.password_file is not None:
         try:
-            password = read_password_file(args.password_file, f"--password-file {args.password_file}",
-                                          f"router user {args.user or acl.ROUTER_USER!r}")
+            password = read_secret_file(args.password_file, f"--password-file {args.password_file}",
+                                        f"the password of router user {args.user or acl.ROUTER_USER!r}")
         except ValueError as exc:
             parser.error(str(exc))
     elif args.user is not None:

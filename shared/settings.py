@@ -80,21 +80,22 @@ class BusSettings(BaseModel):
         the settings: only the file's name is a setting."""
         if self.password_file is None:
             return None
-        return read_password_file(self.password_file, f"TREPANG_BUS__PASSWORD_FILE={self.password_file}",
-                                  f"bus user {self.user!r}")
+        return read_secret_file(self.password_file, f"TREPANG_BUS__PASSWORD_FILE={self.password_file}",
+                                f"the password of bus user {self.user!r}")
 
 
-def read_password_file(path: Path, what: str, whose: str) -> str:
-    """The password a secret file holds (its first line, spaces stripped): a ValueError that
-    names ``what`` (the setting or option) when it cannot be read or is empty."""
+def read_secret_file(path: Path, what: str, holds: str) -> str:
+    """The secret a file holds (a password, a token: its first non-blank line, spaces
+    stripped): a ValueError that names ``what`` (the setting or option) and says what the file
+    ``holds`` when it cannot be read or is empty."""
     try:
         text = Path(path).read_text()
     except OSError as exc:
-        raise ValueError(f"{what} cannot be read ({exc.strerror}): it must hold the password of {whose}") from None
-    password = text.splitlines()[0].strip() if text.strip() else ""
-    if not password:
-        raise ValueError(f"{what} is empty: it must hold the password of {whose}")
-    return password
+        raise ValueError(f"{what} cannot be read ({exc.strerror}): it must hold {holds}") from None
+    secret = text.strip().splitlines()[0].strip() if text.strip() else ""
+    if not secret:
+        raise ValueError(f"{what} is empty: it must hold {holds}")
+    return secret
 
 
 def default_state_dir() -> Path:

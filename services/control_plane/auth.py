@@ -17,6 +17,8 @@ import secrets
 import stat
 from pathlib import Path
 
+from shared.settings import read_secret_file
+
 TOKEN_FILE = "control_plane.token"
 
 
@@ -41,21 +43,10 @@ def load_or_create_token(configured: str | None, state_dir: Path) -> tuple[str, 
     return token, path, True
 
 
-class TokenFileError(ValueError):
-    """A token file that cannot serve (missing, unreadable, empty)."""
-
-
 def read_token_file(path: Path) -> str:
-    """The token a file holds (its first line, whitespace stripped)."""
-    try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise TokenFileError(f"the token file {path} cannot be read ({exc.strerror or exc}): "
-                             "create it, or give the token in TREPANG_CONTROL_PLANE_TOKEN") from exc
-    token = text.strip().splitlines()[0].strip() if text.strip() else ""
-    if not token:
-        raise TokenFileError(f"the token file {path} is empty: write the token into it")
-    return token
+    """The token a file holds (a ValueError that says what to do when it cannot serve)."""
+    return read_secret_file(path, f"the token file {path}", "the API's bearer token (or give the token "
+                            "in TREPANG_CONTROL_PLANE_TOKEN)")
 
 
 def token_matches(expected: str, given: str | None) -> bool:
