@@ -147,9 +147,11 @@ services:
     secrets: [bus_detector]
 
   gaze_encoder:
-    # paper 000's gaze model (docs/gaze_encoder.md): useful only with a trained checkpoint, so
-    # it is started on asking, `docker compose --profile gaze up`, with the model in
-    # ${TREPANG_MODELS_DIR:-./models}/gaze_encoder.pt (read-only; a new file is picked up live)
+    # paper 000's gaze model (docs/gaze_encoder.md), started on asking (`docker compose
+    # --profile gaze up`: a ResNet18 takes a core). It runs the model shipped in the image; to
+    # run one of yours, put it in ${TREPANG_MODELS_DIR:-./models} (mounted read-only) and set
+    # TREPANG_GAZE_ENCODER_MODEL=/var/lib/trepang/models/<file>.pt in the env file (a new file
+    # at that path is picked up live).
     <<: *service
     image: ${TREPANG_ML_IMAGE:-trepang-ml:latest}
     profiles: [gaze]
@@ -158,7 +160,6 @@ services:
       <<: *bus
       TREPANG_BUS__USER: gaze_encoder
       TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_gaze_encoder
-      TREPANG_GAZE_ENCODER_MODEL: /var/lib/trepang/models/gaze_encoder.pt
       TREPANG_GAZE_ENCODER_THREADS: ${TREPANG_GAZE_ENCODER_THREADS:-1}
     volumes:
       - ${TREPANG_MODELS_DIR:-./models}:/var/lib/trepang/models:ro

@@ -4,7 +4,10 @@ A checkpoint is a ``torch.save`` dict: ``format``, ``kind`` (a, b, c), ``model``
 :class:`~services.gaze_encoder.models.ModelConfig`), ``normalisation`` (the image ``mean`` and
 ``std`` the model was trained with), ``train`` (the training config), ``epoch``,
 ``state_dict``; a training checkpoint (``last.pt``) also holds ``optimizer`` and the early
-stopping state for ``--resume``. Loaded with ``weights_only=True``: plain data only.
+stopping state for ``--resume``. A shipped checkpoint (format 2) keeps its largest weights as
+``int8`` with one float32 scale per output row under ``quantised`` and the rest in half
+precision in ``state_dict``; loading puts them back in float32. Loaded with
+``weights_only=True``: plain data only.
 """
 
 from __future__ import annotations
@@ -17,7 +20,12 @@ import torch
 from services.gaze_encoder.models import GazeModel, ModelConfig
 
 FORMAT = "trepang-gaze-encoder"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# Weights with at least this many elements ship as int8 with per-row scales: ResNet18's
+# layer4 convolutions and the spatial bottleneck and decoder FCs, 80 % of the weights.
+# Symmetric per-output-channel scales are the usual weight quantisation; the drift it causes on
+# the predicted gaze point is measured and printed by ``trepang encoder ship``.
+QUANTISE_MIN_ELEMENTS = 1 << 20
 
 
 class CheckpointError(ValueError):
@@ -53,7 +61,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 def model_from_checkpoint(ckpt: dict[str, Any], device: torch.device | str = "cpu") -> GazeModel:
     try:
         model = GazeModel(ModelConfig.from_dict(ckpt["model"]))
-        model.load_state_dict(ckpt["state_dict"])
+        model.load_state_dict({**ckpt["state_dict"], **dequantised(ckpt.get("quantised", {}))})
     except (KeyError, ValueError, RuntimeError, TypeError) as exc:
         raise CheckpointError(f"checkpoint does not describe a gaze model: {exc}") from exc
     return model.to(device).eval()
@@ -63,14 +71,35 @@ def model_from_checkpoint(ckpt: dict[str, Any], device: torch.device | str = "cp
 SHIPPED_KEYS = ("format", "format_version", "kind", "model", "normalisation", "train", "epoch", "metrics")
 
 
+def quantised_rows(weight: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``weight`` as int8 ``q`` and a float32 ``scale`` per output row (dim 0): w ~ q * scale."""
+    rows = weight.float().reshape(weight.shape[0], -1)
+    scale = (rows.abs().amax(dim=1) / 127.0).clamp_min(1e-12)
+    q = torch.round(rows / scale[:, None]).clamp(-127, 127).to(torch.int8)
+    return {"q": q.reshape(weight.shape), "scale": scale}
+
+
+def dequantised(quantised: dict[str, dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    out = {}
+    for name, entry in quantised.items():
+        q, scale = entry["q"], entry["scale"]
+        out[name] = (q.float().reshape(q.shape[0], -1) * scale[:, None]).reshape(q.shape)
+    return out
+
+
 def ship_checkpoint(src: Path, dst: Path) -> tuple[int, float]:
-    """Write ``src`` as the checkpoint to ship: its weights in half precision (a ResNet18's 45 MB
-    become 22 MB; ``load_state_dict`` casts them back to the model's float32 on load) and no
-    optimiser. Returns (bytes written, the largest difference of the predicted gaze point between
-    the two on a fixed input, in normalised image coordinates)."""
+    """Write ``src`` as the checkpoint to ship: no optimiser, the weights of at least
+    ``QUANTISE_MIN_ELEMENTS`` in int8 with per-row scales, the rest in half precision (the spatial
+    model's 73 MB become 20 MB; loading casts all back to float32). Returns (bytes written, the
+    largest difference of the predicted gaze point between the two on a fixed input, in
+    normalised image coordinates)."""
     ckpt = load_checkpoint(src)
     shipped = {k: ckpt[k] for k in SHIPPED_KEYS if k in ckpt}
-    shipped["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
+    shipped["format_version"] = FORMAT_VERSION
+    state = {**ckpt["state_dict"], **dequantised(ckpt.get("quantised", {}))}
+    big = {k for k, v in state.items() if v.is_floating_point() and v.dim() >= 2 and v.numel() >= QUANTISE_MIN_ELEMENTS}
+    shipped["quantised"] = {k: quantised_rows(state[k]) for k in sorted(big)}
+    shipped["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in state.items() if k not in big}
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_name(f".{dst.name}.tmp")

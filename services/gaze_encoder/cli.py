@@ -61,7 +61,7 @@ def _ship(args: argparse.Namespace) -> int:
         print(f"encoder ship: {exc}", file=sys.stderr)
         return 2
     print(f"{args.out}: {size / 1e6:.1f} MB; predicted gaze point moves at most {drift:.4f} "
-          "(normalised image coordinates) in half precision")
+          "(normalised image coordinates) as shipped")
     return 0
 
 
@@ -107,9 +107,10 @@ def register(sub) -> None:
     ev.add_argument("--batch-size", type=int, default=32)
     ev.set_defaults(func=_eval)
 
-    sh = inner.add_parser("ship", help="write a checkpoint as the one to ship (half precision, no optimiser)",
+    sh = inner.add_parser("ship", help="write a checkpoint as the one to ship (int8 + half precision, no optimiser)",
                           description="Copy a trained checkpoint (best.pt) as the model the service runs by "
-                                      "default: weights in half precision (22 MB for ResNet18 instead of 45), "
+                                      "default: its big weights in int8 with per-channel scales, the rest in half "
+                                      "precision (22 MB instead of 73), "
                                       "no optimiser state; prints its size and how far the predicted gaze "
                                       "point moves against the full-precision one.")
     sh.add_argument("--model", required=True, type=Path, help="the trained checkpoint (best.pt)")

@@ -19,7 +19,7 @@ from tests.deploy.docker import REPO, Compose
 LEAN_IMAGE, ML_IMAGE = "trepang:latest", "trepang-ml:latest"
 COMPOSE_SERVICES = list(discover())            # every installed service has its container
 SIM_ONLY = {"simulator", "gaze_tracker"}        # the simulated ROV and the simulated operator
-GAZE_ONLY = {"gaze_encoder"}                    # useful only with a trained gaze model
+GAZE_ONLY = {"gaze_encoder"}                    # a ResNet18 on a core: started on asking
 HEALTH_USER = "health"   # the router container's health check: a user with no rights
 API_PORT, ROUTER_PORT = "18123", "17557"
 
@@ -63,9 +63,11 @@ def test_the_stack_has_the_router_and_every_service_the_simulated_ones_only_in_s
     assert set(render(profiles=())["services"]) == set(COMPOSE_SERVICES) - SIM_ONLY - GAZE_ONLY | {"router"}
 
 
-def test_the_gaze_encoder_reads_its_model_from_the_models_folder(render):
+def test_the_gaze_encoder_runs_the_shipped_model_and_can_read_one_from_the_models_folder(render):
     encoder = render(profiles=("gaze",))["services"]["gaze_encoder"]
-    assert env_of(encoder)["TREPANG_GAZE_ENCODER_MODEL"] == "/var/lib/trepang/models/gaze_encoder.pt"
+    # unset, the service's default is the model the image ships: a missing file in the models
+    # folder must not leave the service without a model
+    assert "TREPANG_GAZE_ENCODER_MODEL" not in env_of(encoder)
     (mount,) = encoder["volumes"]
     assert mount["target"] == "/var/lib/trepang/models" and mount["read_only"]
     assert [s["source"] for s in encoder["secrets"]] == ["bus_gaze_encoder"]

@@ -18,14 +18,18 @@ MIN_NEAR_ORGANISM = 0.5
 NEAR = 0.10             # of the image width
 
 
-def test_shipped_model_is_small_half_precision_and_carries_its_recipe():
-    assert DEFAULT_MODEL.stat().st_size < 50 * 2**20
+def test_shipped_model_is_small_quantised_and_carries_its_recipe():
+    import torch
+
+    assert DEFAULT_MODEL.stat().st_size < 30 * 2**20     # what the repository keeps a file under
     ckpt = load_checkpoint(DEFAULT_MODEL)
     assert ckpt["kind"] == "a" and ckpt["model"]["bottleneck"] == "spatial"
     assert "optimizer" not in ckpt
     assert {"mean", "std"} <= set(ckpt["normalisation"]) and ckpt["train"]["split"] == "episode"
     assert all(t.dtype.is_floating_point and t.element_size() == 2
                for t in ckpt["state_dict"].values() if t.dtype.is_floating_point)
+    assert {"encoder.fc.0.weight", "head.fc.weight", "encoder.layer4.1.conv2.weight"} <= set(ckpt["quantised"])
+    assert all(e["q"].dtype == torch.int8 for e in ckpt["quantised"].values())
 
 
 def test_shipped_model_makes_peaked_maps_near_the_organisms_in_simulator_frames(tmp_path):

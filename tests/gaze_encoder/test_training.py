@@ -118,3 +118,34 @@ def test_a_shipped_checkpoint_is_half_the_size_and_predicts_the_same(tmp_path):
     assert all(v.dtype == torch.float16 for v in shipped["state_dict"].values() if v.is_floating_point())
     assert size < 0.6 * trained.stat().st_size and drift < 0.05
     assert next(model_from_checkpoint(shipped).parameters()).dtype == torch.float32   # runs in float32
+
+
+def test_shipping_stores_the_big_weights_in_int8_per_row_and_loads_them_back(tmp_path, monkeypatch):
+    import torch
+
+    from services.gaze_encoder import checkpoint
+    from services.gaze_encoder.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint, ship_checkpoint
+
+    w = torch.randn(6, 4, 3, 3) * torch.tensor([1e-3, 1e-2, 0.1, 1.0, 10.0, 0.0])[:, None, None, None]
+    q = checkpoint.quantised_rows(w)
+    assert q["q"].dtype == torch.int8 and q["scale"].shape == (6,)
+    back = checkpoint.dequantised({"w": q})["w"]
+    # each row within half its own step: small rows keep their precision beside big ones
+    assert torch.all((back - w).abs() <= q["scale"][:, None, None, None] / 2 + 1e-12)
+    assert torch.all(back[5] == 0)
+
+    monkeypatch.setattr(checkpoint, "QUANTISE_MIN_ELEMENTS", 2000)   # the tiny model's biggest layers
+    model = GazeModel(ModelConfig(kind="a", **TINY))
+    trained = tmp_path / "best.pt"
+    save_checkpoint(trained, model, [0.4, 0.5, 0.4], [0.2, 0.2, 0.2], epoch=3)
+    size, drift = ship_checkpoint(trained, tmp_path / "default.pt")
+    shipped = load_checkpoint(tmp_path / "default.pt")
+    big = {k for k, v in model.state_dict().items() if v.dim() >= 2 and v.numel() >= 2000}
+    assert big and set(shipped["quantised"]) == big and not big & set(shipped["state_dict"])
+    assert drift < 0.05
+    loaded = model_from_checkpoint(shipped).state_dict()
+    for name in big:
+        assert torch.allclose(loaded[name], model.state_dict()[name], atol=float(shipped["quantised"][name]["scale"].max()))
+    # shipping a shipped checkpoint again (a re-quantisation) keeps it loadable
+    ship_checkpoint(tmp_path / "default.pt", tmp_path / "again.pt")
+    model_from_checkpoint(load_checkpoint(tmp_path / "again.pt"))
