@@ -67,7 +67,8 @@ from typing import Any, Iterable
 import numpy as np
 from tqdm import tqdm
 
-from services.recorder import codec, dataset as ds
+from services.recorder import codec
+from shared import dataset as ds
 from services.recorder.reader import RecordingReadError, iter_file, order_parts, recording_metadata
 from shared.schemas import (Command, CaptureEvent, Detections, GazeMap, GazeSample, SelectedTarget, ServoState,
                             Telemetry)

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from services.recorder import dataset as ds
+from shared import dataset as ds
 from services.recorder.export import ExportError, ExportOptions, export
 from tests.recorder.synthetic import Rates, Scene
 from services.recorder.writer import McapRecorder, RecorderConfig

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.recorder import dataset as ds, reader
+from services.recorder import reader
+from shared import dataset as ds
 from tests.recorder import synthetic
 from shared import topics as t
 from shared.bus import open_bus

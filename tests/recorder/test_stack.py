@@ -13,7 +13,8 @@ import uuid
 import numpy as np
 import pytest
 
-from services.recorder import codec, dataset as ds, reader
+from services.recorder import codec, reader
+from shared import dataset as ds
 from shared import schemas as s, topics as t
 from shared.bus import open_bus
 from shared.jpeg import decode_image

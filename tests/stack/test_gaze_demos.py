@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from services.recorder import dataset as ds
+from shared import dataset as ds
 from tests.stack.conftest import REPO
 
 pytestmark = pytest.mark.slow
