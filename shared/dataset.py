@@ -9,6 +9,8 @@ Layout (LeRobot's v2 dataset layout where it fits; see ``docs/recorder.md``)::
     data/chunk-000/episode_000000.npz         the frames of one episode, one array per feature
     images/observation.image/episode_000000/frame_000000.jpg   the camera frame of each frame
     gaze/chunk-000/episode_000000.npz         the raw gaze samples (90 Hz) of the episode, if any
+    features/<key>/info.json                  what made a derived per-frame feature (model, size)
+    features/<key>/chunk-000/episode_000000.npz   ``features`` (frames x size), ``frame_index``
 
 Differences from LeRobot, on purpose: frame tables are ``.npz`` (NumPy) rather
 than Parquet (no Arrow dependency in the stack), and images are the recorded
@@ -39,6 +41,10 @@ PHASE_INDEX = {name: i for i, name in enumerate(PHASES)}
 DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.npz"
 IMAGE_PATH = "images/{image_key}/episode_{episode_index:06d}/frame_{frame_index:06d}.jpg"
 GAZE_PATH = "gaze/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.npz"
+# Derived per-frame features, added to a dataset after export by a model that ran over its
+# frames (the gaze encoder's bottleneck: `trepang encoder features`), one row per frame.
+FEATURES_PATH = "features/{key}/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.npz"
+GAZE_FEATURES_KEY = "observation.gaze_features"
 
 IMAGE_KEY = "observation.image"
 # The stack's axis order (shared.schemas.Command, the controllers). Paper 000 II.B numbers the
@@ -61,6 +67,33 @@ def image_path(root: Path, episode_index: int, frame_index: int, image_key: str 
 
 def gaze_path(root: Path, episode_index: int) -> Path:
     return Path(root) / GAZE_PATH.format(episode_chunk=episode_index // CHUNK_SIZE, episode_index=episode_index)
+
+
+def features_path(root: Path, key: str, episode_index: int) -> Path:
+    return Path(root) / FEATURES_PATH.format(key=key, episode_chunk=episode_index // CHUNK_SIZE,
+                                             episode_index=episode_index)
+
+
+def read_features_info(root: Path | str, key: str) -> dict[str, Any]:
+    path = Path(root) / "features" / key / "info.json"
+    if not path.exists():
+        raise DatasetError(f"{root} has no {key} features: make them with `trepang encoder features --data {root}`")
+    return json.loads(path.read_text())
+
+
+def load_features(root: Path | str, key: str, episode: dict[str, np.ndarray], episode_index: int) -> np.ndarray:
+    """The derived features of ``episode`` (as :func:`load_episode` returns it), one row per
+    frame in the episode's order; DatasetError when missing or not matching its frames."""
+    path = features_path(Path(root), key, episode_index)
+    if not path.exists():
+        raise DatasetError(f"episode {episode_index} has no {key} features ({path}): run "
+                           f"`trepang encoder features --data {root}` again")
+    with np.load(path) as data:
+        features, frames = data["features"], data["frame_index"]
+    if not np.array_equal(frames, episode["frame_index"]):
+        raise DatasetError(f"{path} does not match episode {episode_index}'s frames: the dataset was exported "
+                           "again after the features were made; make them again")
+    return features
 
 
 def read_info(root: Path | str) -> dict[str, Any]:

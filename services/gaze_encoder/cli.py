@@ -1,4 +1,4 @@
-"""``trepang encoder train|eval``. Heavy imports (torch) only inside the handlers.
+"""``trepang encoder train|eval|ship|features``. Heavy imports (torch) only inside the handlers.
 
 A top-level group of its own: the ``gaze`` group belongs to the gaze tracker's package, and
 one service never imports another's modules.
@@ -65,13 +65,28 @@ def _ship(args: argparse.Namespace) -> int:
     return 0
 
 
+def _features(args: argparse.Namespace) -> int:
+    from services.gaze_encoder.checkpoint import CheckpointError
+    from services.gaze_encoder.features import write_features
+    from shared.dataset import DatasetError
+
+    try:
+        meta = write_features(args.data, args.model, args.device, args.batch_size, not args.no_progress)
+    except (CheckpointError, DatasetError, ValueError) as exc:
+        print(f"encoder features: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.data}/features/{meta['key']}: {meta['episodes']} episodes, {meta['size']} features a frame, "
+          f"model {meta['model']}")
+    return 0
+
+
 def register(sub) -> None:
     parser = sub.add_parser(
         "encoder", help="train and evaluate paper 000's gaze models (the gaze encoder)",
         description="Paper 000's gaze models on an exported dataset with gaze maps: (a) ResNet18 conv-deconv "
                     "to the 64x64 gaze map (KL), (b) gaze-point regression (MSE), (c) 4-component mixture "
                     "density (NLL). See docs/gaze_encoder.md.")
-    inner = parser.add_subparsers(dest="encoder_command", metavar="{train,eval,ship}", required=True)
+    inner = parser.add_subparsers(dest="encoder_command", metavar="{train,eval,ship,features}", required=True)
 
     tr = inner.add_parser("train", help="train model a, b or c (progress bar, checkpoints, resume)",
                           description="Train a gaze model with the paper's SGD (lr 0.001, momentum 0.9, weight "
@@ -117,3 +132,16 @@ def register(sub) -> None:
     sh.add_argument("--out", type=Path, default=Path("services/gaze_encoder/models/default.pt"),
                     help="where to write it (default services/gaze_encoder/models/default.pt)")
     sh.set_defaults(func=_ship)
+
+    ft = inner.add_parser("features", help="the bottleneck features of every frame of a dataset (the policy's input)",
+                          description="Run the gaze encoder over every frame of an exported dataset and store "
+                                      "its 512-d bottleneck beside it (features/observation.gaze_features/), "
+                                      "what `trepang policy train` reads. Frames holding the same camera frame "
+                                      "share its features.")
+    ft.add_argument("--data", required=True, type=Path, help="the exported dataset")
+    ft.add_argument("--model", type=Path, default=Path(__file__).resolve().parent / "models" / "default.pt",
+                    help="the gaze model (default: the shipped one)")
+    ft.add_argument("--device", default="auto")
+    ft.add_argument("--batch-size", type=int, default=32)
+    ft.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ft.set_defaults(func=_features)

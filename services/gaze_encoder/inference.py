@@ -41,6 +41,15 @@ class GazeEncoder:
         self.name = f"{Path(path).name} ({self.kind}, epoch {int(ckpt.get('epoch', 0))})"
 
     @torch.no_grad()
+    def encode_batch(self, images_rgb: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(features N x 512 float32, predicted gaze points N x 2) of several frames at once."""
+        size = self.model.cfg.image_size
+        x = torch.from_numpy(np.stack([normalise(resize_square(im, size), self.mean, self.std) for im in images_rgb]))
+        z, out = self.model(x.to(self.device))
+        points, _ = self.model.predict(out)
+        return z.float().cpu().numpy(), points.clamp(0, 1).float().cpu().numpy()
+
+    @torch.no_grad()
     def encode(self, image_rgb: np.ndarray) -> Encoding:
         size = self.model.cfg.image_size
         x = torch.from_numpy(normalise(resize_square(image_rgb, size), self.mean, self.std))[None].to(self.device)
