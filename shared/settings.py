@@ -24,6 +24,8 @@ Persisted settings (the control-plane token, tuned rule sets) are written with
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import tempfile
@@ -146,6 +148,16 @@ def load_tables(path: Path | None, tables: tuple[str, ...], what: str = "config"
     if unknown:
         raise ValueError(f"{path}: unknown tables {sorted(unknown)} (expected {', '.join(f'[{t}]' for t in tables)})")
     return {name: dict(data.get(name, {})) for name in tables}
+
+
+def config_from_dict(cls, data: dict, what: str):
+    """A config dataclass from a dict (a table of :func:`load_tables`, a checkpoint's config),
+    refusing keys it does not have: a typo in a TOML file must fail, not be ignored."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise ValueError(f"unknown {what} config keys {sorted(unknown)}; known: {sorted(known)}")
+    return cls(**data)
 
 
 class _ConfigFileSource(PydanticBaseSettingsSource):

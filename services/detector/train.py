@@ -37,8 +37,8 @@ from torch.utils.data import DataLoader, Dataset
 from services.detector.data import AugmentConfig, VOCDataset, photometric
 from services.detector.train_args import add_arguments  # noqa: F401  (the options live without torch)
 from services.detector.inference import PAD, CheckpointError, float_state, load_checkpoint, save_checkpoint
-from services.detector.models import MEAN, STD, ModelConfig, build_model, config_from_dict
-from shared.settings import load_tables
+from services.detector.models import MEAN, STD, ModelConfig, build_model
+from shared.settings import config_from_dict, load_tables
 
 
 @dataclass

@@ -31,13 +31,14 @@ effects, which it learns slowly on our data. ``width`` scales the channels (64 i
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from services.gaze_encoder.data import MAP_SIZE
+from shared.settings import config_from_dict
 
 KINDS = {"a": "map", "b": "point", "c": "mdn"}
 LOG_SIGMA_RANGE = (math.log(0.005), 0.0)   # sigma in [0.005, 1] image widths: keeps the NLL finite
@@ -66,11 +67,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "ModelConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"[model]: unknown keys {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**data)
+        return config_from_dict(cls, data, "model")
 
     def to_dict(self) -> dict:
         d = asdict(self)

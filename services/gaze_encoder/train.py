@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,7 @@ from services.gaze_encoder import data as gd
 from services.gaze_encoder.checkpoint import load_checkpoint, model_from_checkpoint, resolve_device, save_checkpoint
 from services.gaze_encoder.evaluate import run_model
 from services.gaze_encoder.models import GazeModel, ModelConfig
-from shared.settings import load_tables
+from shared.settings import config_from_dict, load_tables
 
 
 @dataclass
@@ -58,11 +58,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "TrainConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"[train]: unknown keys {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**data)
+        return config_from_dict(cls, data, "train")
 
 
 # What a resumed run keeps from its checkpoint: the data sets it was measured on and its optimiser.

@@ -17,25 +17,17 @@ This module imports torch: only the detector's processes import it.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 
 import torch
 from torch import nn
+
+from shared.settings import config_from_dict
 
 ARCHS = ("centernet", "rfcn", "rfcn_improved", "frcnn_mnv3")
 # ImageNet statistics: a common, documented normalisation (no pretrained weights are used).
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
-
-
-def config_from_dict(cls, data: dict, what: str):
-    """A config dataclass from a dict, refusing keys it does not have (a typo in a TOML file
-    must fail, not be ignored)."""
-    known = {f.name for f in fields(cls)}
-    unknown = set(data) - known
-    if unknown:
-        raise ValueError(f"unknown {what} config keys {sorted(unknown)}; known: {sorted(known)}")
-    return cls(**data)
 
 
 @dataclass
