@@ -29,6 +29,15 @@ gaze tracker registers (``services/gaze_tracker/cli.py``); a service may not imp
 and ``shared/cli.py`` hands ``trepang gaze demos ...`` straight to :func:`main` (as it hands
 ``trepang router ...`` to the router: argparse's REMAINDER drops a first word that is an option).
 
+Pushes (``--pushes``, ``--push-rate`` per simulated minute, default the simulator's 2): paper 000
+pushed its ROV with a rod during some demonstrations, so that they hold recoveries. The option
+turns on the simulator's random pushes (``TREPANG_SIMULATOR_PUSHES``,
+``TREPANG_SIMULATOR_PUSH_RATE_PER_MIN`` in the stack's environment, which the recording's metadata
+keeps too); each episode's line and ``episodes.json`` say whether they were on and at what rate.
+A push that takes the target out of the picture is the scripted pilot's lost target: it waits
+``lost_s``, then searches again (from a landing it backs off and climbs first) and approaches
+what it finds.
+
 Time: limits count simulated seconds (the vehicle clock in the telemetry, as ``make demo``);
 only the start-up is waited on the host clock. A scene where the pilot does not capture in
 time is a failed episode, reported and exported with ``success: false``, not a crash.
@@ -66,6 +75,8 @@ CAPTURED_HOLD_S = 1.0         # sticks centred after the capture, recorded, befo
 ALTITUDE_SENSOR_BELOW_CENTER_M = 0.127   # the DVL under the frame (its altitude is from there)
 VEHICLE = "demos"
 LINK_WAIT_S = STALL_LIMIT_S   # host seconds the pilot waits for a link that dropped (the demo's clock-stall limit)
+# The simulator's own default for push_rate_per_min (missions import no service; a test keeps the two equal).
+SIMULATOR_PUSH_RATE_PER_MIN = 2.0
 
 
 @dataclass
@@ -84,6 +95,8 @@ class EpisodeResult:
     recording: str = ""
     error: str = ""
     resumes: int = 0                      # hybrid re-entered after the gateway left it
+    pushes: bool = False                  # the simulator's random pushes were on (paper 000's rod pushes)
+    push_rate_per_min: float = 0.0        # their mean rate per simulated minute (0 when off)
     stalled_since: float | None = None    # host time the telemetry went stale (none: fresh)
 
     def line(self) -> str:
@@ -93,7 +106,8 @@ class EpisodeResult:
         return (f"[demos] episode {self.index} (seed {self.seed}): {what}; {self.sim_s:.1f} s simulated, "
                 f"{self.wall_s:.1f} s wall; {self.samples} gaze samples, {self.maps} maps, "
                 f"{self.pilot_commands} pilot commands" + (f"; {where}" if where else "")
-                + (f"; hybrid re-entered {self.resumes}x" if self.resumes else ""))
+                + (f"; hybrid re-entered {self.resumes}x" if self.resumes else "")
+                + (f"; pushes {self.push_rate_per_min:g}/min" if self.pushes else ""))
 
 
 def seen_boxes(truth, width: int, height: int) -> list[SeenBox]:
@@ -238,23 +252,44 @@ def fly_episode(m: Mission, eyes: PilotEyes, target_pub, time_limit_s: float, re
         m.pause(PILOT_PERIOD_S)
 
 
+def push_rate(args) -> float:
+    """The pushes' mean rate per simulated minute for these options (0 when pushes are off)."""
+    if not args.pushes:
+        return 0.0
+    return SIMULATOR_PUSH_RATE_PER_MIN if args.push_rate is None else args.push_rate
+
+
+def push_env(args) -> dict[str, str]:
+    """The simulator's push settings for these options, as the stack's environment."""
+    env = {"TREPANG_SIMULATOR_PUSHES": "true" if args.pushes else "false"}
+    if args.pushes:
+        env["TREPANG_SIMULATOR_PUSH_RATE_PER_MIN"] = f"{push_rate(args):g}"
+    return env
+
+
+def stack_env(args, seed: int, port: int, mavlink_port: int, token: str, state_dir: str) -> dict[str, str]:
+    """The environment one episode's stack starts with: its scene seed, its own ports, token and
+    state folder (nothing shared with another episode), and the simulator's pushes."""
+    return {**STACK_ENV, **push_env(args),
+            "TREPANG_CONTROL_PLANE_PORT": str(port), "TREPANG_CONTROL_PLANE_TOKEN": token,
+            "TREPANG_STATE_DIR": state_dir,
+            "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mavlink_port}"]),
+            "TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{mavlink_port}",
+            "TREPANG_SIMULATOR_SEED": str(seed), "TREPANG_GAZE_TRACKER_SEED": str(seed)}
+
+
 def run_episode(index: int, seed: int, args, out_dir: Path) -> EpisodeResult:
     from shared import topics
     from shared.bus import open_bus
     from shared.settings import BusSettings
 
-    result = EpisodeResult(index, seed)
+    result = EpisodeResult(index, seed, pushes=args.pushes, push_rate_per_min=push_rate(args))
     started = time.monotonic()
     port, mavlink_port = free_port(), free_port()
     router = f"tcp/127.0.0.1:{free_port()}"
     token = secrets.token_urlsafe(24)
     state_dir = tempfile.mkdtemp(prefix="trepang-demos-")
-    env = {**STACK_ENV,
-           "TREPANG_CONTROL_PLANE_PORT": str(port), "TREPANG_CONTROL_PLANE_TOKEN": token,
-           "TREPANG_STATE_DIR": state_dir,
-           "TREPANG_SIMULATOR_MAVLINK": json.dumps([f"tcp:127.0.0.1:{mavlink_port}"]),
-           "TREPANG_VEHICLE_GATEWAY_MAVLINK": f"tcp:127.0.0.1:{mavlink_port}",
-           "TREPANG_SIMULATOR_SEED": str(seed), "TREPANG_GAZE_TRACKER_SEED": str(seed)}
+    env = stack_env(args, seed, port, mavlink_port, token, state_dir)
     specs = discover()
     launcher = Launcher([specs[n] for n in NEEDED], router, env=env, vehicle=VEHICLE, quiet=True,
                         speedup=args.speedup)
@@ -369,14 +404,34 @@ def build_parser() -> argparse.ArgumentParser:
                         help="run the stack X times faster than real time (where the CPU allows)")
     parser.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT_S, metavar="S",
                         help=f"simulated seconds per episode before it counts as failed (default {DEFAULT_TIME_LIMIT_S:.0f})")
+    parser.add_argument("--pushes", action="store_true",
+                        help="the simulator's random pushes, like paper 000's rod pushes: the demonstrations "
+                             "hold recoveries")
+    parser.add_argument("--push-rate", type=_rate, metavar="PER_MIN",
+                        help=f"mean pushes per simulated minute, with --pushes (default the simulator's, "
+                             f"{SIMULATOR_PUSH_RATE_PER_MIN:g})")
     parser.add_argument("--verbose", action="store_true", help="the pilot's phase, depth and sticks as it flies")
     return parser
+
+
+def _rate(text: str) -> float:
+    """argparse type of --push-rate: a finite number, 0 or more."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be 0 or more per minute, not {text}")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.episodes < 1:
         print("[demos] --episodes must be 1 or more", file=sys.stderr)
+        return 2
+    if args.push_rate is not None and not args.pushes:
+        print("[demos] --push-rate sets the rate of --pushes: give --pushes too", file=sys.stderr)
         return 2
     missing = [name for name in NEEDED if name not in discover()]
     if missing:
@@ -389,7 +444,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out_dir.mkdir(parents=True, exist_ok=True)
     print(f"[demos] {args.episodes} episode(s), seeds {args.seed}..{args.seed + args.episodes - 1}, "
-          f"speedup {args.speedup:g}, into {out_dir}", flush=True)
+          f"speedup {args.speedup:g}, pushes " + (f"{push_rate(args):g}/min" if args.pushes else "off")
+          + f", into {out_dir}", flush=True)
     results = []
     try:
         for i in range(args.episodes):
@@ -401,7 +457,8 @@ def main(argv: list[str] | None = None) -> int:
     captured = sum(r.captured for r in results)
     (out_dir / "episodes.json").write_text(json.dumps(
         [{k: v for k, v in r.__dict__.items() if k != "stalled_since"} for r in results], indent=1))
-    print(f"[demos] {captured} of {len(results)} captured; recordings in {out_dir}", flush=True)
+    print(f"[demos] {captured} of {len(results)} captured"
+          + (f" with pushes {push_rate(args):g}/min" if args.pushes else "") + f"; recordings in {out_dir}", flush=True)
     if args.no_export or not results:
         return 0 if results else 1
     rc, text = export(results, out_dir, dataset)

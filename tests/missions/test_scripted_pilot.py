@@ -89,3 +89,43 @@ def test_the_distance_ahead_follows_the_camera_tilt():
     height = 1.0 + c.camera_above_center_m
     assert pilot.distance_ahead_m(box(0.5, 0.5), depth, SEABED) == pytest.approx(height / math.tan(math.radians(35)))
     assert pilot.distance_ahead_m(box(0.5, 0.9), depth, SEABED) < pilot.distance_ahead_m(box(0.5, 0.5), depth, SEABED)
+
+
+def approach_from_search(pilot: ScriptedPilot, at: float = 0.0) -> None:
+    pilot.step(at, [box(0.5, 0.4)], SEARCH_DEPTH, SEABED)
+    assert pilot.step(at + 0.1, [box(0.5, 0.4)], SEARCH_DEPTH, SEABED).phase is Phase.approach
+
+
+def test_a_target_pushed_out_of_view_is_waited_for_then_searched_for_and_approached_again():
+    """Paper 000's rod pushes: a push that takes the target out of the picture for less than the
+    pilot's patience (lost_s) leaves it approaching, sticks still; a longer one sends it back to
+    searching, the target forgotten; the organism back in the picture is approached again."""
+    c = PilotConfig()
+    pilot = ScriptedPilot(c)
+    approach_from_search(pilot)
+    act = pilot.step(0.1 + c.lost_s - 0.2, [], SEARCH_DEPTH, SEABED)
+    assert act.phase is Phase.approach and act.surge == 0 and act.yaw == 0
+    act = pilot.step(0.1 + c.lost_s - 0.1, [box(0.65, 0.4)], SEARCH_DEPTH, SEABED)
+    assert act.phase is Phase.approach and act.yaw > 0                     # back in view: centre it again
+    seen_at = pilot.last_seen_s
+    now = seen_at
+    while now < seen_at + c.lost_s + 0.05:
+        now += 0.1
+        act = pilot.step(now, [], SEARCH_DEPTH, SEABED)
+    assert act.phase is Phase.search and act.target is None and act.yaw == c.search_yaw
+    assert pilot.target_id is None
+    act = pilot.step(now + 0.5, [box(0.5, 0.5)], SEARCH_DEPTH, SEABED)
+    assert act.phase is Phase.approach and act.target.object_id == 7 and act.surge == c.approach_surge
+
+
+def test_a_target_pushed_out_of_view_while_landing_backs_off_climbs_and_searches_again():
+    c = PilotConfig()
+    pilot = ScriptedPilot(c)
+    approach_from_search(pilot)
+    act = pilot.step(0.2, [box(0.5, 0.9)], SEARCH_DEPTH, SEABED)
+    assert act.phase is Phase.landing
+    act = pilot.step(0.2 + c.lost_s + 0.1, [], SEARCH_DEPTH + 0.5, SEABED)
+    assert act.phase is Phase.backoff and act.surge < 0 and act.depth_setpoint_m == SEARCH_DEPTH
+    act = pilot.step(0.2 + c.lost_s + c.backoff_s + 0.2, [], SEARCH_DEPTH, SEABED)
+    assert act.phase is Phase.search
+    assert pilot.step(0.2 + c.lost_s + c.backoff_s + 0.3, [box(0.4, 0.4)], SEARCH_DEPTH, SEABED).phase is Phase.approach
