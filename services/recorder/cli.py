@@ -25,6 +25,9 @@ foxglove.CompressedImage, logs as foxglove.Log, zstd chunks flushed twice a seco
   trepang record --out cam.mcap --topics camera/** gaze/*  only these (key expressions; * one chunk, ** any)
   trepang record info run.mcap [--json]                    topics, counts, rates, duration
   trepang record repair killed.mcap [--out fixed.mcap]     a file whose recorder was killed, made complete
+  trepang record label run.mcap                            its timeline, to find where the phases begin
+  trepang record label run.mcap --approach 12 --landing 35 [--labels labels.json]
+                                                           write its phases into the export's labels file
   trepang record start [--name N] | stop | status          control the running recorder service
 """
 
@@ -135,6 +138,57 @@ def _repair(args: argparse.Namespace) -> int:
     return 0
 
 
+def _label(args: argparse.Namespace) -> int:
+    """``trepang record label``: print the recording's timeline, or write its phase onsets into
+    the labels file (exit 2 with the reason on any bad input)."""
+    from services.recorder import labels as lab
+    from services.recorder.export import ExportError
+    from services.recorder.reader import RecordingReadError
+    from services.recorder.timeline import format_timeline, read_timeline
+
+    say = lambda text: print(f"trepang record label: {text}", file=sys.stderr)  # noqa: E731
+    if (args.approach is None) != (args.landing is None):
+        say("give both --approach and --landing (or neither, to print the timeline)")
+        return 2
+    try:
+        timeline = read_timeline(args.files)
+    except (RecordingReadError, OSError) as exc:
+        say(str(exc))
+        return 2
+    path = Path(args.labels) if args.labels else lab.default_path(timeline.paths[0])
+    try:
+        if args.approach is None:
+            print(format_timeline(timeline))
+            print(_labelled(path, lab.entries_for(path, timeline.name)))
+            return 0
+        label = lab.make_label(timeline, args.approach, args.landing, args.start, args.end)
+        replaced = lab.write_label(path, timeline.name, label)
+    except (lab.LabelError, ExportError) as exc:
+        say(str(exc))
+        return 2
+    except OSError as exc:
+        say(f"cannot write {path}: {exc.strerror or exc}")
+        return 1
+    print(f"{path}: {timeline.name} " + _label_text(label.entry(timeline.name))
+          + (f" (replaced {replaced} entr{'y' if replaced == 1 else 'ies'})" if replaced else ""))
+    return 0
+
+
+def _label_text(entry: dict) -> str:
+    """One labels-file entry in words (its times as the export reads them)."""
+    onset = lambda name: "-" if entry.get(name) is None else f"{float(entry[name]):g}"  # noqa: E731
+    return (f"episode {float(entry['start_s']):g}-{float(entry['end_s']):g} s, approaching from "
+            f"{onset('approaching_s')} s, landing from {onset('landing_s')} s, "
+            + ("success" if entry.get("success", True) else "no capture"))
+
+
+def _labelled(path: Path, entries: list[dict]) -> str:
+    """What the labels file already says of the recording, under its timeline."""
+    if not entries:
+        return f"\nlabels: none in {path}"
+    return f"\nlabels in {path}:\n" + "\n".join(f"  {_label_text(e)}" for e in entries)
+
+
 def _control(args: argparse.Namespace) -> int:
     from shared import topics
     from shared.bus import BusError, open_bus
@@ -221,6 +275,25 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_label_parser(rsub) -> None:
+    lab = rsub.add_parser(
+        "label", help="a recording's timeline, and its phases labelled by hand for the export",
+        description="Without --approach and --landing: print the recording's timeline (capture events, pilot "
+                    "heave down, gaze/target and detection runs, servo phases; seconds from its first message). "
+                    "With them: write the recording's entry in the labels file `trepang export --labels` reads "
+                    "(replacing its entries that overlap the episode), for a demonstration no scripted pilot "
+                    "labelled. Exit 2 with the reason on bad input.")
+    lab.add_argument("files", nargs="+", metavar="RECORDING", help="the recording (its parts, in any order)")
+    lab.add_argument("--approach", type=float, metavar="S", help="seconds from the start where the approach begins")
+    lab.add_argument("--landing", type=float, metavar="S", help="seconds from the start where the landing begins")
+    lab.add_argument("--start", type=float, metavar="S", help="the episode's start (default 0: the recording's)")
+    lab.add_argument("--end", type=float, metavar="S",
+                     help="the episode's end (default: the first capture after the landing, else the recording's end)")
+    lab.add_argument("--labels", metavar="FILE.json",
+                     help="the labels file (default: labels.json beside the recording)")
+    lab.set_defaults(func=_label)
+
+
 def register(sub) -> None:
     rec = sub.add_parser("record", help="record bus topics to MCAP (Foxglove-ready); info, start/stop the service",
                          description=RECORD_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -235,7 +308,7 @@ def register(sub) -> None:
     rec.add_argument("--router", action="append", metavar="ENDPOINT", help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     rec.add_argument("--quiet", action="store_true", help="no progress lines")
     rec.set_defaults(func=_record, record_command=None)
-    rsub = rec.add_subparsers(dest="record_command", metavar="{info,repair,start,stop,status}")
+    rsub = rec.add_subparsers(dest="record_command", metavar="{info,repair,label,start,stop,status}")
     rsub.required = False
     info = rsub.add_parser("info", help="topics, counts, rates, duration of recordings")
     info.add_argument("files", nargs="+", metavar="FILE")
@@ -245,6 +318,7 @@ def register(sub) -> None:
     rep.add_argument("file", metavar="FILE")
     rep.add_argument("--out", metavar="OUT.mcap", help="default: FILE_repaired.mcap beside it")
     rep.set_defaults(func=_repair)
+    _add_label_parser(rsub)
     for action, text in (("start", "start recording in the recorder service"),
                          ("stop", "stop the recorder service's recording"),
                          ("status", "the recorder service's state")):
