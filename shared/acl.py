@@ -18,8 +18,8 @@ default deny:
   subscribers and queryables (Zenoh sends a publication only where one is declared). That
   names keys; it carries no data.
 
-So only the control plane may put ``cmd/pilot`` and only the fuzzy servo ``cmd/servo``
-(``cmd/policy`` has no producer installed: nobody may), and only the gateway and the
+So only the control plane may put ``cmd/pilot``, only the fuzzy servo ``cmd/servo`` and
+only the learned policy ``cmd/policy``, and only the gateway and the
 recorder receive ``cmd/*``. Another Trepang router linked to this one (the topside's, over
 the tether) is trusted with the whole vehicle: it authenticates as user
 :data:`ROUTER_USER`, and a router recognises the routers it connects to itself by the

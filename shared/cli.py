@@ -124,6 +124,10 @@ def main(argv: list[str] | None = None) -> int:
         from missions import demos
 
         return demos.main(argv[2:])
+    if argv[:2] == ["policy", "eval"] and any(a == "--episodes" or a.startswith("--episodes=") for a in argv):
+        # Closed loop: the harness imports several services (evaluation/policy); the policy
+        # service's parser lists the offline options and points here for these.
+        return int(importlib.import_module("evaluation.policy.cli").main(argv[2:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

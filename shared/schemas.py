@@ -429,6 +429,18 @@ class ServoState(Message):
     range_m: float | None = Field(default=None, description="range to the target from its box size (m)")
 
 
+class PolicyState(Message):
+    """The learned policy's state, for the console and the recorder (paper 000's decision head)."""
+
+    phase: Literal["idle", "servo", "land"] = "idle"
+    p_land: float = Field(default=0.0, ge=0.0, le=1.0, description="the decision head's probability of landing")
+    command_class: int | None = Field(default=None, ge=0, description="the manoeuvre head's class (of 625)")
+    model: str = Field(default="", description="the policy checkpoint (name, epoch)")
+    model_error: str = Field(default="", description="why no policy runs (no model, bad file): the mode refuses")
+    features_age_s: float | None = Field(default=None, ge=0.0, description="age of the newest gaze features")
+    reason: str = Field(default="", description="why the policy is in its phase")
+
+
 class RecordingStatus(Message):
     active: bool = False
     path: str | None = None

@@ -98,6 +98,7 @@ CAPTURE = Topic("capture", "event", s.CaptureEvent, description="organism captur
 SIM_TRUTH = Topic("sim", "truth", s.SimTruth, description="simulator ground truth: evaluation only")
 SIM_CONTACT = Topic("sim", "contact", s.SimContact, description="simulator: the vehicle hit the net or the seabed")
 SERVO_STATE = Topic("servo", "state", s.ServoState, description="fuzzy servo phase, target, errors")
+POLICY_STATE = Topic("policy", "state", s.PolicyState, description="learned policy: servo / land, its model")
 RECORDING = Topic("recorder", "status", s.RecordingStatus, description="recording state")
 RECORDER_CONTROL = Topic("recorder", "control", s.RecorderRequest, "query", reply_model=s.RecorderReply,
                          description="start, stop or ask the recorder; answered by the recorder service")
@@ -108,7 +109,7 @@ ALL_TOPICS: tuple[Topic, ...] = (
     CAMERA_FORWARD, CAMERA_DOWN, DETECTIONS, DETECT_CROP, GAZE_SAMPLE, GAZE_FIXATION, GAZE_MAP, GAZE_STATUS, GAZE_TRUTH, GAZE_FEATURES,
     GAZE_PREDICTED_MAP,
     GAZE_TARGET, CMD_PILOT, CMD_SERVO, CMD_POLICY, TELEMETRY, VEHICLE_REQUEST, VEHICLE_EVENT,
-    VEHICLE_WARNING, MODE, CAPTURE, SIM_TRUTH, SIM_CONTACT, SERVO_STATE, RECORDING, LOG, STATS, RECORDER_CONTROL,
+    VEHICLE_WARNING, MODE, CAPTURE, SIM_TRUTH, SIM_CONTACT, SERVO_STATE, POLICY_STATE, RECORDING, LOG, STATS, RECORDER_CONTROL,
 )
 
 

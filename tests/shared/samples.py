@@ -75,6 +75,9 @@ def sample(topic: t.Topic):
     if m is s.ServoState:
         return s.ServoState(stamp_ns=stamp, phase="approach", target=BOX, error_x_px=-12.0, error_y_px=30.0,
                             area="approaching", captured=1)
+    if m is s.PolicyState:
+        return s.PolicyState(stamp_ns=stamp, phase="land", p_land=0.83, command_class=412, model="best.pt (epoch 40)",
+                             features_age_s=0.05, reason="decision head: land for 3 steps")
     if m is s.RecordingStatus:
         return s.RecordingStatus(stamp_ns=stamp, active=True, path="/tmp/x.mcap", messages=10, bytes_written=2048)
     if m is s.LogRecord:

@@ -39,7 +39,7 @@ def readers(document, topic: str) -> list[str]:
 def test_only_each_commands_source_may_publish_it_and_only_the_gateway_and_recorder_read_it(document):
     assert publishers(document, "cmd/pilot") == ["control_plane", acl.ROUTER_USER]
     assert publishers(document, "cmd/servo") == ["fuzzy_servo", acl.ROUTER_USER]
-    assert publishers(document, "cmd/policy") == [acl.ROUTER_USER]       # no policy service is installed
+    assert publishers(document, "cmd/policy") == ["policy", acl.ROUTER_USER]
     for command in ("cmd/pilot", "cmd/servo", "cmd/policy"):
         assert sorted(readers(document, command)) == ["recorder", "vehicle_gateway"], command
         for user in USERS:   # nobody else receives a command, not even by subscribing to everything
