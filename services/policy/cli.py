@@ -27,7 +27,9 @@ def _train(args: argparse.Namespace) -> int:
         model_table, cfg = train.load_config(args.config)
         if args.encoder:
             model_table["encoder"] = args.encoder
-        for name in ("data", "out", "epochs", "batch_size", "device"):
+        if args.data:
+            cfg.data = [str(d) for d in args.data] if len(args.data) > 1 else str(args.data[0])
+        for name in ("out", "epochs", "batch_size", "device"):
             value = getattr(args, name)
             if value is not None:
                 setattr(cfg, name, str(value) if isinstance(value, Path) else value)
@@ -74,7 +76,8 @@ def register(sub) -> None:
                           description="Train on an exported dataset (phases approaching and landing; the gaze "
                                       "policy also needs `trepang encoder features`). The run folder gets "
                                       "last.pt, best.pt, log.jsonl and clusters.png (the GMM discretisation).")
-    tr.add_argument("--data", type=Path, help="a `trepang export` folder")
+    tr.add_argument("--data", type=Path, action="append",
+                    help="a `trepang export` folder; repeat to train on several (each keeps its split)")
     tr.add_argument("--config", type=Path, help="TOML/JSON with [model] and [train] tables (services/policy/configs/)")
     tr.add_argument("--encoder", choices=("gaze", "spatial_softmax"), help="override the config's encoder")
     tr.add_argument("--out", type=Path, help="run folder (default runs/policy-<encoder>)")
@@ -91,7 +94,7 @@ def register(sub) -> None:
                                       "(--episodes N): seeded simulator episodes with pushes, the policy against "
                                       "the fuzzy servo; `trepang policy eval --episodes 1 --help` lists its options.")
     ev.add_argument("--model", action="append", type=Path, help="checkpoint, repeatable (default: the shipped one)")
-    ev.add_argument("--data", type=Path, help="an exported dataset (offline evaluation)")
+    ev.add_argument("--data", type=Path, action="append", help="an exported dataset (offline evaluation); repeatable")
     ev.add_argument("--split", choices=("test", "train"), default="test")
     ev.add_argument("--json", type=Path, help="write the results here")
     ev.add_argument("--report", type=Path, help="report folder (default runs/policy-eval-<time>/)")

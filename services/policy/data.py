@@ -107,6 +107,27 @@ def load_runs(root: Path | str, features: bool = True, phases: tuple[str, ...] =
     return runs
 
 
+def load_datasets(roots: list[Path | str], features: bool = True) -> tuple[list[Run], float, dict]:
+    """The runs of several exported datasets (demonstrations recorded apart: calm ones, pushed
+    ones, a pilot's own), each keeping its own train / test split; (runs, their common fps, the
+    features' model). Datasets at different rates, or whose features another gaze model made,
+    cannot be mixed: the LSTM's steps and inputs would mean different things."""
+    runs: list[Run] = []
+    rates, models = set(), {}
+    for root in roots:
+        rates.add(float(ds.read_info(root).get("fps", 33.0)))
+        runs += load_runs(root, features)
+        if features:
+            info = ds.read_features_info(root, ds.GAZE_FEATURES_KEY)
+            models[str(root)] = {k: info.get(k) for k in ("model", "kind", "checkpoint_sha256", "size")}
+    if len(rates) > 1:
+        raise ds.DatasetError(f"the datasets are at different rates {sorted(rates)}: export them at one --fps")
+    if len({m["checkpoint_sha256"] for m in models.values()}) > 1:
+        raise ds.DatasetError("the datasets' features come from different gaze models: run `trepang encoder "
+                              "features` on each with the same --model")
+    return runs, rates.pop(), next(iter(models.values()), {})
+
+
 def split_runs(runs: list[Run]) -> tuple[list[Run], list[Run]]:
     train = [r for r in runs if r.split != "test"]
     test = [r for r in runs if r.split == "test"]

@@ -86,16 +86,20 @@ def evaluate_runs(model, prepared: dict, classes: CommandClasses, norm: dict | N
     }
 
 
-def evaluate_checkpoint(path: Path, root: Path, split: str = "test") -> dict:
+def evaluate_checkpoint(path: Path, roots: list[Path], split: str = "test") -> dict:
     from services.policy.checkpoint import load_checkpoint, model_from_checkpoint
 
     ckpt = load_checkpoint(path)
     model, classes, depth = model_from_checkpoint(ckpt)
-    runs = pd.load_runs(root, features=model.cfg.encoder == "gaze")
+    runs, _, info = pd.load_datasets(roots, features=model.cfg.encoder == "gaze")
+    trained_on = ckpt.get("gaze_encoder", {}).get("checkpoint_sha256")
+    if trained_on and info and info.get("checkpoint_sha256") != trained_on:
+        raise ds.DatasetError(f"the data's features come from {info.get('model')}, not the gaze model {path} "
+                              "learned on: run `trepang encoder features` with that model")
     train, test = pd.split_runs(runs)
     chosen = test if split == "test" else train
     if not chosen:
-        raise ds.DatasetError(f"{root} has no {split} runs: export with test episodes (`trepang export --test-fraction`)")
+        raise ds.DatasetError(f"{', '.join(map(str, roots))} has no {split} runs: export with test episodes (`trepang export --test-fraction`)")
     result = evaluate_runs(model, prepare(model.cfg, chosen, classes, depth), classes, ckpt["normalisation"])
     return {"model": str(path), "encoder": model.cfg.encoder, "epoch": int(ckpt.get("epoch", 0)), "split": split,
             "runs": len(chosen), **result}

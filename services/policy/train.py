@@ -29,13 +29,12 @@ from services.policy.checkpoint import load_checkpoint, model_from_checkpoint, s
 from services.policy.discretise import plot_clusters
 from services.policy.evaluate import evaluate_runs, prepare
 from services.policy.models import PolicyConfig, build_policy, masked_cross_entropy
-from shared import dataset as ds
 from shared.settings import config_from_dict, load_tables
 
 
 @dataclass
 class TrainConfig:
-    data: str = ""
+    data: str | list = ""              # an exported dataset, or a list of them
     out: str = "runs/policy"
     epochs: int = 50
     batch_size: int = 32
@@ -104,7 +103,8 @@ def train(model_table: dict, cfg: TrainConfig, resume: Path | None = None, progr
     if not cfg.data:
         raise ValueError("no data: give --data, an exported dataset (see docs/policy.md)")
     model_cfg = PolicyConfig.from_dict(model_table)
-    runs = pd.load_runs(cfg.data, features=model_cfg.encoder == "gaze")
+    roots = [cfg.data] if isinstance(cfg.data, str) else list(cfg.data)
+    runs, fps, encoder_info = pd.load_datasets(roots, features=model_cfg.encoder == "gaze")
     train_runs, test_runs = pd.split_runs(runs)
     if state is not None:
         model, classes, depth = model_from_checkpoint(state)
@@ -129,8 +129,7 @@ def train(model_table: dict, cfg: TrainConfig, resume: Path | None = None, progr
         plot_clusters(np.concatenate([r.action for r in train_runs]), classes, out / "clusters.png")
     first = int(state["epoch"]) + 1 if state else 1
     best = float(state.get("best_test_loss", np.inf)) if state else np.inf
-    fps = float(ds.read_info(cfg.data).get("fps", 33.0))
-    extra = {"gaze_encoder": _encoder_info(cfg.data, model.cfg), "train": asdict(cfg)}
+    extra = {"gaze_encoder": encoder_info, "train": asdict(cfg)}
     metrics: dict = {}
     for epoch in range(first, cfg.epochs + 1):
         t0, losses = time.perf_counter(), []
@@ -166,9 +165,3 @@ def train(model_table: dict, cfg: TrainConfig, resume: Path | None = None, progr
     return {"out": str(out), "epochs": cfg.epochs, "classes": classes.count, "train_runs": len(train_runs),
             "test_runs": len(test_runs), "last": metrics, "best_test_loss": best}
 
-
-def _encoder_info(root: str, cfg: PolicyConfig) -> dict:
-    if cfg.encoder != "gaze":
-        return {}
-    info = ds.read_features_info(root, ds.GAZE_FEATURES_KEY)
-    return {k: info.get(k) for k in ("model", "kind", "checkpoint_sha256", "size")}

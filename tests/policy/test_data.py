@@ -58,3 +58,23 @@ def test_a_dataset_without_features_says_to_make_them(tmp_path):
     with pytest.raises(ds.DatasetError, match="trepang encoder features"):
         pd.load_runs(root)
     assert len(pd.load_runs(root, features=False)) == 2                    # the image baseline needs none
+
+
+def test_several_datasets_train_together_unless_their_rates_or_feature_models_differ(tmp_path):
+    import json
+
+    from tests.policy.dataset_maker import make_policy_dataset
+
+    calm = make_policy_dataset(tmp_path / "calm", episodes=2, frames=12, test_episodes=1)
+    pushed = make_policy_dataset(tmp_path / "pushed", episodes=3, frames=12, test_episodes=1, seed=1)
+    runs, fps, info = pd.load_datasets([calm, pushed])
+    assert len(runs) == 5 and fps == 10 and info["model"] == "synthetic"
+    assert [r.split for r in runs].count("test") == 2
+    features_info = pushed / "features" / ds.GAZE_FEATURES_KEY / "info.json"
+    features_info.write_text(json.dumps({**json.loads(features_info.read_text()), "checkpoint_sha256": "1" * 64}))
+    with pytest.raises(ds.DatasetError, match="different gaze models"):
+        pd.load_datasets([calm, pushed])
+    meta = pushed / "meta" / "info.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), "fps": 33}))
+    with pytest.raises(ds.DatasetError, match="different rates"):
+        pd.load_datasets([calm, pushed], features=False)
