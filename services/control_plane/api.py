@@ -29,6 +29,8 @@ from services.control_plane.modes import ModeMachine, TransitionRefused, Vehicle
 from shared.schemas import Command, CommandSource, ModeRequest, ModeState, Telemetry, VehicleReply, VehicleRequest
 
 API = "/api/v1"
+# where a degraded service's stats say why (the model services' model_error, the gaze tracker's problem)
+DEGRADED_REASON_KEYS = ("model_error", "problem")
 
 
 class PilotInput(BaseModel):
@@ -80,6 +82,21 @@ class ControlPlane:
     def alive_names(self) -> set[str]:
         return {a["service"] for a in self.backend.alive()}
 
+    def degraded(self) -> dict[str, str]:
+        """Services whose every live instance reports state ``degraded`` in its stats, each
+        with the reason its stats give (``model_error``, ``problem``). An instance without
+        stats yet counts as ready: stats come once a second, the health token at once."""
+        rows: dict[str, list[dict[str, Any]]] = {}
+        for row in self.backend.alive():
+            rows.setdefault(row["service"], []).append(row)
+        out = {}
+        for name, instances in rows.items():
+            if all(r.get("state") == "degraded" for r in instances):
+                detail = instances[0].get("detail") or {}
+                out[name] = next((str(detail[k]) for k in DEGRADED_REASON_KEYS if detail.get(k)),
+                                 "no reason in its stats")
+        return out
+
     def link_state(self) -> str:
         tele, age = self.backend.telemetry()
         if tele is None:
@@ -89,7 +106,7 @@ class ControlPlane:
         return tele.link.value
 
     def observe(self) -> None:
-        changed = self.modes.observe(self.vehicle_readiness(), self.alive_names())
+        changed = self.modes.observe(self.vehicle_readiness(), self.alive_names(), self.degraded())
         if changed is not None:
             self.backend.publish_mode(changed)
 
@@ -175,7 +192,7 @@ def _add_state_routes(app: FastAPI, plane: ControlPlane, require_token) -> None:
              responses={409: {"description": "transition not allowed now; detail says why"}})
     def put_mode(request: ModeRequest) -> ModeState:
         try:
-            state = plane.modes.request(request, plane.vehicle_readiness(), plane.alive_names())
+            state = plane.modes.request(request, plane.vehicle_readiness(), plane.alive_names(), plane.degraded())
         except TransitionRefused as exc:
             raise HTTPException(status_code=409, detail=str(exc)) from exc
         plane.backend.publish_mode(state)

@@ -10,17 +10,20 @@ Transitions:
   vehicle, ArduSub ALT_HOLD) and a depth: the requested one, or the current
   depth; the heading setpoint defaults to the current heading.
 * to ``autonomous`` — needs the link, an armed vehicle, and the chosen
-  controller's processes alive: ``fuzzy`` needs a detector and the fuzzy
-  servo, ``policy`` needs the gaze encoder and the policy.
+  controller's processes alive and ready: ``fuzzy`` needs a detector and the
+  fuzzy servo, ``policy`` needs the gaze encoder and the policy. A process
+  alive in state ``degraded`` (its stats say so: no model loaded, say) is not
+  ready; the refusal names it and says why (``degraded``: service -> reason).
 
 While autonomous, the machine falls back to pilot by itself when the vehicle
-disarms, the link is lost, or a required process disappears; the gateway's own
-hand-backs (pilot override, failsafes) arrive as :class:`ModeEvent`.
+disarms, the link is lost, or a required process disappears or degrades; the
+gateway's own hand-backs (pilot override, failsafes) arrive as :class:`ModeEvent`.
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from shared.schemas import Controller, ModeEvent, ModeRequest, ModeState, OperatingMode
@@ -60,12 +63,15 @@ class ModeMachine:
         self.state = ModeState(**data)
         return self.state
 
-    def request(self, req: ModeRequest, vehicle: VehicleReadiness, alive: set[str]) -> ModeState:
-        """Apply a requested transition, or raise :class:`TransitionRefused`."""
+    def request(self, req: ModeRequest, vehicle: VehicleReadiness, alive: set[str],
+                degraded: Mapping[str, str] | None = None) -> ModeState:
+        """Apply a requested transition, or raise :class:`TransitionRefused`. ``degraded``:
+        the services alive but not ready, each with its reason."""
         with self.lock:
-            return self._request(req, vehicle, alive)
+            return self._request(req, vehicle, alive, degraded or {})
 
-    def _request(self, req: ModeRequest, vehicle: VehicleReadiness, alive: set[str]) -> ModeState:
+    def _request(self, req: ModeRequest, vehicle: VehicleReadiness, alive: set[str],
+                 degraded: Mapping[str, str]) -> ModeState:
         if req.mode is OperatingMode.pilot:
             return self._set(mode=OperatingMode.pilot, reason="requested")
         if not vehicle.link_up:
@@ -84,18 +90,24 @@ class ModeMachine:
         if missing:
             raise TransitionRefused(f"autonomous with the {controller.value} controller needs "
                                     f"{' and '.join(missing)} running; none alive")
+        unready = [name for name in REQUIRED_SERVICES[controller] if name in degraded]
+        if unready:
+            raise TransitionRefused(f"autonomous with the {controller.value} controller needs "
+                                    f"{' and '.join(unready)} ready; "
+                                    + "; ".join(f"{name} is degraded: {degraded[name]}" for name in unready))
         depth = req.depth_m if req.depth_m is not None else self.state.depth_m
         heading = req.heading_deg if req.heading_deg is not None else self.state.heading_deg
         return self._set(mode=OperatingMode.autonomous, controller=controller, depth_m=depth,
                          heading_deg=heading, reason="requested")
 
-    def observe(self, vehicle: VehicleReadiness, alive: set[str]) -> ModeState | None:
+    def observe(self, vehicle: VehicleReadiness, alive: set[str],
+                degraded: Mapping[str, str] | None = None) -> ModeState | None:
         """Fall back to pilot when autonomous (or hybrid) can no longer hold.
         Returns the new state if it changed."""
         with self.lock:
-            return self._observe(vehicle, alive)
+            return self._observe(vehicle, alive, degraded or {})
 
-    def _observe(self, vehicle: VehicleReadiness, alive: set[str]) -> ModeState | None:
+    def _observe(self, vehicle: VehicleReadiness, alive: set[str], degraded: Mapping[str, str]) -> ModeState | None:
         mode = self.state.mode
         if mode is OperatingMode.pilot:
             return None
@@ -107,6 +119,10 @@ class ModeMachine:
             missing = [n for n in REQUIRED_SERVICES[self.state.controller] if n not in alive]
             if missing:
                 return self._set(mode=OperatingMode.pilot, reason=f"{' and '.join(missing)} stopped")
+            unready = [n for n in REQUIRED_SERVICES[self.state.controller] if n in degraded]
+            if unready:
+                return self._set(mode=OperatingMode.pilot,
+                                 reason="; ".join(f"{n} degraded: {degraded[n]}" for n in unready))
         return None
 
     def external(self, event: ModeEvent) -> ModeState | None:
