@@ -165,6 +165,26 @@ services:
       - ${TREPANG_MODELS_DIR:-./models}:/var/lib/trepang/models:ro
     secrets: [bus_gaze_encoder]
 
+  policy:
+    # paper 000's learned capture policy (docs/policy.md), beside the gaze encoder whose features it
+    # reads (profile gaze). No policy ships in the image: put a checkpoint from `trepang policy
+    # train` in ${TREPANG_MODELS_DIR:-./models} (mounted read-only) and set
+    # TREPANG_POLICY_MODEL=/var/lib/trepang/models/<file>.pt in the env file. Until that file
+    # exists the service runs degraded (neutral commands) and the control plane refuses
+    # autonomous with the policy controller; a file that appears later is picked up live.
+    <<: *service
+    image: ${TREPANG_ML_IMAGE:-trepang-ml:latest}
+    profiles: [gaze]
+    command: ["run", "policy"]
+    environment:
+      <<: *bus
+      TREPANG_BUS__USER: policy
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_policy
+      TREPANG_POLICY_THREADS: ${TREPANG_POLICY_THREADS:-1}
+    volumes:
+      - ${TREPANG_MODELS_DIR:-./models}:/var/lib/trepang/models:ro
+    secrets: [bus_policy]
+
 # `make secrets` makes them (deploy/make-secrets.sh): the token, one password per service
 # and the router's users file (user:password lines), 0600 and owned by the containers' uid
 secrets:
@@ -190,6 +210,8 @@ secrets:
     file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_gaze_tracker
   bus_gaze_encoder:
     file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_gaze_encoder
+  bus_policy:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_policy
 
 volumes:
   recordings:

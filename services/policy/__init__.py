@@ -15,7 +15,7 @@ SERVICE = ServiceSpec(
     description="learned capture policy (paper 000): gaze features + depth -> LSTM -> cmd/policy, landing decision",
     order=65,
     # Needs the gaze encoder, which is started on request: so is the policy
-    # (`trepang up --only gaze_encoder,policy`, compose's gaze profile).
+    # (`trepang up --only ... gaze_encoder policy`, compose's gaze profile).
     default=False,
     uses_torch=True,
     cli="services.policy.cli:register",

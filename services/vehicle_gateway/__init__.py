@@ -16,7 +16,7 @@ SERVICE = ServiceSpec(
         Input("cmd/pilot", "latest", timeout_s=0.3),
         Input("cmd/servo", "latest", timeout_s=0.3),
         Input("cmd/policy", "latest", timeout_s=0.3, optional=True,
-              note="the learned policy's commands; no policy service is installed yet: silence is neutral"),
+              note="the learned policy's commands (the policy runs on request: silence is neutral)"),
     ),
     outputs=("vehicle/telemetry", "vehicle/event", "vehicle/warning"),
     serves=("vehicle/request",),

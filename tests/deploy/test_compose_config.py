@@ -19,7 +19,7 @@ from tests.deploy.docker import REPO, Compose
 LEAN_IMAGE, ML_IMAGE = "trepang:latest", "trepang-ml:latest"
 COMPOSE_SERVICES = list(discover())            # every installed service has its container
 SIM_ONLY = {"simulator", "gaze_tracker"}        # the simulated ROV and the simulated operator
-GAZE_ONLY = {"gaze_encoder"}                    # a ResNet18 on a core: started on asking
+GAZE_ONLY = {"gaze_encoder", "policy"}          # a ResNet18 on a core, and the LSTM on its features: on asking
 HEALTH_USER = "health"   # the router container's health check: a user with no rights
 API_PORT, ROUTER_PORT = "18123", "17557"
 
@@ -71,6 +71,16 @@ def test_the_gaze_encoder_runs_the_shipped_model_and_can_read_one_from_the_model
     (mount,) = encoder["volumes"]
     assert mount["target"] == "/var/lib/trepang/models" and mount["read_only"]
     assert [s["source"] for s in encoder["secrets"]] == ["bus_gaze_encoder"]
+
+
+def test_the_policy_reads_its_model_from_the_models_folder_and_logs_in_as_itself(render):
+    policy = render(profiles=("gaze",))["services"]["policy"]
+    # no policy ships in the image: without a file named in the env file it runs degraded
+    assert "TREPANG_POLICY_MODEL" not in env_of(policy)
+    (mount,) = policy["volumes"]
+    assert mount["target"] == "/var/lib/trepang/models" and mount["read_only"]
+    assert [s["source"] for s in policy["secrets"]] == ["bus_policy"]
+    assert env_of(policy)["TREPANG_POLICY_THREADS"] == "1"
 
 
 def test_every_service_is_a_client_of_the_router_by_its_name_with_the_env_file(render):
