@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 SEED ?= 0
 SPEEDUP ?= 1
 
-.PHONY: demo test bench bench-bus bench-gaze bench-gaze-encoder bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo bench-tether bench-detector-scale docker-engine images secrets compose-test blueos-test clean
+.PHONY: demo test bench bench-bus bench-gaze bench-gaze-encoder bench-policy bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo bench-tether bench-detector-scale docker-engine images secrets compose-test blueos-test clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -63,6 +63,9 @@ bench-loop: $(STAMP)
 
 bench-gaze-encoder: $(STAMP)   # needs the shipped model (docs/gaze_encoder.md)
 	@$(PY) bench/gaze_encoder.py $(ARGS)
+
+bench-policy: $(STAMP)   # a real-size policy with random weights unless ARGS='--model CKPT'
+	@$(PY) bench/policy.py $(ARGS)
 
 bench-gaze: $(STAMP)   # add ARGS='--seconds 600 --with-stack' for the 10-minute figure
 	@$(PY) bench/gaze.py $(ARGS)
