@@ -50,6 +50,9 @@ class EpisodeSettings:
     # estimate; False is paper 002's DVL-less vehicle: the search dead-reckons.
     dvl: bool = True
     net_view_hz: float = 2.0     # rate of the net measure on rendered frames (net_view.py)
+    # None: a random start near the cage centre (servo eval); "facing": looking at the organism
+    # nearest the centre, as `trepang policy eval` starts both controllers.
+    start_near: str | None = None
 
 
 @dataclass
@@ -101,7 +104,7 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
         raise ValueError("an episode on detector boxes needs a detect function (or truth=True)")
     t_wall = time.perf_counter()
     config = WorldConfig(seed=seed, currents=s.currents, pushes=s.pushes, camera=not s.truth,
-                         start_altitude_m=s.start_altitude_m, dvl=s.dvl)
+                         start_altitude_m=s.start_altitude_m, dvl=s.dvl, start_near=s.start_near)
     world = world_factory(config) if world_factory else World(config)
     world.arm()
     world.set_mode("ALT_HOLD")

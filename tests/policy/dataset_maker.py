@@ -27,10 +27,11 @@ def pilot(u: float, v: float) -> tuple[np.ndarray, int]:
 
 
 def make_policy_dataset(root: Path, episodes: int = 6, frames: int = 40, test_episodes: int = 2, seed: int = 0,
-                        search_frames: int = 4) -> Path:
+                        search_frames: int = 4, features: int = FEATURES) -> Path:
+    """``features``: the size of the stored features (16; 512 is the shipped gaze encoder's)."""
     rng = np.random.default_rng(seed)
     root = Path(root)
-    code = rng.normal(size=(2, FEATURES)).astype(np.float32)
+    code = rng.normal(size=(2, features)).astype(np.float32)
     rows = []
     for e in range(episodes):
         u0 = rng.uniform(0.15, 0.85)
@@ -49,7 +50,7 @@ def make_policy_dataset(root: Path, episodes: int = 6, frames: int = 40, test_ep
             "observation.image_stamp_ns": stamps,
             "action": np.stack(acts), "action.pump": (phase == 2).astype(np.float32)[:, None]})
         feats = ((uv[:, :1] - 0.5) * code[0] + (uv[:, 1:] - 0.5) * code[1]
-                 + rng.normal(0, 0.02, (frames, FEATURES))).astype(np.float32)
+                 + rng.normal(0, 0.02, (frames, features))).astype(np.float32)
         fpath = ds.features_path(root, ds.GAZE_FEATURES_KEY, e)
         fpath.parent.mkdir(parents=True, exist_ok=True)
         np.savez(fpath, features=feats, frame_index=np.arange(frames))
@@ -60,7 +61,7 @@ def make_policy_dataset(root: Path, episodes: int = 6, frames: int = 40, test_ep
         rows.append({"episode_index": e, "length": frames, "split": "test" if e >= episodes - test_episodes else "train"})
     (root / "features" / ds.GAZE_FEATURES_KEY / "info.json").write_text(json.dumps(
         {"key": ds.GAZE_FEATURES_KEY, "model": "synthetic", "kind": "a", "checkpoint_sha256": "0" * 64,
-         "size": FEATURES, "episodes": episodes}))
+         "size": features, "episodes": episodes}))
     meta = root / "meta"
     meta.mkdir(parents=True, exist_ok=True)
     n_train = episodes - test_episodes
