@@ -516,7 +516,7 @@ class ServiceStats(Message):
 ALL_MODELS: tuple[type[Message], ...] = (
     ImageHeader, Detections, DetectRequest, GazeSample, Fixation, GazeMap, GazeStatus, GazeTruth, GazeFeatures, SelectedTarget,
     Command, Telemetry, ModeState, ModeEvent, VehicleRequest, VehicleReply, CaptureEvent,
-    SimContact, SimTruth, ServoState, RecordingStatus, OperatorWarning, LogRecord, ServiceStats,
+    SimContact, SimTruth, ServoState, PolicyState, RecordingStatus, OperatorWarning, LogRecord, ServiceStats,
 )
 
 

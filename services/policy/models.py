@@ -72,14 +72,28 @@ class Heads(nn.Module):
 
 
 class GazeLSTMPolicy(nn.Module):
-    """Input B x T x 513: the bottleneck features and the normalised depth, last."""
+    """Input B x T x 513: the bottleneck features and the normalised depth, last.
+
+    The features are standardised inside the model by the training features' per-dimension
+    mean and std (buffers, so the checkpoint carries them and every user applies them alike):
+    the encoder's ReLU bottleneck is all positive, of a scale set by its own training, and an
+    LSTM fed it raw at RMSProp's lr 0.005 diverges in its first epoch."""
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         self.cfg = cfg
         self.heads = Heads(cfg)
+        self.register_buffer("feature_mean", torch.zeros(cfg.feature_dim))
+        self.register_buffer("feature_std", torch.ones(cfg.feature_dim))
+
+    def set_feature_stats(self, features) -> None:
+        f = torch.as_tensor(features, dtype=torch.float32)
+        self.feature_mean.copy_(f.mean(0))
+        self.feature_std.copy_(f.std(0).clamp_min(1e-3))
 
     def forward(self, x: torch.Tensor, state=None):
+        d = self.cfg.feature_dim
+        x = torch.cat([(x[..., :d] - self.feature_mean) / self.feature_std, x[..., d:]], -1)
         return self.heads(x, state)
 
 

@@ -67,6 +67,8 @@ class PolicyRunner:
     def reset(self) -> None:
         """Forget the past: a new attempt (the mode entered, features that stopped)."""
         self.state = None
+        self.origin_t: float | None = None    # the first frame's time since the reset: tick 0
+        self.ticks = 0                         # LSTM steps taken since the reset
         self.last_t: float | None = None
         self.last_input: torch.Tensor | None = None
         self.landing = False
@@ -82,9 +84,13 @@ class PolicyRunner:
         return torch.from_numpy(x).view(1, 1, -1)
 
     def steps_for(self, t_s: float) -> int:
-        if self.last_t is None:
+        """The dataset's ticks from the previous frame up to this one, counted from the first
+        frame (rounding each gap apart would take 2 steps a frame at 15 Hz into 33 Hz: 30 a
+        second), at least one (the newest frame is answered) and at most the catch-up limit."""
+        if self.origin_t is None:
             return 1
-        return int(np.clip(round((t_s - self.last_t) * self.fps), 0, self.landing_cfg.max_catchup_steps))
+        due = int(round((t_s - self.origin_t) * self.fps)) + 1 - self.ticks
+        return int(np.clip(due, 1, self.landing_cfg.max_catchup_steps))
 
     @torch.no_grad()
     def observe(self, t_s: float, features: np.ndarray, depth_m: float) -> PolicyOutput:
@@ -92,7 +98,10 @@ class PolicyRunner:
         x = self._input(features, depth_m)
         if self.last_t is not None and (t_s - self.last_t) * self.fps > self.landing_cfg.max_catchup_steps:
             self.reset()
-        steps = max(1, self.steps_for(t_s))
+        steps = self.steps_for(t_s)
+        if self.origin_t is None:
+            self.origin_t = t_s
+        self.ticks += steps
         held = [self.last_input] * (steps - 1) if self.last_input is not None else []
         sequence = torch.cat(held + [x], dim=1)
         man, dec, self.state = self.model(sequence, self.state)

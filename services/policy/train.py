@@ -114,6 +114,8 @@ def train(model_table: dict, cfg: TrainConfig, resume: Path | None = None, progr
         depth = pd.DepthRange.of(np.concatenate([r.depth_m for r in train_runs]))
         model_cfg.classes = classes.count
         model = build_policy(model_cfg)
+        if model_cfg.encoder == "gaze":
+            model.set_feature_stats(np.concatenate([r.features for r in train_runs]))
         norm = {"depth_min_m": depth.min_m, "depth_max_m": depth.max_m}
     prepared = prepare(model.cfg, train_runs, classes, depth)
     if model.cfg.encoder == "spatial_softmax" and "image_mean" not in norm:
