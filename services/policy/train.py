@@ -145,7 +145,7 @@ def train(model_table: dict, cfg: TrainConfig, resume: Path | None = None, progr
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimiser.step()
-            losses.append(float(loss))
+            losses.append(loss.item())
         model.eval()
         metrics = {"epoch": epoch, "train_loss": round(float(np.mean(losses)), 6)}
         if test_prepared is not None:
