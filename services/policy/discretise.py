@@ -15,6 +15,7 @@ enough to classify and to decode without scikit-learn at run time.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,12 +48,17 @@ class AxisClusters:
 
 
 def fit_axis(values: np.ndarray, clusters: int = CLUSTERS, seed: int = 0) -> AxisClusters:
+    from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import GaussianMixture
 
     x = np.asarray(values, np.float64).reshape(-1, 1)
     if len(x) < clusters:
         raise ValueError(f"{len(x)} commands cannot make {clusters} clusters: record more demonstrations")
-    gmm = GaussianMixture(clusters, covariance_type="diag", reg_covar=1e-4, random_state=seed, n_init=2).fit(x)
+    with warnings.catch_warnings():
+        # An axis with fewer distinct values than clusters (a pilot that never sways) is expected
+        # and handled by reg_covar; scikit-learn's warning about it would only alarm the user.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        gmm = GaussianMixture(clusters, covariance_type="diag", reg_covar=1e-4, random_state=seed, n_init=2).fit(x)
     order = np.argsort(gmm.means_[:, 0])
     return AxisClusters(gmm.means_[order, 0], gmm.covariances_[order, 0], gmm.weights_[order])
 

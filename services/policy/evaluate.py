@@ -105,6 +105,12 @@ def evaluate_checkpoint(path: Path, roots: list[Path], split: str = "test") -> d
             "runs": len(chosen), **result}
 
 
+def model_label(path: str) -> str:
+    """A checkpoint as the report names it: its run folder too, since every run has a best.pt."""
+    p = Path(path)
+    return f"{p.parent.name}/{p.name}" if p.parent.name else p.name
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["| model | encoder | steps | top-1 | top-5 | surge | sway | heave | yaw | decision acc. | balanced | "
              "confusion [[servo→servo, servo→land], [land→servo, land→land]] |",
@@ -112,7 +118,7 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         m, d = r["manoeuvre"], r["decision"]
         axes = " | ".join(f"{m['per_axis'][a]:.3f}" for a in AXES)
-        lines.append(f"| {Path(r['model']).name} (epoch {r['epoch']}) | {r['encoder']} | {r['steps']} | "
+        lines.append(f"| {model_label(r['model'])} (epoch {r['epoch']}) | {r['encoder']} | {r['steps']} | "
                      f"{m['top1']:.3f} | {m['top5']:.3f} | {axes} | {d['accuracy']:.3f} | "
                      f"{d['balanced_accuracy']:.3f} | {d['confusion']} |")
     return "\n".join(lines)
@@ -138,7 +144,9 @@ def plot_confusions(rows: list[dict], path: Path) -> None:
         ax.set_yticks([0, 1], ["servo", "land"])
         ax.set_xlabel("predicted")
         ax.set_ylabel("true")
-        ax.set_title(f"{r['encoder']}: {r['decision']['balanced_accuracy']:.2f} balanced")
+        ax.set_title(f"{r['encoder']} ({model_label(r['model'])})\n"
+                     f"decision {r['decision']['accuracy']:.2f}, balanced {r['decision']['balanced_accuracy']:.2f}",
+                     fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -150,7 +158,7 @@ def write_report(rows: list[dict], folder: Path, json_path: Path | None = None) 
     plot_confusions(rows, folder / "confusion.png")
     phases = ["", "| model | phase | steps | top-1 | decision acc. |", "|---|---|---|---|---|"]
     for r in rows:
-        phases += [f"| {Path(r['model']).name} | {name} | {p['steps']} | {p['top1']:.3f} | {p['decision_accuracy']:.3f} |"
+        phases += [f"| {model_label(r['model'])} | {name} | {p['steps']} | {p['top1']:.3f} | {p['decision_accuracy']:.3f} |"
                    for name, p in r["phases"].items()]
     text = "# Policy evaluation on demonstrations\n\n" + markdown(rows) + "\n" + "\n".join(phases) + \
         "\n\n![decision confusion matrices](confusion.png)\n"
