@@ -15,6 +15,7 @@ runs on windows of 8 and the live policy one step at a time with the state carri
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -38,6 +39,7 @@ class PolicyConfig:
     image_size: int = 96
     channels: list[int] = field(default_factory=lambda: [32, 32, 32])
     keypoints: int = 32
+    softmax_gain: float = 10.0       # the spatial softmax's initial inverse temperature (learned)
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -97,10 +99,11 @@ class GazeLSTMPolicy(nn.Module):
         return self.heads(x, state)
 
 
-def spatial_softmax(maps: torch.Tensor) -> torch.Tensor:
-    """B x C x H x W feature maps -> B x 2C expected (x, y) in [-1, 1] of each map's softmax."""
+def spatial_softmax(maps: torch.Tensor, gain: torch.Tensor | float = 1.0) -> torch.Tensor:
+    """B x C x H x W feature maps -> B x 2C expected (x, y) in [-1, 1] of each map's softmax
+    of ``gain`` x the maps (Levine et al.'s softmax(a / alpha), gain = 1 / alpha)."""
     b, c, h, w = maps.shape
-    p = torch.softmax(maps.flatten(2), -1).view(b, c, h, w)
+    p = torch.softmax(gain * maps.flatten(2), -1).view(b, c, h, w)
     ys = torch.linspace(-1, 1, h, device=maps.device)
     xs = torch.linspace(-1, 1, w, device=maps.device)
     ex = (p.sum(2) * xs).sum(-1)
@@ -109,7 +112,12 @@ def spatial_softmax(maps: torch.Tensor) -> torch.Tensor:
 
 
 class KeypointEncoder(nn.Module):
-    """Strided convolutions, a 1x1 convolution to ``keypoints`` maps, spatial softmax."""
+    """Strided convolutions, a 1x1 convolution to ``keypoints`` maps, spatial softmax with a
+    learned temperature. At temperature 1 the maps' softmax is nearly flat over the grid (the
+    maps come out of batch norm at a scale of about 1), every keypoint sits near the centre
+    whatever the picture, and the baseline learned nothing (it named the commonest class from its
+    first epoch); Levine et al. learn the temperature, and a start at ``softmax_gain`` = 10 makes
+    the keypoints move with the picture from the first step."""
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
@@ -121,9 +129,10 @@ class KeypointEncoder(nn.Module):
             c_in = c
         layers.append(nn.Conv2d(c_in, cfg.keypoints, 1))
         self.conv = nn.Sequential(*layers)
+        self.log_gain = nn.Parameter(torch.tensor(math.log(cfg.softmax_gain)))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return spatial_softmax(self.conv(images))
+        return spatial_softmax(self.conv(images), self.log_gain.exp())
 
 
 class SpatialSoftmaxPolicy(nn.Module):

@@ -276,6 +276,14 @@ class PolicyService(Service):
             self.counts["no_depth"] += 1
             self._clear("no depth in the gaze features (the encoder had no fresh telemetry)")
             return self._messages(None, now, self._why_neutral)
+        learned_on = self.runner.encoder.get("model")
+        if learned_on and features.model and features.model != learned_on:
+            # another gaze model's bottleneck has the right size and the wrong meaning
+            self.counts["wrong_encoder"] += 1
+            self.bus.count_drop(self._features_key, f"features seq {features.seq} from {features.model}")
+            self._clear(f"features from the gaze model {features.model}, the policy learned on {learned_on}: "
+                        "run the encoder with that model or train the policy on its features")
+            return self._messages(None, now, self._why_neutral)
         try:
             out = self.runner.observe(t, np.asarray(features.features, np.float32), features.depth_m)
         except ValueError as exc:   # features the model does not fit (size, non-finite depth)

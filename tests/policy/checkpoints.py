@@ -23,7 +23,7 @@ def class_table() -> CommandClasses:
 
 
 def pinned_checkpoint(path: Path, command=(0.3, 0.0, 0.0, 0.3), land: bool = False, fps: float = 15.0,
-                      feature_dim: int = FEATURES, hidden: int = 8) -> Path:
+                      feature_dim: int = FEATURES, hidden: int = 8, encoder: str | None = None) -> Path:
     """A checkpoint whose manoeuvre head always names ``command``'s class and whose decision
     head always says servo (or land): zero weights, a bias of +-10."""
     model = build_policy(PolicyConfig(encoder="gaze", feature_dim=feature_dim, hidden=hidden, layers=2))
@@ -35,5 +35,6 @@ def pinned_checkpoint(path: Path, command=(0.3, 0.0, 0.0, 0.3), land: bool = Fal
             head.bias.fill_(-10.0)
         model.heads.manoeuvre.bias[cls] = 10.0
         model.heads.decision.bias[1 if land else 0] = 10.0
-    save_checkpoint(path, model, classes, DepthRange(0.0, 10.0), fps, epoch=1)
+    extra = {"gaze_encoder": {"model": encoder}} if encoder else {}
+    save_checkpoint(path, model, classes, DepthRange(0.0, 10.0), fps, epoch=1, **extra)
     return Path(path)

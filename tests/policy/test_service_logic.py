@@ -61,10 +61,10 @@ def autonomous(bus, controller=s.Controller.policy, revision=1):
     bus.set("control/mode", s.ModeState(mode=s.OperatingMode.autonomous, controller=controller, revision=revision))
 
 
-def frame(service, t, n=FEATURES, depth_valid=True):
+def frame(service, t, n=FEATURES, depth_valid=True, model=""):
     """One features message of frame time ``t`` (vehicle s), handled as the worker does."""
     f = s.GazeFeatures(image_seq=0, frame_stamp_ns=round(t * 1e9), features=[0.1] * n, depth_m=3.0,
-                       depth_valid=depth_valid)
+                       depth_valid=depth_valid, model=model)
     service._handle(f, time.perf_counter())
 
 
@@ -155,6 +155,20 @@ def test_bad_features_a_failing_model_and_no_depth_give_neutral_and_are_counted(
     assert last(bus).is_neutral() and "no depth" in last(bus, "policy/state").reason
     frame(service, T0 + 0.333)
     assert last(bus).surge == 0.3
+
+
+def test_features_from_another_gaze_model_give_neutral_and_are_counted(tmp_path):
+    model = pinned_checkpoint(tmp_path / "policy.pt", encoder="default.pt (a, epoch 7)")
+    service, bus = make_service(model)
+    autonomous(bus)
+    frame(service, T0, model="default.pt (a, epoch 7)")
+    assert last(bus).surge == 0.3
+    frame(service, T0 + 0.066, model="best.pt (b, epoch 3)")
+    assert last(bus).is_neutral() and service.counts["wrong_encoder"] == 1
+    assert bus.drops["trepang/test/gaze/features"] == 1
+    assert "best.pt (b, epoch 3)" in last(bus, "policy/state").reason
+    frame(service, T0 + 0.133, model="default.pt (a, epoch 7)")
+    assert last(bus).surge == 0.3, "the policy's own encoder commands again"
 
 
 def test_the_landing_decision_descends_and_pumps(tmp_path):
