@@ -167,10 +167,11 @@ services:
 
   policy:
     # paper 000's learned capture policy (docs/policy.md), beside the gaze encoder whose features it
-    # reads (profile gaze). No policy ships in the image: put a checkpoint from `trepang policy
-    # train` in ${TREPANG_MODELS_DIR:-./models} (mounted read-only) and set
-    # TREPANG_POLICY_MODEL=/var/lib/trepang/models/<file>.pt in the env file. Until that file
-    # exists the service runs degraded (neutral commands) and the control plane refuses
+    # reads (profile gaze). It runs the policy shipped in the image, learned on the shipped
+    # encoder's features; to run one of yours, put a checkpoint from `trepang policy train` in
+    # ${TREPANG_MODELS_DIR:-./models} (mounted read-only) and set
+    # TREPANG_POLICY_MODEL=/var/lib/trepang/models/<file>.pt in the env file. While the file named
+    # is missing the service runs degraded (neutral commands) and the control plane refuses
     # autonomous with the policy controller; a file that appears later is picked up live.
     <<: *service
     image: ${TREPANG_ML_IMAGE:-trepang-ml:latest}

@@ -83,7 +83,7 @@ def in_process(model: Path, hz: float, frames: int = 300) -> dict:
             "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max())}
 
 
-def _feed(bus, hz: float, stop: threading.Event, sent: list) -> None:
+def _feed(bus, hz: float, stop: threading.Event, sent: list, encoder: str) -> None:
     from shared import topics
     from shared.schemas import Controller, GazeFeatures, ModeState, OperatingMode
 
@@ -96,7 +96,7 @@ def _feed(bus, hz: float, stop: threading.Event, sent: list) -> None:
             mode.put(ModeState(mode=OperatingMode.autonomous, controller=Controller.policy, revision=1))
         stamp = time.time_ns()
         features.put(GazeFeatures(image_seq=i, frame_stamp_ns=stamp, stamp_ns=stamp, features=pool[i % 16],
-                                  depth_m=3.0, depth_norm=-0.4, model="bench"))
+                                  depth_m=3.0, depth_norm=-0.4, model=encoder))
         sent.append(stamp)
         i += 1
         time.sleep(max(0.0, t0 + i / hz - time.monotonic()))
@@ -117,6 +117,7 @@ def _answers(sent: list[int], commands: list[tuple[int, int]]) -> np.ndarray:
 
 
 def service(model: Path, hz: float, seconds: float, warmup_s: float) -> dict:
+    from services.policy.checkpoint import load_checkpoint
     from shared import topics
     from shared.bus import open_bus
     from shared.launcher import Launcher, free_port
@@ -142,7 +143,9 @@ def service(model: Path, hz: float, seconds: float, warmup_s: float) -> dict:
         if not (stats and stats[-1].detail.get("model")):
             raise SystemExit(f"the policy did not load its model in 120 s: "
                              f"{stats[-1].detail.get('model_error') if stats else 'no stats'}")
-        feeder = threading.Thread(target=_feed, args=(bus, hz, stop, sent), daemon=True)
+        # the features claim the encoder the checkpoint learned on: the service refuses others
+        encoder = load_checkpoint(model).get("gaze_encoder", {}).get("model") or ""
+        feeder = threading.Thread(target=_feed, args=(bus, hz, stop, sent, encoder), daemon=True)
         feeder.start()
         time.sleep(warmup_s)
         start_ns, cpu_from = time.time_ns(), len(stats)
@@ -158,6 +161,9 @@ def service(model: Path, hz: float, seconds: float, warmup_s: float) -> dict:
         if bus is not None:
             bus.close()
         launcher.stop()
+    if (detail.get("frames") or 0) < 0.95 * len(sent):
+        raise SystemExit(f"the policy stepped its LSTM on {detail.get('frames')} of {len(sent)} frames (stats "
+                         f"{detail}): the rest were answered neutral, and their latency is not the policy's")
     frames = [s for s in sent if start_ns <= s <= end_ns - 200_000_000]   # each with time to be answered
     lat = _answers(frames, commands)
     window = [c for c in commands if start_ns <= c[0] <= end_ns]

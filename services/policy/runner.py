@@ -17,6 +17,7 @@ pushed out of view does not end the attempt, the LSTM keeps driving (paper 000's
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +48,20 @@ class PolicyOutput:
     p_land: float
     command_class: int
     steps: int                       # LSTM steps taken for this observation
+
+
+@contextmanager
+def torch_lstm_kernels():
+    """Run the LSTM on torch's own CPU kernels rather than oneDNN's: oneDNN repacks the weights
+    on every call, 10 ms a step of the 2 x 513 LSTM at batch 1 on one core against 1 ms (the same
+    numbers to 1e-5). The switch is process-wide, so it is turned off only around the step and
+    put back (``mkldnn.flags()`` would do the same but warns about TF32 on every call)."""
+    enabled = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = False
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = enabled
 
 
 class PolicyRunner:
@@ -104,7 +119,8 @@ class PolicyRunner:
         self.ticks += steps
         held = [self.last_input] * (steps - 1) if self.last_input is not None else []
         sequence = torch.cat(held + [x], dim=1)
-        man, dec, self.state = self.model(sequence, self.state)
+        with torch_lstm_kernels():
+            man, dec, self.state = self.model(sequence, self.state)
         self.last_t, self.last_input = t_s, x
         p_land = torch.softmax(dec[0], -1)[:, 1].numpy()
         for p in p_land:

@@ -73,9 +73,10 @@ def test_the_gaze_encoder_runs_the_shipped_model_and_can_read_one_from_the_model
     assert [s["source"] for s in encoder["secrets"]] == ["bus_gaze_encoder"]
 
 
-def test_the_policy_reads_its_model_from_the_models_folder_and_logs_in_as_itself(render):
+def test_the_policy_runs_the_shipped_model_can_read_one_from_the_models_folder_and_logs_in_as_itself(render):
     policy = render(profiles=("gaze",))["services"]["policy"]
-    # no policy ships in the image: without a file named in the env file it runs degraded
+    # unset, the service's default is the policy the image ships (learned on the shipped
+    # encoder's features, which the gaze encoder beside it runs by default)
     assert "TREPANG_POLICY_MODEL" not in env_of(policy)
     (mount,) = policy["volumes"]
     assert mount["target"] == "/var/lib/trepang/models" and mount["read_only"]
