@@ -110,6 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def is_closed_loop_policy_eval(argv: list[str]) -> bool:
+    """`trepang policy eval --episodes N ...`: evaluation.policy.cli's command line, not argparse's here."""
+    return argv[:2] == ["policy", "eval"] and any(a == "--episodes" or a.startswith("--episodes=") for a in argv)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["router"]:
@@ -124,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         from missions import demos
 
         return demos.main(argv[2:])
-    if argv[:2] == ["policy", "eval"] and any(a == "--episodes" or a.startswith("--episodes=") for a in argv):
+    if is_closed_loop_policy_eval(argv):
         # Closed loop: the harness imports several services (evaluation/policy); the policy
         # service's parser lists the offline options and points here for these.
         return int(importlib.import_module("evaluation.policy.cli").main(argv[2:]) or 0)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.cli import build_parser
+from shared.cli import build_parser, is_closed_loop_policy_eval
 
 REPO = Path(__file__).resolve().parents[2]
 RESULTS = REPO / "docs" / "results"
@@ -44,7 +44,12 @@ def check_command(command: str) -> None:
             assert set(words[1:]) <= make_targets(), f"not a Makefile target: {command}"
         elif words[0] == "trepang":
             try:
-                build_parser().parse_args(words[1:])
+                if is_closed_loop_policy_eval(words[1:]):
+                    from evaluation.policy.cli import build_parser as closed_loop_parser
+
+                    closed_loop_parser().parse_args(words[3:])
+                else:
+                    build_parser().parse_args(words[1:])
             except SystemExit as exc:
                 pytest.fail(f"`trepang` refuses {' '.join(words)} (exit {exc.code})")
 
