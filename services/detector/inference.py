@@ -26,14 +26,11 @@ import numpy as np
 import torch
 
 from services.detector.models import MEAN, STD, ModelConfig, build_model
+from shared.checkpoints import CheckpointError, load_torch, save_torch
 
 FORMAT = "trepang-detector/1"
 PAD = 32
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.pt"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used, with the reason."""
 
 
 def save_checkpoint(path: Path, model: torch.nn.Module, cfg: ModelConfig, extra: dict[str, Any] | None = None,
@@ -43,25 +40,14 @@ def save_checkpoint(path: Path, model: torch.nn.Module, cfg: ModelConfig, extra:
     state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in model.state_dict().items()}
     payload = {"format": FORMAT, "model": cfg.to_dict(), "classes": list(cfg.classes),
                "normalization": {"mean": list(MEAN), "std": list(STD)}, "state_dict": state, **(extra or {})}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
+    save_torch(path, payload)
 
 
 def load_checkpoint(path: Path, expected_classes: Sequence[str] | None = None,
                     map_location: str | torch.device = "cpu") -> dict:
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"model checkpoint {path} does not exist "
+    ckpt = load_torch(path, FORMAT, "a Trepang detector checkpoint", map_location=map_location,
+                      missing=f"model checkpoint {path} does not exist "
                               "(train one with `trepang detector train`, or use the shipped default)")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:
-        raise CheckpointError(f"{path} is not a readable torch checkpoint: {type(exc).__name__}: {exc}") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a Trepang detector checkpoint (format {FORMAT!r} expected)")
     classes = list(ckpt.get("classes") or [])
     if expected_classes is not None and list(expected_classes) != classes:
         raise CheckpointError(f"{path} detects classes {classes}, but {list(expected_classes)} are expected; "

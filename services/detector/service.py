@@ -55,6 +55,7 @@ from services.detector.data import decode_jpeg_rgb
 from services.detector.sharing import FrameSharing
 from shared import topics
 from shared.bus import Alive
+from shared.checkpoints import FileWatch
 from shared.runtime import Service, run_service
 from shared.schemas import BoundingBox, DetectRequest, Detections, ImageHeader, ServiceStats
 from shared.settings import ServiceSettings
@@ -131,7 +132,7 @@ class DetectorService(Service):
             torch.set_num_threads(s.threads)
         self.detector = None
         self.model_error = ""
-        self._model_mtime: float | None = None
+        self._model_file = FileWatch(s.model)
         self.sharing = FrameSharing(self.bus.instance, s.share_frames)
         self._load_model(initial=True)
         self._cond = threading.Condition()
@@ -157,10 +158,7 @@ class DetectorService(Service):
 
         s: DetectorSettings = self.settings
         path = Path(s.model)
-        try:
-            self._model_mtime = path.stat().st_mtime
-        except OSError:
-            self._model_mtime = None
+        self._model_file.mark()
         try:
             detector = Detector(path, s.device, expected_classes=s.classes, score_threshold=s.score_threshold)
         except (CheckpointError, OSError, ValueError, RuntimeError) as exc:
@@ -180,13 +178,8 @@ class DetectorService(Service):
                       detector.device, detector.classes)
 
     def _check_reload(self) -> None:
-        try:
-            mtime = Path(self.settings.model).stat().st_mtime
-        except OSError:
-            mtime = None
-        if mtime != self._model_mtime and mtime is not None:
+        if self._model_file.changed():
             self._load_model()
-        self._model_mtime = mtime
 
     # ------------------------------------------------------------------ inputs (Zenoh threads: keep short)
     def _on_member(self, alive: Alive, appeared: bool) -> None:

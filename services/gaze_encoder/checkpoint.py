@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from services.gaze_encoder.models import GazeModel, ModelConfig
+from shared.checkpoints import CheckpointError, load_torch, save_torch  # CheckpointError: callers import it from here
 
 FORMAT = "trepang-gaze-encoder"
 FORMAT_VERSION = 2
@@ -28,34 +29,16 @@ FORMAT_VERSION = 2
 QUANTISE_MIN_ELEMENTS = 1 << 20
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used (missing, unreadable, not a gaze model)."""
-
-
 def save_checkpoint(path: Path, model: GazeModel, mean: list[float], std: list[float], **extra: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     ckpt = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": model.cfg.kind,
             "model": model.cfg.to_dict(), "normalisation": {"mean": list(mean), "std": list(std)},
             "state_dict": model.state_dict(), **extra}
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(ckpt, tmp)
-    tmp.replace(path)        # readers (the service) see the old file or the new one, never half
+    save_torch(path, ckpt)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"no gaze model at {path}: train one with `trepang encoder train`")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many kinds for a damaged file
-        raise CheckpointError(f"{path} is not a readable checkpoint: {exc}") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a gaze-encoder checkpoint (format {FORMAT!r})")
-    if int(ckpt.get("format_version", 0)) > FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format {ckpt['format_version']} is newer than this Trepang's")
-    return ckpt
+    return load_torch(path, FORMAT, "a gaze-encoder checkpoint", version=FORMAT_VERSION,
+                      missing=f"no gaze model at {path}: train one with `trepang encoder train`")
 
 
 def model_from_checkpoint(ckpt: dict[str, Any], device: torch.device | str = "cpu") -> GazeModel:
@@ -101,10 +84,7 @@ def ship_checkpoint(src: Path, dst: Path) -> tuple[int, float]:
     shipped["quantised"] = {k: quantised_rows(state[k]) for k in sorted(big)}
     shipped["state_dict"] = {k: v.half() if v.is_floating_point() else v for k, v in state.items() if k not in big}
     dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.tmp")
-    torch.save(shipped, tmp)
-    tmp.replace(dst)
+    save_torch(dst, shipped)
     full, half = model_from_checkpoint(ckpt), model_from_checkpoint(load_checkpoint(dst))
     size = int(full.cfg.image_size)
     x = torch.rand(2, 3, size, size, generator=torch.Generator().manual_seed(0))

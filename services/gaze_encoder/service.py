@@ -32,6 +32,7 @@ from pydantic import Field
 
 from shared import topics
 from shared.jpeg import decode_image
+from shared.checkpoints import FileWatch
 from shared.runtime import Service, run_service
 from shared.schemas import GazeFeatures, GazeMap, ImageHeader
 from shared.settings import ServiceSettings
@@ -70,7 +71,7 @@ class GazeEncoderService(Service):
             torch.set_num_threads(s.threads)
         self.encoder = None
         self.model_error = ""
-        self._model_mtime: float | None = None
+        self._model_file = FileWatch(self.settings.model)
         self.counts: collections.Counter = collections.Counter()
         self._latencies: collections.deque[float] = collections.deque(maxlen=200)
         self._done: collections.deque[float] = collections.deque(maxlen=200)
@@ -89,10 +90,7 @@ class GazeEncoderService(Service):
         from services.gaze_encoder.inference import GazeEncoder
 
         path = Path(self.settings.model)
-        try:
-            self._model_mtime = path.stat().st_mtime
-        except OSError:
-            self._model_mtime = None
+        self._model_file.mark()
         try:
             encoder = GazeEncoder(path, self.settings.device)
         except (CheckpointError, OSError, ValueError, RuntimeError) as exc:
@@ -107,13 +105,8 @@ class GazeEncoderService(Service):
         self.log.info("%s gaze model %s on %s", "loaded" if initial else "reloaded", encoder.name, encoder.device)
 
     def _check_reload(self) -> None:
-        try:
-            mtime = Path(self.settings.model).stat().st_mtime
-        except OSError:
-            mtime = None
-        if mtime is not None and mtime != self._model_mtime:
+        if self._model_file.changed():
             self._load_model()
-        self._model_mtime = mtime
 
     # ------------------------------------------------------------------ input (Zenoh thread: keep short)
     def _on_frame(self, header: ImageHeader, data: bytes) -> None:

@@ -49,6 +49,7 @@ from pydantic import Field, model_validator
 
 from shared import topics
 from shared.clock import FixedRateLoop, VehicleClock
+from shared.checkpoints import FileWatch
 from shared.runtime import Service, run_service
 from shared.schemas import (CaptureEvent, Command, CommandSource, Controller, GazeFeatures, OperatingMode,
                             PolicyState)
@@ -108,7 +109,7 @@ class PolicyService(Service):
         self.runner: PolicyRunner | None = None
         self.model_error = ""
         self.rejected_model = ""
-        self._model_mtime: float | None = None
+        self._model_file = FileWatch(self.settings.model)
         self.counts: collections.Counter = collections.Counter()
         self._latencies: collections.deque[float] = collections.deque(maxlen=500)
         self._lock = threading.Lock()          # the runner, the decision state and the publishers' order
@@ -151,10 +152,7 @@ class PolicyService(Service):
         from services.policy.runner import PolicyRunner
 
         path = Path(self.settings.model)
-        try:
-            self._model_mtime = path.stat().st_mtime
-        except OSError:
-            self._model_mtime = None
+        self._model_file.mark()
         try:
             runner = PolicyRunner(path, self._landing())
         except (CheckpointError, OSError, ValueError, RuntimeError) as exc:
@@ -174,13 +172,8 @@ class PolicyService(Service):
                       runner.model.cfg.layers, runner.model.cfg.hidden, runner.fps)
 
     def _check_reload(self) -> None:
-        try:
-            mtime = Path(self.settings.model).stat().st_mtime
-        except OSError:
-            mtime = None
-        if mtime is not None and mtime != self._model_mtime:
+        if self._model_file.changed():
             self._load_model()
-        self._model_mtime = mtime
 
     # ------------------------------------------------------------------ inputs (Zenoh threads: keep short)
     def _on_features(self, features: GazeFeatures) -> None:
