@@ -32,14 +32,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.common import verdict, wait_for_model  # noqa: E402
+
 TARGET_HZ = 15.0
 TARGET_P99_MS = 100.0
 STACK = ["simulator", "vehicle_gateway", "control_plane", "detector", "fuzzy_servo", "recorder", "gaze_tracker"]
 DEFAULT_MODEL = REPO / "services/gaze_encoder/models/default.pt"
-
-
-def verdict(ok: bool) -> str:
-    return "met" if ok else "**missed**"
 
 
 def render_jpegs(workdir: Path, n: int, seed: int) -> list[bytes]:
@@ -124,12 +122,7 @@ def with_stack(model: Path, jpegs: list[bytes], hz: float, seconds: float, warmu
         bus = open_bus(BusSettings(connect=[router]), "benchenc", "bench")
         bus.subscribe(topics.GAZE_FEATURES, lambda f: got.append((time.time_ns(), f.frame_stamp_ns)))
         bus.subscribe(topics.STATS, stats.append, "gaze_encoder", "*")
-        deadline = time.monotonic() + 180
-        while not (stats and stats[-1].detail.get("model")) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        if not (stats and stats[-1].detail.get("model")):
-            raise SystemExit("the gaze encoder did not load a model in 180 s: "
-                             f"{stats[-1].detail.get('model_error') if stats else 'no stats'}")
+        wait_for_model(stats, "the gaze encoder", 180)
         publisher = threading.Thread(target=_publish, args=(bus, jpegs, hz, stop, sent), daemon=True)
         publisher.start()
         time.sleep(warmup_s)

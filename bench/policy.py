@@ -37,13 +37,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.common import verdict, wait_for_model  # noqa: E402
+
 TARGET_P99_MS = 20.0
 TARGET_RATE_HZ = 25.0
 FPS = 33.0   # paper 000 aligned the demonstrations at 33 Hz
-
-
-def verdict(ok: bool) -> str:
-    return "met" if ok else "**missed**"
 
 
 def real_size_checkpoint(path: Path) -> Path:
@@ -137,12 +135,7 @@ def service(model: Path, hz: float, seconds: float, warmup_s: float) -> dict:
         bus = open_bus(BusSettings(connect=[router]), "benchpol", "bench")
         bus.subscribe(topics.CMD_POLICY, lambda c: commands.append((time.time_ns(), c.stamp_ns)))
         bus.subscribe(topics.STATS, stats.append, "policy", "*")
-        deadline = time.monotonic() + 120
-        while not (stats and stats[-1].detail.get("model")) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        if not (stats and stats[-1].detail.get("model")):
-            raise SystemExit(f"the policy did not load its model in 120 s: "
-                             f"{stats[-1].detail.get('model_error') if stats else 'no stats'}")
+        wait_for_model(stats, "the policy", 120)
         # the features claim the encoder the checkpoint learned on: the service refuses others
         encoder = load_checkpoint(model).get("gaze_encoder", {}).get("model") or ""
         feeder = threading.Thread(target=_feed, args=(bus, hz, stop, sent, encoder), daemon=True)
