@@ -30,19 +30,26 @@ def test_shipped_policy_is_small_and_carries_its_recipe():
     assert ckpt["train"]["lr"] == 0.005 and ckpt["train"]["sequence"] == 8 and ckpt["train"]["batch_size"] == 32
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-def test_shipped_policy_approaches_an_organism_straight_ahead(seed):
-    """Every demonstration surged at an organism centred ahead at the start height, and none
-    landed there; an untrained network names one fixed class, surge forward for half of them."""
+@pytest.fixture(scope="module")
+def shipped():
+    """The shipped policy and encoder, loaded once for the scenes."""
     import torch
 
-    from evaluation.policy.episodes import EvalSettings, frame_features, make_world
     from services.gaze_encoder.inference import GazeEncoder
     from services.policy.runner import PolicyRunner
 
     torch.set_num_threads(1)
-    runner = PolicyRunner(DEFAULT_MODEL)
-    encoder = GazeEncoder(ENCODER, "cpu")
+    return PolicyRunner(DEFAULT_MODEL), GazeEncoder(ENCODER, "cpu")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_shipped_policy_approaches_an_organism_straight_ahead(seed, shipped):
+    """Every demonstration surged at an organism centred ahead at the start height, and none
+    landed there; an untrained network names one fixed class, surge forward for half of them."""
+    from evaluation.policy.episodes import EvalSettings, frame_features, make_world
+
+    runner, encoder = shipped
+    runner.reset()                      # a new attempt per scene
     world = make_world(seed, EvalSettings(currents=False, pushes=False, push=None), camera=True)
     surges, p_land = [], []
     for _ in range(FRAMES):

@@ -44,10 +44,16 @@ def test_one_training_step_lowers_the_loss_on_its_batch(policy_dataset, table):
     assert float(step_loss(model, batch, cfg, norm)) < before
 
 
-def test_train_then_eval_reproduces_its_figures_from_the_checkpoint(policy_dataset, tmp_path, capsys):
+def tiny_config(tmp_path, train: str):
+    """A config file of the tiny gaze policy with these [train] lines."""
     config = tmp_path / "tiny.toml"
     config.write_text("[model]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in TINY_GAZE.items())
-                      + "\n[train]\nepochs = 6\nbatch_size = 4\nlr = 0.003\n")
+                      + f"\n[train]\n{train}\n")
+    return config
+
+
+def test_train_then_eval_reproduces_its_figures_from_the_checkpoint(policy_dataset, tmp_path, capsys):
+    config = tiny_config(tmp_path, "epochs = 6\nbatch_size = 4\nlr = 0.003")
     out = tmp_path / "run"
     assert trepang(["policy", "train", "--data", str(policy_dataset), "--config", str(config), "--out", str(out),
                     "--no-progress"]) == 0
@@ -69,9 +75,7 @@ def test_train_then_eval_reproduces_its_figures_from_the_checkpoint(policy_datas
 
 
 def test_resume_goes_on_from_the_last_epoch(policy_dataset, tmp_path):
-    config = tmp_path / "tiny.toml"
-    config.write_text("[model]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in TINY_GAZE.items())
-                      + "\n[train]\nepochs = 2\nbatch_size = 8\n")
+    config = tiny_config(tmp_path, "epochs = 2\nbatch_size = 8")
     out = tmp_path / "run"
     assert trepang(["policy", "train", "--data", str(policy_dataset), "--config", str(config), "--out", str(out),
                     "--no-progress"]) == 0
