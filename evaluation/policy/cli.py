@@ -98,16 +98,15 @@ def load_policy(args: argparse.Namespace):
     """(runner, encoder, notes) or SystemExit(message) for a model that cannot be used."""
     import numpy as np
 
-    from services.gaze_encoder.checkpoint import CheckpointError as EncoderError
     from services.gaze_encoder.features import file_sha256
     from services.gaze_encoder.inference import GazeEncoder
-    from services.policy.checkpoint import CheckpointError
     from services.policy.runner import PolicyRunner
+    from shared.checkpoints import CheckpointError
 
     try:
         runner = PolicyRunner(args.model)
         encoder = GazeEncoder(args.encoder_model)
-    except (CheckpointError, EncoderError, FileNotFoundError) as exc:
+    except (CheckpointError, FileNotFoundError) as exc:
         raise SystemExit(f"policy eval: {exc}") from exc
     size = encoder.encode(np.zeros((64, 64, 3), np.uint8)).features.shape[0]
     if size != runner.model.cfg.feature_dim:
