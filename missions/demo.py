@@ -557,7 +557,8 @@ def main(args) -> int:
         bus.subscribe(topics.SIM_TRUTH, lambda truth: mission.track.append((*truth.position_m, truth.stamp_ns)))
         bus.subscribe(topics.CAPTURE, lambda _event: mission.position() and mission.captured_at.append(mission.position()))
         for topic, name in ((topics.GAZE_SAMPLE, "samples"), (topics.GAZE_MAP, "maps"), (topics.GAZE_FIXATION, "fixations")):
-            bus.subscribe(topic, lambda _msg, name=name: mission.gaze_counts.__setitem__(name, mission.gaze_counts[name] + 1))
+            bus.subscribe(topic, lambda msg, name=name: getattr(msg, "phase", "closed") == "closed"
+                          and mission.gaze_counts.__setitem__(name, mission.gaze_counts[name] + 1))
         passed = run_phases(mission, PHASES)
     except KeyboardInterrupt:
         print("[demo] interrupted", file=sys.stderr)

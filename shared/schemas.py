@@ -42,6 +42,7 @@ __all__ = [
     "Message", "now_ns",
     "ImageHeader", "BoundingBox", "Detections", "DetectRequest",
     "GazeSample", "Fixation", "GazeMap", "GazeStatus", "GazeTruth", "GazeFeatures", "SelectedTarget",
+    "GazeSelection", "Waypoint", "GazeWaypoint", "TaskingRequest", "TaskingReply", "GotoRequest",
     "CommandSource", "Command", "LinkState", "Telemetry",
     "OperatingMode", "Controller", "ModeState", "ModeRequest", "ModeEvent",
     "VehicleRequest", "VehicleReply", "CaptureEvent", "LogLevel", "LogRecord",
@@ -154,9 +155,15 @@ class GazeSample(Message):
 
 
 class Fixation(Message):
-    """A fixation event, published when it closes: dispersion-threshold detection (paper 001
-    sec. IV-D: sigma_0 = 10 px over 200 ms), or a run of windows paper 000's filter accepted."""
+    """A fixation event: dispersion-threshold detection (paper 001 sec. IV-D: sigma_0 = 10 px
+    over 200 ms), or a run of windows paper 000's filter accepted. Published twice: at its
+    ``onset`` (the first moment the window spans 200 ms inside the threshold: paper 001
+    "decides a fixation has occurred", and gaze tasking acts on it) and when it ``closed``
+    (its whole extent: the fixation record). An onset's duration is the window's so far."""
 
+    schema_version: int = Field(default=2, ge=1, le=2)
+    phase: Literal["onset", "closed"] = Field(default="closed", description="onset: detected, still going on; "
+                                                                            "closed: ended, whole")
     u: float = Field(ge=0.0, le=1.0)
     v: float = Field(ge=0.0, le=1.0)
     start_ns: int = Field(ge=0)
@@ -223,12 +230,98 @@ class GazeFeatures(Message):
 
 
 class SelectedTarget(Message):
-    """The object the operator looks at (paper 001), or the servo's chosen target."""
+    """What the operator means to look at: a pilot's box (``trepang gaze demos``' scripted pilot,
+    the simulated operator's intent). Label ``seabed`` marks a spot on the seabed, not an organism."""
 
     image_seq: int = Field(ge=0)
     box: BoundingBox
     range_m: float | None = Field(default=None, ge=0.0)
     reason: str = ""
+
+
+class GazeSelection(Message):
+    """Gaze tasking's selected organism (paper 001 sec. IV-D): chosen by a fixation, detected in
+    a crop around the gaze and cross-checked against it, then kept on track by the detector's
+    boxes until captured or released. Published on every change and with every tracked frame;
+    ``state`` none (nothing selected) once a second otherwise."""
+
+    state: Literal["none", "selected", "lost"] = Field(
+        default="none", description="selected: tracked in the newest detections; lost: not seen for a while, "
+                                    "still held; none: nothing selected")
+    track_id: int = Field(default=0, ge=0, description="increments with every new selection")
+    label: str = ""
+    box: BoundingBox | None = Field(default=None, description="the organism's box in image_seq's frame, pixels")
+    image_seq: int = Field(default=0, ge=0)
+    image_stamp_ns: int = Field(default=0, ge=0)
+    width: int = Field(default=0, ge=0)
+    height: int = Field(default=0, ge=0)
+    range_m: float | None = Field(default=None, ge=0.0, le=100.0, description="camera to organism, m: eq. 21 from "
+                                                                             "the box, fused with the seabed ray")
+    range_box_m: float | None = Field(default=None, ge=0.0, le=1000.0, description="eq. 21 alone (box size), m")
+    range_ray_m: float | None = Field(default=None, ge=0.0, le=1000.0,
+                                      description="the gaze ray to the seabed (altitude or depth), m")
+    fixation_start_ns: int = Field(default=0, ge=0, description="the onset of the fixation that selected it")
+    selected_stamp_ns: int = Field(default=0, ge=0, description="gaze clock when it was selected")
+    via: Literal["", "crop", "frame"] = Field(default="", description="crop: the crop query found it; frame: the "
+                                                                      "full-frame detections did (crop unanswered)")
+    reason: str = Field(default="", description="why the selection is in its state")
+
+
+class Waypoint(BaseModel):
+    """A place to go (paper 001 sec. V-C): in the position estimator's NED frame when the
+    vehicle has one (``frame`` ned), else relative to the vehicle where it was when it was set
+    (``frame`` body: forward, right, at its heading then)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    frame: Literal["ned", "body"]
+    north_m: float = Field(ge=-1e5, le=1e5, description="ned: north; body: forward of the vehicle, m")
+    east_m: float = Field(ge=-1e5, le=1e5, description="ned: east; body: right of the vehicle, m")
+    heading_deg: float | None = Field(default=None, ge=0.0, lt=360.0, description="body: the heading it was set at")
+    set_stamp_ns: int = Field(default=0, ge=0, description="vehicle clock when it was set")
+    distance_m: float = Field(default=0.0, ge=0.0, le=1e5, description="from the vehicle when it was set, m")
+    source: Literal["gaze", "api"] = "gaze"
+
+
+class GazeWaypoint(Message):
+    """The waypoint a fixation on the seabed points at (paper 001 eq. 22): the gaze ray through
+    the camera's intrinsics and the vehicle's attitude, intersected with the seabed, clipped to
+    the safety zone. A candidate: it drives nothing until the pilot confirms it (``POST
+    /api/v1/goto {"source": "gaze"}``, a gamepad button, a console key)."""
+
+    waypoint: Waypoint
+    u: float = Field(ge=0.0, le=1.0)
+    v: float = Field(ge=0.0, le=1.0)
+    fixation_start_ns: int = Field(default=0, ge=0)
+    ray_range_m: float = Field(ge=0.0, le=1e5, description="camera to the seabed point before clipping, m")
+    clipped: bool = Field(default=False, description="the seabed point lay beyond the safety zone: brought in")
+    altitude_source: Literal["dvl", "seabed_estimate", "setting"] = "dvl"
+
+
+class TaskingRequest(Message):
+    """Asks gaze tasking: release the selection, or hand over the newest waypoint candidate."""
+
+    action: Literal["release", "waypoint", "status"]
+    max_age_s: float = Field(default=5.0, gt=0.0, le=600.0, description="waypoint: the newest candidate, if "
+                                                                        "no older than this (gaze clock)")
+
+
+class TaskingReply(Message):
+    ok: bool
+    message: str = ""
+    selection: GazeSelection | None = None
+    waypoint: GazeWaypoint | None = None
+
+
+class GotoRequest(BaseModel):
+    """Body of ``POST /api/v1/goto``: ``source`` gaze takes gaze tasking's newest waypoint
+    candidate; ``api`` gives the place (forward/right of the vehicle now, m)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    source: Literal["gaze", "api"] = "gaze"
+    forward_m: float | None = Field(default=None, ge=-20.0, le=20.0)
+    right_m: float | None = Field(default=None, ge=-20.0, le=20.0)
 
 
 # --------------------------------------------------------------------------- commands
@@ -345,17 +438,25 @@ class ModeRequest(BaseModel):
     depth_m: float | None = Field(default=None, ge=0.0, le=300.0, description="hybrid depth setpoint, m")
     heading_deg: float | None = Field(default=None, ge=0.0, lt=360.0, description="hybrid heading setpoint")
     controller: Controller | None = Field(default=None, description="autonomous controller")
+    target: Literal["any", "gaze"] | None = Field(
+        default=None, description="autonomous: which organism the controller goes for: any (its own choice) "
+                                  "or gaze (the pilot's gaze selection only); unset keeps the current one")
 
 
 class ModeState(Message):
     """The operating mode, owned by the control plane's state machine and followed by the gateway."""
 
+    schema_version: int = Field(default=2, ge=1, le=2)
     mode: OperatingMode = OperatingMode.pilot
     controller: Controller = Controller.fuzzy
     depth_m: float | None = None
     heading_deg: float | None = None
     reason: str = ""
     revision: int = Field(default=0, ge=0, description="increments on every transition")
+    target: Literal["any", "gaze"] = Field(default="any", description="autonomous: any organism, or the gaze "
+                                                                      "selection only")
+    waypoint: Waypoint | None = Field(default=None, description="hybrid: the place the vehicle drives to "
+                                                                "and holds (POST /api/v1/goto)")
 
 
 class ModeEvent(Message):
@@ -515,6 +616,7 @@ class ServiceStats(Message):
 
 ALL_MODELS: tuple[type[Message], ...] = (
     ImageHeader, Detections, DetectRequest, GazeSample, Fixation, GazeMap, GazeStatus, GazeTruth, GazeFeatures, SelectedTarget,
+    GazeSelection, GazeWaypoint, TaskingRequest, TaskingReply,
     Command, Telemetry, ModeState, ModeEvent, VehicleRequest, VehicleReply, CaptureEvent,
     SimContact, SimTruth, ServoState, PolicyState, RecordingStatus, OperatorWarning, LogRecord, ServiceStats,
 )

@@ -84,7 +84,14 @@ GAZE_TRUTH = Topic("gaze", "truth", s.GazeTruth, description="what the simulated
 GAZE_FEATURES = Topic("gaze", "features", s.GazeFeatures, description="gaze-model bottleneck + depth")
 GAZE_PREDICTED_MAP = Topic("gaze", "predicted_map", s.GazeMap,
                            description="the gaze encoder's predicted 64x64 gaze map and its peak, per frame")
-GAZE_TARGET = Topic("gaze", "target", s.SelectedTarget, description="object the operator looks at")
+GAZE_TARGET = Topic("gaze", "target", s.SelectedTarget,
+                    description="what a pilot means to look at (a scripted pilot's box): the simulated operator's intent")
+GAZE_SELECTION = Topic("gaze", "selection", s.GazeSelection,
+                       description="the organism the pilot selected by looking (gaze tasking, paper 001)")
+GAZE_WAYPOINT = Topic("gaze", "waypoint", s.GazeWaypoint,
+                      description="the seabed place a fixation points at (eq. 22): a candidate for POST /api/v1/goto")
+TASKING_CONTROL = Topic("tasking", "control", s.TaskingRequest, "query", reply_model=s.TaskingReply,
+                        description="release the gaze selection, take the newest waypoint; answered by gaze tasking")
 CMD_PILOT = Topic("cmd", "pilot", s.Command, description="pilot command (gamepad / web console)")
 CMD_SERVO = Topic("cmd", "servo", s.Command, description="fuzzy visual servo command")
 CMD_POLICY = Topic("cmd", "policy", s.Command, description="learned policy command")
@@ -108,7 +115,7 @@ STATS = Topic("stats", "", s.ServiceStats, per_service=True, description="per-in
 ALL_TOPICS: tuple[Topic, ...] = (
     CAMERA_FORWARD, CAMERA_DOWN, DETECTIONS, DETECT_CROP, GAZE_SAMPLE, GAZE_FIXATION, GAZE_MAP, GAZE_STATUS, GAZE_TRUTH, GAZE_FEATURES,
     GAZE_PREDICTED_MAP,
-    GAZE_TARGET, CMD_PILOT, CMD_SERVO, CMD_POLICY, TELEMETRY, VEHICLE_REQUEST, VEHICLE_EVENT,
+    GAZE_TARGET, GAZE_SELECTION, GAZE_WAYPOINT, TASKING_CONTROL, CMD_PILOT, CMD_SERVO, CMD_POLICY, TELEMETRY, VEHICLE_REQUEST, VEHICLE_EVENT,
     VEHICLE_WARNING, MODE, CAPTURE, SIM_TRUTH, SIM_CONTACT, SERVO_STATE, POLICY_STATE, RECORDING, LOG, STATS, RECORDER_CONTROL,
 )
 

@@ -33,6 +33,11 @@ one of:
 * a time gap of more than two sample periods (dropped samples: nothing is known in between);
 * ``flush()`` at the end of the stream.
 
+Onsets: the moment a window first spans ``window_ms`` inside the threshold is when paper 001
+"decides a fixation has occurred" and starts its detector. :meth:`StreamingIDT.take_onsets`
+hands over each fixation at that moment (its samples so far), before it closes: gaze tasking
+acts on onsets, so a long fixation selects as fast as a short one.
+
 Invalid samples (blinks) have two treatments:
 
 ``"split"`` (the default; pymovements' ``idt`` with ``include_nan=False``)
@@ -227,6 +232,7 @@ class StreamingIDT:
         self._invalid_since_ns: int | None = None  # the current run of invalid samples' first stamp
         self.garbage = 0  # samples check_sample refused
         self.last_problem = ""
+        self._onsets: list[FixationEvent] = []
 
     def period_ns(self) -> float | None:
         if self.fixed_period_ns is not None:
@@ -289,6 +295,13 @@ class StreamingIDT:
         while window.spans(self.window_ns, period) and window.dispersion_with() > self.max_dispersion_px:
             window.drop_first()
         self._in_fixation = window.spans(self.window_ns, period)
+        if self._in_fixation and window.n:
+            self._onsets.append(window.event())
+
+    def take_onsets(self) -> list[FixationEvent]:
+        """The fixations detected since the last call, each as it stood at its onset."""
+        out, self._onsets = self._onsets, []
+        return out
 
     def _note_interval(self, interval_ns: int) -> list[FixationEvent]:
         period = self.period_ns()

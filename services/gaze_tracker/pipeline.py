@@ -94,6 +94,12 @@ class GazePipeline:
             self.mapper.add(fit)
         return True, self.fixations.push(sample)
 
+    def take_onsets(self) -> list[FixationEvent]:
+        """Fixations detected (onset) since the last call: I-DT only; paper 000's runs of
+        accepted windows have no onset of their own and report only when they close."""
+        take = getattr(self.fixations, "take_onsets", None)
+        return take() if take is not None else []
+
     def flush(self) -> list[FixationEvent]:
         """The fixation still open (the source ended)."""
         return self.fixations.flush()

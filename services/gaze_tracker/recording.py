@@ -76,7 +76,9 @@ def _take(out: GazeRecording, stream: str, data: bytes) -> None:
         if stream == "gaze/sample":
             out.samples.append(GazeSample.model_validate_json(data))
         elif stream == "gaze/fixation":
-            out.fixations.append(Fixation.model_validate_json(data))
+            fixation = Fixation.model_validate_json(data)
+            if fixation.phase == "closed":   # an onset is the same fixation, announced early
+                out.fixations.append(fixation)
         elif stream == "gaze/map":
             m = GazeMap.model_validate_json(data)
             out.maps[m.frame_stamp_ns] = m

@@ -7,7 +7,7 @@ and the latest ``servo/state`` (the organism being approached) or, without a ser
 approaching, the latest ``gaze/target`` (the box a pilot approaches).
 
 Outputs: ``gaze/sample`` (every sample, valid or not, as it arrives: 90 Hz from the
-trackers paper 000 used), ``gaze/fixation`` (each fixation when it closes), ``gaze/map``
+trackers paper 000 used), ``gaze/fixation`` (each fixation at its onset and again when it closes), ``gaze/map``
 (one per camera frame, :mod:`.pipeline` says when), ``gaze/status`` (1 Hz) and, with the
 simulated operator, ``gaze/truth`` beside each sample.
 
@@ -209,6 +209,8 @@ class GazeTrackerService(Service):
             self.published["samples"] += 1
             for event in events:
                 self._publish_fixation(event)
+            for onset in self.pipeline.take_onsets():
+                self._publish_fixation(onset, "onset")
         if isinstance(self.source, SimulatedOperatorSource):
             for sample, truth in self.source.take_truths():
                 self.truth_pub.put(GazeTruth(stamp_ns=sample.t_ns, looking_at=truth.looking_at,
@@ -221,12 +223,12 @@ class GazeTrackerService(Service):
         for frame_map in self.pipeline.ready_maps():
             self._publish_map(frame_map)
 
-    def _publish_fixation(self, event) -> None:
-        self.fixation_pub.put(Fixation(stamp_ns=event.end_ns, u=min(1.0, max(0.0, event.u)),
+    def _publish_fixation(self, event, phase: str = "closed") -> None:
+        self.fixation_pub.put(Fixation(stamp_ns=event.end_ns, phase=phase, u=min(1.0, max(0.0, event.u)),
                                        v=min(1.0, max(0.0, event.v)), start_ns=event.start_ns,
                                        duration_ms=event.duration_ms,
                                        dispersion_px=event.dispersion_px, method=self.settings.fixation_method))
-        self.published["fixations"] += 1
+        self.published["fixations" if phase == "closed" else "fixation_onsets"] += 1
 
     def _publish_map(self, m: FrameGazeMap) -> None:
         # 7 decimals: a map sums to 1 over 4096 cells, so this keeps every cell above 1e-7 and

@@ -108,7 +108,7 @@ def _note(timeline: Timeline, stream: str, t: int, data: bytes) -> None:
             if not timeline.servo_changes or timeline.servo_changes[-1][1] != phase:
                 timeline.servo_changes.append((t, phase))
         elif stream == "gaze/fixation":
-            timeline.fixations += 1
+            timeline.fixations += b'"phase":"onset"' not in data   # onsets announce the same fixations
     except ValueError:
         timeline.undecodable += 1
 

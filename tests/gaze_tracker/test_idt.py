@@ -131,6 +131,23 @@ def test_events_are_emitted_by_the_sample_that_closes_them():
     assert detector.flush() == []
 
 
+def test_each_fixation_is_announced_once_at_its_onset_by_the_sample_that_fills_the_window():
+    """Paper 001 starts its detector when the window first spans 200 ms inside sigma_0: the
+    onset comes with the 18th sample (200 ms at 90 Hz), long before the fixation closes."""
+    points, truth = fixations_and_saccades(5, jitter_px=3.0)
+    detector = StreamingIDT(screen_px=(W, H))
+    t = stamps(len(points))
+    onsets, closed = [], []
+    for i, p in enumerate(points):
+        closed += detector.push(RawSample(t[i], float(p[0] / W), float(p[1] / H)))
+        onsets += [(i, e) for e in detector.take_onsets()]
+    closed += detector.flush()
+    assert [t.index(e.start_ns) for _, e in onsets] == [first for first, _ in truth]
+    assert [i - t.index(e.start_ns) for i, e in onsets] == [WINDOW_SAMPLES - 1] * len(truth)
+    assert [e.start_ns for _, e in onsets] == [e.start_ns for e in closed]
+    assert all(e.samples == WINDOW_SAMPLES and e.dispersion_px <= 10.0 for _, e in onsets)
+
+
 def test_short_stares_are_not_fixations():
     detector = StreamingIDT(screen_px=(W, H))
     t = stamps(WINDOW_SAMPLES)

@@ -49,6 +49,12 @@ def test_the_simulated_operator_puts_90_hz_gaze_fixations_and_a_map_per_frame_on
     # 200 ms windows: 18 samples at 90 Hz, 189 ms from the first sample's stamp to the last's
     assert all(0 <= f.u <= 1 and 0 <= f.v <= 1 and f.duration_ms >= 185 and f.method == "idt"
                for f in got["fixation"]), [f.duration_ms for f in got["fixation"]]
+    # each fixation is announced at its onset (200 ms in), then published whole when it closes
+    onsets = {f.start_ns: i for i, f in enumerate(got["fixation"]) if f.phase == "onset"}
+    closed = [(i, f) for i, f in enumerate(got["fixation"]) if f.phase == "closed"]
+    assert closed and onsets
+    assert all(f.start_ns in onsets and onsets[f.start_ns] < i for i, f in closed), "an onset before each close"
+    assert all(f.duration_ms < 230 for f in got["fixation"] if f.phase == "onset")
 
 
 def test_without_a_servo_the_operator_attends_to_the_box_a_pilot_publishes_on_gaze_target(spawn, make_bus):

@@ -47,6 +47,15 @@ def sample(topic: t.Topic):
                               depth_norm=-0.35, frame_stamp_ns=stamp, model="default.pt (a)")
     if m is s.SelectedTarget:
         return s.SelectedTarget(stamp_ns=stamp, image_seq=5, box=BOX, range_m=1.5, reason="fixation")
+    if m is s.GazeSelection:
+        return s.GazeSelection(stamp_ns=stamp, state="selected", track_id=2, label="sea_cucumber", box=BOX,
+                               image_seq=5, image_stamp_ns=stamp - 3, width=640, height=480, range_m=1.25,
+                               range_box_m=1.3, range_ray_m=1.2, fixation_start_ns=stamp - 10**8,
+                               selected_stamp_ns=stamp - 5, via="crop", reason="fixation on it")
+    if m is s.GazeWaypoint:
+        return s.GazeWaypoint(stamp_ns=stamp, waypoint=s.Waypoint(frame="ned", north_m=1.5, east_m=-2.0,
+                                                                  distance_m=2.5, set_stamp_ns=stamp),
+                              u=0.4, v=0.7, fixation_start_ns=stamp - 10**8, ray_range_m=2.6)
     if m is s.Command:
         return s.Command(stamp_ns=stamp, surge=0.5, sway=-0.25, heave=0.125, yaw=-1.0, pump=True,
                          source=s.CommandSource.servo)
@@ -56,7 +65,8 @@ def sample(topic: t.Topic):
                            heading_deg=85.9, battery_v=15.8, mode="hybrid",
                            last_command=s.Command(surge=0.1, source=s.CommandSource.pilot))
     if m is s.ModeState:
-        return s.ModeState(stamp_ns=stamp, mode=s.OperatingMode.hybrid, depth_m=2.0, heading_deg=90.0, revision=3)
+        return s.ModeState(stamp_ns=stamp, mode=s.OperatingMode.hybrid, depth_m=2.0, heading_deg=90.0, revision=3,
+                           waypoint=s.Waypoint(frame="body", north_m=2.0, east_m=0.5, heading_deg=90.0))
     if m is s.ModeEvent:
         return s.ModeEvent(stamp_ns=stamp, from_mode=s.OperatingMode.autonomous, to_mode=s.OperatingMode.pilot,
                            reason="pilot override")
