@@ -1,0 +1,294 @@
+"""Selection by fixation (paper 001 sec. IV-D): the organism the pilot looks at, chosen and kept.
+
+Paper 001 runs its detector only when a fixation is detected, on a 300 x 300 crop centred on
+the gaze, and "cross check[s] the bounding box position with the gaze to reject false positive
+predictions"; the drone it finds is then selected. On the ROV the pilot looks at organisms on
+the video; this module is the selection's state machine, plain Python on plain values (no bus):
+
+* a fixation **onset** (the I-DT's 200 ms window inside sigma_0) asks for a crop around the gaze
+  (:meth:`GazeSelector.onset` returns a :class:`CropPlan`);
+* the crop's boxes (:meth:`GazeSelector.crop_answered`) are cross-checked against the gaze: a box
+  that contains the gaze point, or lies within ``tolerance_px`` of it, is the organism looked at
+  (the nearest such box, then the highest score); a crop with none selects nothing;
+* the selection is then **kept on track** by the detector's full-frame boxes
+  (:meth:`GazeSelector.detections`): the box nearest the last one inside a gate;
+* it ends (``none``) when released: by a fixation that selects **another organism** (at once,
+  unless a capture run is going for the current one: then only a second look at the other one
+  within ``switch_window_s``, or one look lasting ``switch_dwell_ms``, since a glance at a
+  neighbour must not turn the vehicle mid-approach), by a **long look away** (no fixation on it
+  for ``look_away_s`` while no capture run goes for it), when it has been **out of view**
+  ``lost_release_s``, when it was **captured** (a capture while it is out of view, under the
+  bow), or by the pilot (:meth:`GazeSelector.release`, the REST call).
+
+A crop that is never answered (the detector is down or busy) selects nothing and says so in
+:attr:`GazeSelector.reason`: a selection never rests on an old picture. With
+``use_frame_detections`` the newest full-frame boxes, when fresh, stand in for the crop then.
+
+Times are nanoseconds on the camera's clock (the gaze samples, fixations and detections share it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+from services.gaze_tasking.geometry import crop_box, gaze_on_box
+
+
+@dataclass(frozen=True)
+class Box:
+    x_min: float
+    y_min: float
+    x_max: float
+    y_max: float
+    label: str = ""
+    score: float = 1.0
+    object_id: int | None = None
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        return 0.5 * (self.x_min + self.x_max), 0.5 * (self.y_min + self.y_max)
+
+    @property
+    def size(self) -> float:
+        return math.sqrt(max(self.x_max - self.x_min, 0.0) * max(self.y_max - self.y_min, 0.0))
+
+    @property
+    def corners(self) -> tuple[float, float, float, float]:
+        return self.x_min, self.y_min, self.x_max, self.y_max
+
+
+@dataclass(frozen=True)
+class FrameBoxes:
+    """The detector's boxes of one camera frame, full-frame pixels."""
+
+    image_seq: int
+    stamp_ns: int
+    width: int
+    height: int
+    boxes: tuple[Box, ...]
+
+
+@dataclass(frozen=True)
+class CropPlan:
+    """A crop to detect in: around the gaze (``u_px``, ``v_px``) of fixation ``start_ns``."""
+
+    request_id: int
+    start_ns: int
+    onset_ns: int
+    u_px: float
+    v_px: float
+    box: tuple[int, int, int, int]
+    image_seq: int
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class Selection:
+    state: str = "none"            # none | selected | lost
+    track_id: int = 0
+    box: Box | None = None
+    image_seq: int = 0
+    image_stamp_ns: int = 0
+    width: int = 0
+    height: int = 0
+    fixation_start_ns: int = 0
+    selected_ns: int = 0
+    via: str = ""
+    reason: str = ""
+
+
+@dataclass
+class SelectionSettings:
+    tolerance_px: float = 12.0           # gaze within this of a box still looks at it (a 640 px image)
+    min_score: float = 0.4               # a box weaker than this selects nothing (the detector's noise)
+    gate_fraction: float = 0.08          # tracking gate: this share of the image diagonal ...
+    gate_box_sizes: float = 0.75         # ... or this many box sizes, whichever is larger
+    lost_after_s: float = 0.6            # unseen this long: lost (still held)
+    lost_release_s: float = 10.0         # out of view this long: released
+    look_away_s: float = 6.0             # no fixation on it this long (no capture run going): released
+    switch_window_s: float = 3.0         # during a capture run: a second look at another organism within this
+    switch_dwell_ms: float = 700.0       # ... or one look this long switches to it
+    frame_max_age_s: float = 0.5         # full-frame boxes older than this never stand in for a crop
+    use_frame_detections: bool = True    # the newest full-frame boxes stand in for an unanswered crop
+
+
+@dataclass
+class _Pending:
+    box: Box
+    start_ns: int
+    first_ns: int
+
+
+@dataclass
+class GazeSelector:
+    settings: SelectionSettings = field(default_factory=SelectionSettings)
+    selection: Selection = field(default_factory=Selection)
+    reason: str = "no fixation yet"
+    engaged: bool = False                # a capture run goes for the selection (the servo approaches it)
+    counts: dict = field(default_factory=lambda: {"onsets": 0, "crops": 0, "crop_failures": 0, "selections": 0,
+                                                  "empty_fixations": 0, "releases": 0, "switch_waits": 0})
+    _frame: FrameBoxes | None = None
+    _next_request: int = 1
+    _track_counter: int = 0
+    _last_seen_ns: int = 0
+    _last_look_ns: int = 0
+    _pending: _Pending | None = None
+
+    # ------------------------------------------------------------------ fixations
+    def onset(self, u: float, v: float, start_ns: int, onset_ns: int) -> CropPlan | None:
+        """A fixation was detected at normalised (u, v): the crop to detect in, or None when no
+        frame has been seen yet (its size is unknown)."""
+        self.counts["onsets"] += 1
+        frame = self._frame
+        if frame is None:
+            self.reason = "fixation before any detections: the frame size is unknown"
+            return None
+        u_px, v_px = u * frame.width, v * frame.height
+        plan = CropPlan(self._next_request, start_ns, onset_ns, u_px, v_px,
+                        crop_box(u, v, frame.width, frame.height), frame.image_seq, frame.width, frame.height)
+        self._next_request += 1
+        return plan
+
+    def crop_answered(self, plan: CropPlan, boxes: list[Box] | None, now_ns: int, error: str = "") -> Selection:
+        """The crop's boxes (full-frame pixels), or None with the ``error`` when it went unanswered."""
+        via = "crop"
+        if boxes is None:
+            self.counts["crop_failures"] += 1
+            boxes = self._fresh_frame_boxes(now_ns)
+            if boxes is None:
+                self.reason = f"crop unanswered ({error or 'no reply'}): nothing selected"
+                return self.selection
+            via = "frame"
+        else:
+            self.counts["crops"] += 1
+        looked_at = self.looked_at(plan.u_px, plan.v_px, boxes)
+        if looked_at is None:
+            self.counts["empty_fixations"] += 1
+            self.reason = "fixation on no organism"
+            return self.selection
+        self._choose(looked_at, plan, now_ns, via)
+        return self.selection
+
+    def closed(self, start_ns: int, duration_ms: float, now_ns: int) -> Selection:
+        """A fixation closed: a long look at the organism waiting to take over switches to it."""
+        pending = self._pending
+        if pending is not None and pending.start_ns == start_ns and duration_ms >= self.settings.switch_dwell_ms:
+            self._select(pending.box, start_ns, now_ns, "crop", f"looked at another organism for {duration_ms:.0f} ms")
+        return self.selection
+
+    def looked_at(self, u_px: float, v_px: float, boxes: list[Box]) -> Box | None:
+        """Paper 001's cross-check: the box the gaze is on (inside, or within the tolerance)."""
+        near = []
+        for b in boxes:
+            if b.score < self.settings.min_score:
+                continue
+            d = gaze_on_box(u_px, v_px, b.corners, self.settings.tolerance_px)
+            if d is not None:
+                near.append((d, -b.score, b))
+        return min(near, key=lambda t: (t[0], t[1]))[2] if near else None
+
+    # ------------------------------------------------------------------ choosing
+    def _choose(self, box: Box, plan: CropPlan, now_ns: int, via: str) -> None:
+        current = self.selection
+        if current.state != "none" and current.box is not None and self._same(current.box, box, current.width,
+                                                                                current.height):
+            self._last_look_ns = now_ns
+            self._pending = None
+            self.reason = "looked at it again"
+            return
+        if current.state == "none" or not self.engaged:
+            self._select(box, plan.start_ns, now_ns, via, "fixation on it")
+            return
+        pending = self._pending
+        if (pending is not None and self._same(pending.box, box, plan.width, plan.height)
+                and now_ns - pending.first_ns <= self.settings.switch_window_s * 1e9):
+            self._select(box, plan.start_ns, now_ns, via, "looked twice at another organism")
+            return
+        self._pending = _Pending(box, plan.start_ns, now_ns)
+        self.counts["switch_waits"] += 1
+        self.reason = "a capture run goes for the selection: look again to switch"
+
+    def _select(self, box: Box, start_ns: int, now_ns: int, via: str, why: str) -> None:
+        frame = self._frame
+        self._track_counter += 1
+        self.counts["selections"] += 1
+        self._pending = None
+        self._last_seen_ns = self._last_look_ns = now_ns
+        self.selection = Selection("selected", self._track_counter, box, frame.image_seq if frame else 0,
+                                   frame.stamp_ns if frame else 0, frame.width if frame else 0,
+                                   frame.height if frame else 0, start_ns, now_ns, via, why)
+        self.reason = why
+
+    def release(self, why: str) -> Selection:
+        if self.selection.state != "none":
+            self.counts["releases"] += 1
+        self.selection = Selection(track_id=self.selection.track_id, reason=why)
+        self._pending = None
+        self.reason = why
+        return self.selection
+
+    # ------------------------------------------------------------------ tracking
+    def detections(self, frame: FrameBoxes) -> Selection:
+        """A detection frame: keep the selection on the box nearest its last one, inside the gate."""
+        self._frame = frame
+        sel = self.selection
+        if sel.state == "none" or sel.box is None:
+            return sel
+        match = self._track(sel.box, frame)
+        if match is not None:
+            self._last_seen_ns = frame.stamp_ns
+            self.selection = replace(sel, state="selected", box=match, image_seq=frame.image_seq,
+                                     image_stamp_ns=frame.stamp_ns, width=frame.width, height=frame.height)
+        self.tick(frame.stamp_ns)
+        return self.selection
+
+    def _track(self, last: Box, frame: FrameBoxes) -> Box | None:
+        s = self.settings
+        gate = max(s.gate_fraction * math.hypot(frame.width, frame.height), s.gate_box_sizes * last.size)
+        lu, lv = last.centre
+        near = [(math.hypot(b.centre[0] - lu, b.centre[1] - lv), b) for b in frame.boxes]
+        near = [(d, b) for d, b in near if d <= gate and b.score >= 0.5 * s.min_score]
+        return min(near, key=lambda t: t[0])[1] if near else None
+
+    def _same(self, a: Box, b: Box, width: int, height: int) -> bool:
+        """Two boxes of one organism (a fresh crop box against the tracked one)."""
+        gate = max(self.settings.gate_fraction * math.hypot(width, height) * 0.5, 0.5 * max(a.size, b.size))
+        return math.hypot(a.centre[0] - b.centre[0], a.centre[1] - b.centre[1]) <= gate
+
+    def tick(self, now_ns: int) -> Selection:
+        """Time passes: lost after ``lost_after_s`` unseen, released after ``lost_release_s`` or a long look away."""
+        s, sel = self.settings, self.selection
+        if sel.state == "none":
+            return sel
+        unseen_s = (now_ns - self._last_seen_ns) / 1e9
+        if unseen_s > s.lost_release_s:
+            return self.release(f"out of view for {unseen_s:.0f} s")
+        if sel.state == "selected" and unseen_s > s.lost_after_s:
+            self.selection = replace(sel, state="lost", reason=f"not seen for {unseen_s:.1f} s")
+        elif sel.state == "lost" and unseen_s <= s.lost_after_s:
+            self.selection = replace(sel, state="selected", reason="back in view")
+        away_s = (now_ns - self._last_look_ns) / 1e9
+        if not self.engaged and away_s > s.look_away_s:
+            return self.release(f"the pilot looked away for {away_s:.0f} s")
+        return self.selection
+
+    def captured(self, now_ns: int) -> Selection:
+        """A capture: it took the selection if the selection had left the view just before (under
+        the bow, as the pipe passes over it); a capture of something still in view did not."""
+        sel = self.selection
+        if sel.state == "none":
+            return sel
+        unseen_s = (now_ns - self._last_seen_ns) / 1e9
+        if sel.state == "lost" or unseen_s > self.settings.lost_after_s / 2:
+            return self.release("captured")
+        return sel
+
+    def _fresh_frame_boxes(self, now_ns: int) -> list[Box] | None:
+        frame = self._frame
+        if not self.settings.use_frame_detections or frame is None:
+            return None
+        if (now_ns - frame.stamp_ns) / 1e9 > self.settings.frame_max_age_s:
+            return None
+        return list(frame.boxes)
