@@ -6,12 +6,13 @@ The paper gives no more than that sentence, so the segmentation is ours, chosen 
 camera's crop (nothing here knows how a frame was made):
 
 * the **background** is the crop's own sand: a quadratic surface per CIE Lab channel fitted to
-  the crop and refitted without the pixels that stand out, so the lamps' spot, vignetting and the
-  veil's gradient across 267 px do not read as an organism (a single dominant colour did);
+  the crop and refitted without the pixels that stand out, so that the lamps' spot, vignetting
+  and the veil's gradient across the crop are not taken for an organism;
 * each pixel's **colour distance** from it (CIE76 delta E, after a small blur that removes sand
-  grain and JPEG blocks) is thresholded by Otsu, never below ``NOISE_SIGMAS`` robust sigmas of the
-  sand's own distances nor below ``MIN_DELTA_E``: a crop of plain sand then segments nothing
-  instead of splitting its grain in two;
+  grain and JPEG blocks) is thresholded by Otsu on the central half of the crop around the gaze
+  (a rock elsewhere in the crop must not set the threshold), never below ``NOISE_SIGMAS`` robust
+  sigmas of the sand's own distances nor below ``MIN_DELTA_E``: a crop of plain sand then
+  segments nothing instead of splitting its grain in two;
 * the **contour** is the outer contour that contains the gaze point, else the nearest one within
   ``max_gaze_distance_px`` (paper 001's cross-check of the gaze, as for the detector's boxes);
 * ``cv2.fitEllipse`` on it; the range is the pinhole relation on the major axis,
@@ -20,7 +21,8 @@ camera's crop (nothing here knows how a frame was made):
 Foreshortening: none, as in paper 001's baseline. An organism lying on the seabed seen from above
 at a depression angle theta keeps its length across the line of sight and shrinks by sin(theta)
 along it, so the major axis is the least foreshortened of its dimensions: the range is right for a
-cucumber lying across the view and up to 1 / sin(theta) too far for one lying along it.
+cucumber lying across the view and too far by min(1 / sin(theta), L / W) for one lying along it.
+Nor does it correct the off-centre magnification (eq. 21 assumes the image centre).
 """
 
 from __future__ import annotations
@@ -51,9 +53,7 @@ class ColourRange:
     threshold_delta_e: float = 0.0
 
 
-def _design(xs: np.ndarray, ys: np.ndarray, width: int, height: int) -> np.ndarray:
-    x = xs / max(width, 1) - 0.5
-    y = ys / max(height, 1) - 0.5
+def _design(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
 
 
@@ -61,36 +61,50 @@ def background_lab(lab: np.ndarray) -> np.ndarray:
     """The sand's Lab colour under the crop, a quadratic surface per channel fitted twice: the
     second fit leaves out the pixels more than 2.5 robust sigmas from the first (the organism)."""
     h, w, _ = lab.shape
-    ys, xs = np.mgrid[0:h:FIT_STEP_PX, 0:w:FIT_STEP_PX]
-    xs, ys = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
-    samples = lab[ys.astype(int), xs.astype(int)].astype(np.float64)
-    design = _design(xs, ys, w, h)
+    x = (np.arange(w, dtype=np.float64) + 0.5) / w - 0.5
+    y = (np.arange(h, dtype=np.float64) + 0.5) / h - 0.5
+    gy, gx = np.meshgrid(y[::FIT_STEP_PX], x[::FIT_STEP_PX], indexing="ij")
+    samples = lab[::FIT_STEP_PX, ::FIT_STEP_PX].reshape(-1, 3).astype(np.float64)
+    design = _design(gx.ravel(), gy.ravel())
     keep = np.ones(len(samples), bool)
     for _ in range(2):
-        coef, *_ = np.linalg.lstsq(design[keep], samples[keep], rcond=None)
+        kept = design[keep]
+        # the normal equations of a 6-term fit: a 6 x 6 solve, far cheaper than lstsq's SVD
+        coef = np.linalg.solve(kept.T @ kept + 1e-9 * np.eye(6), kept.T @ samples[keep])
         dist = np.linalg.norm(samples - design @ coef, axis=1)
         sigma = 1.4826 * np.median(np.abs(dist - np.median(dist))) + 1e-6
         keep = dist <= np.median(dist) + 2.5 * sigma
-    gy, gx = np.mgrid[0:h, 0:w]
-    full = _design(gx.ravel().astype(np.float64), gy.ravel().astype(np.float64), w, h) @ coef
-    return full.reshape(h, w, 3)
+    c = coef.astype(np.float32)
+    xr, yc = x.astype(np.float32)[None, :, None], y.astype(np.float32)[:, None, None]
+    return c[0] + c[1] * xr + c[2] * yc + c[3] * xr * xr + c[4] * xr * yc + c[5] * yc * yc
 
 
 def to_lab(crop_rgb: np.ndarray) -> np.ndarray:
     """CIE Lab in its own units (L 0..100, a and b about -128..127), after the grain blur."""
     blurred = cv2.GaussianBlur(crop_rgb, (0, 0), BLUR_SIGMA_PX)
-    lab = cv2.cvtColor(blurred.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-    return lab
+    return cv2.cvtColor(blurred.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
 
 
-def segment(crop_rgb: np.ndarray) -> tuple[np.ndarray, float]:
-    """The mask of what differs in colour from the crop's sand, and the delta E threshold used."""
+def gaze_window(shape: tuple[int, ...], gaze_xy: tuple[float, float]) -> tuple[slice, slice]:
+    """A window half the crop's side, centred on the gaze: where the organism looked at is."""
+    h, w = shape[:2]
+    half_h, half_w = max(h // 4, 4), max(w // 4, 4)
+    cx = int(round(min(max(gaze_xy[0], 0), w - 1)))
+    cy = int(round(min(max(gaze_xy[1], 0), h - 1)))
+    return slice(max(cy - half_h, 0), cy + half_h), slice(max(cx - half_w, 0), cx + half_w)
+
+
+def segment(crop_rgb: np.ndarray, gaze_xy: tuple[float, float]) -> tuple[np.ndarray, float]:
+    """The mask of what differs in colour from the crop's sand, and the delta E threshold used.
+    Otsu looks at the window around the gaze only: a rock or shell elsewhere in the crop would
+    otherwise set a threshold above the organism's contrast."""
     lab = to_lab(crop_rgb)
     distance = np.linalg.norm(lab - background_lab(lab), axis=2)
     median = float(np.median(distance))
     sigma = 1.4826 * float(np.median(np.abs(distance - median)))
-    scale = max(float(distance.max()), 1e-6)
-    otsu, _ = cv2.threshold(np.clip(distance / scale * 255.0, 0, 255).astype(np.uint8), 0, 255,
+    window = distance[gaze_window(distance.shape, gaze_xy)]
+    scale = max(float(window.max()), 1e-6)
+    otsu, _ = cv2.threshold(np.clip(window / scale * 255.0, 0, 255).astype(np.uint8), 0, 255,
                             cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     threshold = max(otsu / 255.0 * scale, median + NOISE_SIGMAS * sigma, MIN_DELTA_E)
     mask = (distance > threshold).astype(np.uint8) * 255
@@ -110,8 +124,8 @@ def contour_at_gaze(mask: np.ndarray, gaze_xy: tuple[float, float], max_gaze_dis
         area = cv2.contourArea(contour)
         if area < MIN_AREA_PX or len(contour) < 5:
             continue
-        # pointPolygonTest: signed distance to the edge, positive inside; the bigger of two that
-        # both hold the gaze is the organism, the smaller a speck on it
+        # pointPolygonTest: the signed distance to the edge, positive inside (outer contours never
+        # nest, so at most one holds the gaze); of two equally near, the bigger
         key = (max(-cv2.pointPolygonTest(contour, point, True), 0.0), -area)
         if key < best_key:
             best, best_key = contour, key
@@ -127,7 +141,7 @@ def colour_range(crop_rgb: np.ndarray, gaze_xy: tuple[float, float], focal_px: f
         raise ValueError(f"an RGB crop of at least 8 x 8 pixels is needed, got shape {crop_rgb.shape}")
     if focal_px <= 0 or nominal_length_m <= 0:
         raise ValueError("the focal length and the nominal length must be positive")
-    mask, threshold = segment(crop_rgb)
+    mask, threshold = segment(crop_rgb, gaze_xy)
     if not mask.any():
         return ColourRange(None, f"nothing differs from the sand by more than delta E {threshold:.1f}",
                            threshold_delta_e=threshold)

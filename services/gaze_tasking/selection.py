@@ -30,6 +30,7 @@ Times are nanoseconds on the camera's clock (the gaze samples, fixations and det
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 from services.gaze_tasking.geometry import crop_box, gaze_on_box
@@ -102,7 +103,10 @@ class Selection:
 @dataclass
 class SelectionSettings:
     tolerance_px: float = 12.0           # gaze within this of a box still looks at it (a 640 px image)
-    min_score: float = 0.4               # a box weaker than this selects nothing (the detector's noise)
+    # The cross-check with the gaze is the filter against false positives, so a box may be weaker than
+    # the servo needs to acquire a target on its own (0.5): the shipped detector scores organisms at
+    # 1-2 m 0.2-0.6 in crops, and its clutter boxes (rocks, shells, large smears) mostly under 0.2.
+    min_score: float = 0.25
     gate_fraction: float = 0.08          # tracking gate: this share of the image diagonal ...
     gate_box_sizes: float = 0.75         # ... or this many box sizes, whichever is larger
     lost_after_s: float = 0.6            # unseen this long: lost (still held)
@@ -127,9 +131,13 @@ class GazeSelector:
     selection: Selection = field(default_factory=Selection)
     reason: str = "no fixation yet"
     engaged: bool = False                # a capture run goes for the selection (the servo approaches it)
+    # A box an organism of its class could make where it lies (its size against its range on the
+    # seabed): the service gives one that knows the vehicle's pose; None takes every box.
+    plausible: Callable[[Box, int, int], bool] | None = None
     counts: dict = field(default_factory=lambda: {"onsets": 0, "crops": 0, "crop_failures": 0, "selections": 0,
                                                   "empty_fixations": 0, "releases": 0, "switch_waits": 0})
     _frame: FrameBoxes | None = None
+    _picture: tuple[int, int, int, int] | None = None   # the newest camera frame: seq, stamp, width, height
     _next_request: int = 1
     _track_counter: int = 0
     _last_seen_ns: int = 0
@@ -141,13 +149,14 @@ class GazeSelector:
         """A fixation was detected at normalised (u, v): the crop to detect in, or None when no
         frame has been seen yet (its size is unknown)."""
         self.counts["onsets"] += 1
-        frame = self._frame
-        if frame is None:
-            self.reason = "fixation before any detections: the frame size is unknown"
+        picture = self._picture
+        if picture is None:
+            self.reason = "fixation before any camera frame: nothing to crop"
             return None
-        u_px, v_px = u * frame.width, v * frame.height
-        plan = CropPlan(self._next_request, start_ns, onset_ns, u_px, v_px,
-                        crop_box(u, v, frame.width, frame.height), frame.image_seq, frame.width, frame.height)
+        seq, _, width, height = picture
+        u_px, v_px = u * width, v * height
+        plan = CropPlan(self._next_request, start_ns, onset_ns, u_px, v_px, crop_box(u, v, width, height), seq,
+                        width, height)
         self._next_request += 1
         return plan
 
@@ -181,8 +190,12 @@ class GazeSelector:
     def looked_at(self, u_px: float, v_px: float, boxes: list[Box]) -> Box | None:
         """Paper 001's cross-check: the box the gaze is on (inside, or within the tolerance)."""
         near = []
+        frame = self._frame
         for b in boxes:
             if b.score < self.settings.min_score:
+                continue
+            if self.plausible is not None and frame is not None and not self.plausible(b, frame.width, frame.height):
+                self.counts["implausible"] = self.counts.get("implausible", 0) + 1
                 continue
             d = gaze_on_box(u_px, v_px, b.corners, self.settings.tolerance_px)
             if d is not None:
@@ -211,14 +224,14 @@ class GazeSelector:
         self.reason = "a capture run goes for the selection: look again to switch"
 
     def _select(self, box: Box, start_ns: int, now_ns: int, via: str, why: str) -> None:
-        frame = self._frame
+        # the crop was cut from the newest picture, so the box is in its pixels
+        seq, stamp, width, height = self._picture or (0, 0, 0, 0)
         self._track_counter += 1
         self.counts["selections"] += 1
         self._pending = None
         self._last_seen_ns = self._last_look_ns = now_ns
-        self.selection = Selection("selected", self._track_counter, box, frame.image_seq if frame else 0,
-                                   frame.stamp_ns if frame else 0, frame.width if frame else 0,
-                                   frame.height if frame else 0, start_ns, now_ns, via, why)
+        self.selection = Selection("selected", self._track_counter, box, seq, stamp, width, height, start_ns, now_ns,
+                                   via, why)
         self.reason = why
 
     def release(self, why: str) -> Selection:
@@ -230,9 +243,15 @@ class GazeSelector:
         return self.selection
 
     # ------------------------------------------------------------------ tracking
+    def picture(self, image_seq: int, stamp_ns: int, width: int, height: int) -> None:
+        """A camera frame on the pilot's screen: what the next crop is cut from."""
+        if self._picture is None or stamp_ns >= self._picture[1]:
+            self._picture = (image_seq, stamp_ns, width, height)
+
     def detections(self, frame: FrameBoxes) -> Selection:
         """A detection frame: keep the selection on the box nearest its last one, inside the gate."""
         self._frame = frame
+        self.picture(frame.image_seq, frame.stamp_ns, frame.width, frame.height)
         sel = self.selection
         if sel.state == "none" or sel.box is None:
             return sel

@@ -76,7 +76,10 @@ class GazeTaskingSettings(ServiceSettings):
         description="each class's footprint (length, width) in m, for eq. 21 (the site's typical animals)")
     tolerance_px: float = Field(12.0, ge=0.0, le=200.0, description="cross-check: the gaze may lie this far "
                                                                     "outside a box (pixels of the camera image)")
-    min_score: float = Field(0.4, ge=0.0, le=1.0, description="a weaker box selects nothing")
+    min_score: float = Field(0.25, ge=0.0, le=1.0, description="a weaker box selects nothing (the cross-check "
+                                                                 "with the gaze rejects the rest of the clutter)")
+    plausible_factor: float = Field(2.0, ge=1.0, description="a box whose eq. 21 range and seabed-ray range differ "
+                                                             "by more than this factor is no organism")
     look_away_s: float = Field(6.0, gt=0.0, description="no fixation on the selection this long: released "
                                                        "(not while a capture run goes for it)")
     lost_release_s: float = Field(10.0, gt=0.0, description="the selection out of view this long: released")
@@ -131,6 +134,7 @@ class GazeTaskingService(Service):
         s: GazeTaskingSettings = self.settings
         self.selector = GazeSelector(s.selection())
         self.geometry = s.geometry()
+        self.selector.plausible = self._plausible
         self.speedup = nominal_speedup()
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -168,6 +172,7 @@ class GazeTaskingService(Service):
         with self._lock:
             self._frame = (header, jpeg)
             self._advance_clock(header.stamp_ns)
+            self.selector.picture(header.seq, header.stamp_ns, header.width, header.height)
 
     def _on_detections(self, det: Detections) -> None:
         if det.crop is not None:
@@ -220,6 +225,11 @@ class GazeTaskingService(Service):
                                                   "look at the spot again, then confirm")
         return TaskingReply(ok=True, message=f"waypoint {wp.waypoint.distance_m:.1f} m away", waypoint=wp)
 
+    def _plausible(self, box: Box, width: int, height: int) -> bool:
+        servo = self.servo_state.fresh()
+        pose = pose_of(self.telemetry.fresh(), servo.seabed_depth_m if servo is not None else None)
+        return self.geometry.plausible(box, width, height, pose, self.settings.plausible_factor)
+
     def _update_engaged(self) -> None:
         """Whether a capture run goes for the selection (the servo approaches, aligns or absorbs it)."""
         state = self.servo_state.fresh()
@@ -232,11 +242,11 @@ class GazeTaskingService(Service):
                 if self._pending is None:
                     self._wake.wait(0.2)
                 job, self._pending = self._pending, None
-                if job is None:
-                    self._idle_publish()
-                    continue
                 frame = self._frame
-            self._crop(job[0], job[1], frame)
+            if job is None:
+                self._idle_publish()
+            else:
+                self._crop(job[0], job[1], frame)
 
     def _crop(self, plan: CropPlan, fixation: Fixation, frame: tuple[ImageHeader, bytes] | None) -> None:
         boxes, error = None, ""
@@ -268,6 +278,7 @@ class GazeTaskingService(Service):
         reply = self.bus.request(topics.DETECT_CROP, request, blob=encode_jpeg(crop, 90),
                                  timeout_s=self.settings.crop_timeout_s)
         self.counts["crops"] += 1
+        self.counts["crop_boxes"] += len(reply.boxes)
         return [box_of(b) for b in reply.boxes]
 
     def _make_waypoint(self, plan: CropPlan, fixation: Fixation) -> None:

@@ -105,6 +105,16 @@ class TaskingGeometry:
         ray_m = ray_range(ray, cam_height) if cam_height is not None else None
         return Ranges(fuse_ranges(box_m, ray_m), box_m, ray_m)
 
+    def plausible(self, box: Box, width: int, height: int, pose: VehiclePose, factor: float = 2.0) -> bool:
+        """Whether an organism of the box's class could make this box where it lies: its eq. 21
+        range and the seabed ray's agree within ``factor`` (a rock, a smear of sand or a box
+        around several organisms is far too big or too small for its place). Without the
+        seabed's height there is nothing to compare with: plausible."""
+        r = self.ranges(box, width, height, pose)
+        if r.box_m is None or r.ray_m is None:
+            return True
+        return 1.0 / factor <= r.box_m / r.ray_m <= factor
+
     def waypoint(self, u: float, v: float, width: int, height: int, pose: VehiclePose) -> tuple[WaypointFix | None, str]:
         """The waypoint a gaze at normalised (u, v) points at, or None and why."""
         if pose.heading_deg is None:

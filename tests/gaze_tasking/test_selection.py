@@ -21,7 +21,7 @@ def onset_at(sel, box_or_point, t_ms):
 
 def test_a_fixation_on_an_organism_selects_it_and_a_box_away_from_the_gaze_is_rejected():
     sel = GazeSelector()
-    assert onset_at(sel, URCHIN, 0) is None and "frame size" in sel.reason   # nothing seen yet
+    assert onset_at(sel, URCHIN, 0) is None and "before any camera frame" in sel.reason   # nothing on the screen yet
     sel.detections(frame(1, 0, URCHIN, CUCUMBER))
     plan = onset_at(sel, URCHIN, 100)
     assert plan.box == (186, 86, 453, 353)         # the crop centred on the gaze
