@@ -388,9 +388,11 @@ class Telemetry(Message):
     """Vehicle state as the gateway reads it from MAVLink.
 
     Version 2 adds the position estimate and the altitude above the seabed, both absent
-    (None) when the vehicle reports none (paper 002's DVL-less ROV)."""
+    (None) when the vehicle reports none (paper 002's DVL-less ROV). Version 3 adds the
+    goto's progress (``goto_state``, ``goto_distance_m``: hybrid mode driving to
+    ``ModeState.waypoint``), so a console and a mission can show it and wait on it."""
 
-    schema_version: int = Field(default=2, ge=1, le=2)
+    schema_version: int = Field(default=3, ge=1, le=3)
     link: LinkState = LinkState.never
     armed: bool = False
     ardusub_mode: str = Field(default="UNKNOWN", description="ArduSub flight mode name")
@@ -416,6 +418,14 @@ class Telemetry(Message):
                                      description="height above the seabed (DVL / rangefinder), if measured")
     vehicle_time_s: float | None = Field(default=None, ge=0.0,
                                          description="the autopilot's boot clock (time_boot_ms), s")
+    goto_state: Literal["none", "driving", "arrived", "holding", "no_position"] = Field(
+        default="none", description="hybrid goto: none (no waypoint), driving (on the way), arrived (there: "
+                                    "within arrive_m, or the dead-reckoned run ended), holding (arrived, pushed "
+                                    "off, being brought back), no_position (a ned waypoint without a valid "
+                                    "position estimate: stopped, holding depth and heading)")
+    goto_distance_m: float | None = Field(default=None, ge=0.0, le=1e5,
+                                          description="goto: distance left to the waypoint (dead-reckoned "
+                                                      "without a position estimate), m")
 
 
 class OperatingMode(str, Enum):

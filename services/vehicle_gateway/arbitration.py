@@ -29,6 +29,20 @@ The paper does not give the hold controllers. Our interpretation, stated once:
   stopped by then), so the vehicle keeps the heading the pilot chose instead of
   swinging back.
 * the pilot's heave is ignored in hybrid: depth belongs to the hold.
+* goto (hybrid with ``ModeState.waypoint``, ``POST /api/v1/goto``): paper 001 (sec. V-C)
+  says only that the robot "executes a maneuver to position itself along the human-gaze
+  direction", paper 002's hybrid mode holds depth and heading; our choice is to keep both
+  holds and let :mod:`.waypoint` drive surge and sway and move the heading setpoint. With a
+  position estimate: heading towards the waypoint while farther than 1 m, each body axis
+  ``sign(e) * min(0.5, 0.2 + 0.5 * (|e| - 0.08))`` minus a velocity damping, arrived within
+  0.3 m, then the same law with an integral (a current's push) holds the place. Without
+  one (a body-frame waypoint): turn to the bearing, surge 0.3 for ``(distance - 0.08 m) /
+  0.172 m/s`` (measured on the simulator, :class:`.waypoint.WaypointConfig`), then hold
+  depth and heading. The pilot owns the goto
+  too: a pilot stick beyond ``override_dead_band`` ends it at once (a :class:`ModeChange`
+  hybrid -> hybrid, "pilot took over the goto", which clears the waypoint at the control
+  plane) and the pilot drives in hybrid from that period on; the heading setpoint becomes
+  the heading of that moment. A pilot stick inside the band is ignored while the goto drives.
 
 Failsafes (DESIGN.md "Safety rules"):
 
@@ -55,8 +69,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from services.vehicle_gateway.waypoint import WaypointConfig, WaypointController
 from shared.angles import wrap_deg_180
-from shared.schemas import Command, CommandSource, Controller, ModeState, OperatingMode
+from shared.schemas import Command, CommandSource, Controller, ModeState, OperatingMode, PositionEstimate, Waypoint
 
 
 @dataclass
@@ -74,6 +89,7 @@ class ArbiterConfig:
     heading_max_yaw: float = 0.5
     heading_tolerance_deg: float = 0.5
     heading_capture_s: float = 0.6
+    waypoint: WaypointConfig = field(default_factory=WaypointConfig)
 
 
 @dataclass
@@ -129,6 +145,7 @@ class Inputs:
     depth_m: float | None
     heading_deg: float | None
     mode_age_s: float = 0.0
+    position: PositionEstimate | None = None   # the autopilot's estimate, only while it is valid
 
 
 @dataclass
@@ -146,6 +163,8 @@ class Decision:
     changes: list[ModeChange] = field(default_factory=list)
     depth_setpoint_m: float | None = None
     heading_setpoint_deg: float | None = None
+    goto_state: str = "none"         # none, driving, arrived, holding, no_position (Telemetry.goto_state)
+    goto_distance_m: float | None = None
 
 
 NEUTRAL_AXES = {"surge": 0.0, "sway": 0.0, "heave": 0.0, "yaw": 0.0}
@@ -175,6 +194,8 @@ class Arbiter:
         self._pilot_was_yawing = False
         self.last_reason = ""
         self.guarded = 0                       # non-finite values replaced by neutral
+        self.goto: WaypointController | None = None
+        self._pending_waypoint: Waypoint | None = None   # taken up at the next hybrid period
 
     # ------------------------------------------------------------------ mode following
     def follow(self, state: ModeState, now: float, link_up: bool) -> bool:
@@ -204,6 +225,11 @@ class Arbiter:
             self.heading_setpoint = state.heading_deg
         else:
             self.depth_setpoint = self.heading_setpoint = None
+        if state.mode is OperatingMode.hybrid and state.waypoint is not None:
+            if self.goto is None or self.goto.waypoint != state.waypoint:
+                self.goto, self._pending_waypoint = None, state.waypoint
+        else:
+            self.goto = self._pending_waypoint = None
         self._yaw_released_at = None
         self._pilot_was_yawing = False
         return changed and mode_changed
@@ -213,9 +239,19 @@ class Arbiter:
         self.mode = OperatingMode.pilot
         self._ignore_upto = self.revision
         self.depth_setpoint = self.heading_setpoint = None
+        self.goto = self._pending_waypoint = None
         self.entered_at = now
         self.last_reason = reason
         return change
+
+    def end_goto(self, reason: str, heading_deg: float | None) -> ModeChange:
+        """The gateway ends the goto itself (the pilot took over): hybrid stays, the waypoint
+        goes (the control plane clears it on the ModeEvent), the heading of now is held."""
+        self.goto = self._pending_waypoint = None
+        if heading_deg is not None:
+            self.heading_setpoint = heading_deg
+        self.last_reason = reason
+        return ModeChange(OperatingMode.hybrid, OperatingMode.hybrid, reason)
 
     # ------------------------------------------------------------------ one control period
     def step(self, now: float, inputs: Inputs) -> Decision:
@@ -276,6 +312,34 @@ class Arbiter:
             if abs(error) > cfg.depth_tolerance_m:
                 magnitude = min(cfg.depth_max_heave, cfg.heave_dead_zone + cfg.depth_gain * abs(error))
                 heave = _clamp(math.copysign(magnitude, error), 1.0)
+
+        position = inputs.position
+        position_ne = (position.north_m, position.east_m) if position is not None else None
+        if self._pending_waypoint is not None:
+            self.goto = WaypointController(self._pending_waypoint, cfg.waypoint, now, heading, position_ne)
+            self._pending_waypoint = None
+        if self.goto is not None and pilot is not None and not pilot.is_neutral(cfg.override_dead_band):
+            axis, value = max(((k, getattr(pilot, k)) for k in NEUTRAL_AXES), key=lambda kv: abs(kv[1]))
+            changes.append(self.end_goto(f"pilot took over the goto ({axis} {value:+.2f} beyond the "
+                                         f"{cfg.override_dead_band:.2f} dead-band)", heading))
+            self._yaw_released_at, self._pilot_was_yawing = None, False
+        if self.goto is not None:
+            velocity_ne = None
+            if position is not None and position.vn_mps is not None and position.ve_mps is not None:
+                velocity_ne = (position.vn_mps, position.ve_mps)
+            out = self.goto.step(now, heading, position_ne, velocity_ne)
+            if out.heading_deg is not None:
+                self.heading_setpoint = out.heading_deg
+            yaw = 0.0
+            if heading is not None and self.heading_setpoint is not None:
+                error = wrap_deg_180(self.heading_setpoint - heading)
+                if abs(error) > cfg.heading_tolerance_deg:
+                    yaw = _clamp(cfg.heading_gain * error, cfg.heading_max_yaw)
+            command = Command(surge=self._guard(out.surge), sway=self._guard(out.sway), heave=self._guard(heave),
+                              yaw=self._guard(yaw), pump=pilot.pump if pilot is not None else False,
+                              source=CommandSource.gateway)
+            return Decision(command, "goto", failsafe, changes, self.depth_setpoint, self.heading_setpoint,
+                            out.state, out.distance_m)
 
         pilot_yaw = pilot.yaw if pilot is not None else 0.0
         if abs(pilot_yaw) > cfg.yaw_dead_band:

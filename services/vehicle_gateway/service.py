@@ -1,9 +1,9 @@
 """Vehicle gateway service: the one process that speaks MAVLink to the ROV.
 
 Wires :mod:`.link` (MAVLink connection), :mod:`.vehicle_state` (telemetry),
-:mod:`.arbitration` (modes, holds, failsafes), :mod:`.pump` (the pump's demand and
-retries), :mod:`.mode_follow` (ArduSub's mode following Trepang's) and :mod:`.ardusub`
-(ranges and modes) to the bus:
+:mod:`.arbitration` (modes, holds, failsafes; the goto of :mod:`.waypoint`), :mod:`.pump`
+(the pump's demand and retries), :mod:`.mode_follow` (ArduSub's mode following Trepang's)
+and :mod:`.ardusub` (ranges and modes) to the bus:
 
 * in: ``control/mode`` (the control plane's ModeState), ``cmd/pilot``,
   ``cmd/servo``, ``cmd/policy`` (latest value with age), ``vehicle/request``
@@ -46,6 +46,7 @@ from services.vehicle_gateway.link import MavlinkLink, mavlink2
 from services.vehicle_gateway.mode_follow import ArduSubModeFollower
 from services.vehicle_gateway.pump import PumpConfig, PumpDriver
 from services.vehicle_gateway.vehicle_state import SecondSourceDetector, VehicleState
+from services.vehicle_gateway.waypoint import WaypointConfig
 from shared import topics
 from shared.cli_options import mavlink_address
 from shared.clock import FixedRateLoop, VehicleClock
@@ -118,6 +119,15 @@ class GatewaySettings(ServiceSettings):
     heave_dead_zone: float = Field(0.25, ge=0, lt=1, description=(
         "hybrid: ArduSub's throttle dead zone as a fraction of half the stick travel (THR_DZ/400; "
         "default THR_DZ 100 -> 0.25); the depth approach commands at least this much heave"))
+    goto_arrive_m: float = Field(0.3, gt=0, le=10, description=(
+        "hybrid goto: the vehicle has arrived within this distance of the waypoint (with a position estimate)"))
+    goto_max_stick: float = Field(0.5, gt=0, le=1, description=(
+        "hybrid goto: the most surge and sway the goto commands together (with a position estimate)"))
+    goto_body_surge: float = Field(0.3, gt=0, le=1, description=(
+        "hybrid goto without a position estimate: the surge of the dead-reckoned run"))
+    goto_body_speed_mps: float = Field(0.172, gt=0, le=5, description=(
+        "hybrid goto without a position estimate: the vehicle's speed at goto_body_surge, m/s (0.172 measured "
+        "on Trepang's simulator at surge 0.3; measure your vehicle's)"))
     pump_method: Literal["button", "servo", "none"] = Field("servo", description=(
         "how the pump/gripper is driven: 'button' holds a MANUAL_CONTROL button (ArduSub BTNn_FUNCTION, "
         "e.g. servo_1_max_momentary or relay_1_momentary), 'servo' sends MAV_CMD_DO_SET_SERVO"))
@@ -173,7 +183,9 @@ class VehicleGatewayService(Service):
             override_dead_band=cfg.override_dead_band, yaw_dead_band=cfg.yaw_dead_band,
             autonomous_suspend_s=cfg.autonomous_suspend_s, mode_stale_s=cfg.mode_stale_s,
             depth_gain=cfg.depth_gain, heading_gain=cfg.heading_gain,
-            heave_dead_zone=cfg.heave_dead_zone))
+            heave_dead_zone=cfg.heave_dead_zone,
+            waypoint=WaypointConfig(arrive_m=cfg.goto_arrive_m, max_stick=cfg.goto_max_stick,
+                                    body_surge=cfg.goto_body_surge, body_speed_mps=cfg.goto_body_speed_mps)))
         self.second_source = SecondSourceDetector(cfg.source_system, cfg.source_component)
         self._lock = threading.Lock()
         self._last_decision: Decision | None = None
@@ -339,6 +351,9 @@ class VehicleGatewayService(Service):
                 last_command=self._last_sent, failsafe=decision.failsafe if decision else "",
                 depth_setpoint_m=decision.depth_setpoint_m if decision else None,
                 heading_setpoint_deg=decision.heading_setpoint_deg if decision else None,
+                goto_state=decision.goto_state if decision else "none",
+                goto_distance_m=(min(1e5, round(decision.goto_distance_m, 3))   # the schema's bound
+                                 if decision and decision.goto_distance_m is not None else None),
                 # aged on the host clock the link reader stamps messages with (VehicleState.update)
                 position=v.position_estimate(time.monotonic()), altitude_m=v.altitude_m(time.monotonic()),
                 vehicle_time_s=v.boot_time_s, stamp_ns=v.stamp_ns() or 0)
@@ -457,7 +472,11 @@ class VehicleGatewayService(Service):
         with self._lock:
             depth, _ = self.vehicle.depth
             heading = self.vehicle.heading_deg
-        decision = self.arbiter.step(vnow, Inputs(self._command_ages(), link_up, depth, heading, mode_age))
+            position = self.vehicle.position_estimate(time.monotonic())
+        if position is not None and not position.valid:
+            position = None   # the goto closes its loop only on a position the autopilot trusts now
+        decision = self.arbiter.step(vnow, Inputs(self._command_ages(), link_up, depth, heading, mode_age,
+                                                  position))
         decision.changes[:0] = changes
         if decision.failsafe == "link_lost" and self.link.state(now) == "never":
             decision.failsafe = "no_link"  # not lost: never heard yet
@@ -485,7 +504,8 @@ class VehicleGatewayService(Service):
         for change in changes:
             self.counters["mode_events"] += 1
             self.log.warning("mode %s -> %s: %s", change.from_mode.value, change.to_mode.value, change.reason)
-            self.mode_follower.mode_changed()
+            if change.to_mode is not change.from_mode:   # a goto ended by the pilot keeps ArduSub's mode
+                self.mode_follower.mode_changed()
             self._event_pub.put(ModeEvent(from_mode=change.from_mode, to_mode=change.to_mode, reason=change.reason))
         if changes:
             self._publish_telemetry(now)

@@ -63,7 +63,8 @@ def sample(topic: t.Topic):
         return s.Telemetry(stamp_ns=stamp, link=s.LinkState.up, armed=True, ardusub_mode="ALT_HOLD", custom_mode=2,
                            depth_m=2.0, depth_source="pressure", roll_rad=0.01, pitch_rad=-0.02, yaw_rad=1.5,
                            heading_deg=85.9, battery_v=15.8, mode="hybrid",
-                           last_command=s.Command(surge=0.1, source=s.CommandSource.pilot))
+                           last_command=s.Command(surge=0.1, source=s.CommandSource.gateway),
+                           goto_state="driving", goto_distance_m=1.25)
     if m is s.ModeState:
         return s.ModeState(stamp_ns=stamp, mode=s.OperatingMode.hybrid, depth_m=2.0, heading_deg=90.0, revision=3,
                            waypoint=s.Waypoint(frame="body", north_m=2.0, east_m=0.5, heading_deg=90.0))
