@@ -13,6 +13,6 @@ SERVICE = ServiceSpec(
         Input("vehicle/event", "callback", note="mode changes the gateway made itself"),
     ),
     outputs=("control/mode", "cmd/pilot"),
-    calls=("vehicle/request", "recorder/control"),
+    calls=("vehicle/request", "recorder/control", "tasking/control"),
     watches=("*",),   # every service's health, for GET /status and the modes' preconditions
 )

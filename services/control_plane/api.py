@@ -7,7 +7,7 @@ Status codes: 401 without a valid token on a mutating call; 409 for a
 transition or command the current state does not allow (the reason is in
 ``detail``); 422 for a bad body (FastAPI names the field); 503 when the process
 that must act (the vehicle gateway) is not running; 504 when it does not answer
-in time.
+in time. The goto and gaze-selection routes are in :mod:`.tasking_routes`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services.control_plane.auth import token_matches
 from services.control_plane.modes import ModeMachine, TransitionRefused, VehicleReadiness
-from shared.schemas import Command, CommandSource, ModeRequest, ModeState, Telemetry, VehicleReply, VehicleRequest
+from services.control_plane.tasking_routes import add_routes as add_tasking_routes
+from shared.schemas import (Command, CommandSource, ModeEvent, ModeRequest, ModeState, TaskingReply, TaskingRequest,
+                            Telemetry, VehicleReply, VehicleRequest)
 
 API = "/api/v1"
 # where a degraded service's stats say why (the model services' model_error, the gaze tracker's problem)
@@ -59,6 +61,7 @@ class Backend(Protocol):
     def publish_mode(self, state: ModeState) -> None: ...
     def publish_pilot(self, command: Command) -> None: ...
     def vehicle_request(self, request: VehicleRequest) -> VehicleReply: ...
+    def tasking_request(self, request: TaskingRequest) -> TaskingReply: ...   # raises TaskingUnavailable
     def count_drop(self, key: str, reason: str) -> None: ...
     def extra_routes(self, app: FastAPI, require_token) -> None: ...
 
@@ -110,6 +113,13 @@ class ControlPlane:
         if changed is not None:
             self.backend.publish_mode(changed)
 
+    def vehicle_event(self, event: ModeEvent) -> ModeState | None:
+        """Apply a mode change the gateway made itself; publish and return the new state, if any."""
+        changed = self.modes.external(event, self.vehicle_readiness().heading_deg)
+        if changed is not None:
+            self.backend.publish_mode(changed)
+        return changed
+
 
 def _encodable(value: Any) -> bool:
     try:
@@ -120,8 +130,8 @@ def _encodable(value: Any) -> bool:
 
 
 def create_app(plane: ControlPlane) -> FastAPI:
-    """The API app: routes for state, vehicle commands, pilot input, the telemetry stream and
-    the console, then the backend's own routes."""
+    """The API app: routes for state, vehicle commands, pilot input, the goto and the gaze
+    selection, the telemetry stream and the console, then the backend's own routes."""
     app = FastAPI(title="Trepang control plane", version="1",
                   description="Modes, arming, pilot input, telemetry and health of one Trepang vehicle. "
                               "Mutating calls need `Authorization: Bearer <token>`.")
@@ -130,6 +140,7 @@ def create_app(plane: ControlPlane) -> FastAPI:
     _add_state_routes(app, plane, require_token)
     _add_vehicle_routes(app, plane, require_token)
     _add_pilot_routes(app, plane, require_token)
+    add_tasking_routes(app, plane, require_token)
     _add_telemetry_stream(app, plane)
     _add_console(app)
     _add_blueos_registration(app)
@@ -188,8 +199,11 @@ def _add_state_routes(app: FastAPI, plane: ControlPlane, require_token) -> None:
         return plane.modes.state
 
     @app.put(f"{API}/mode", response_model=ModeState, dependencies=[Depends(require_token)],
-             summary="request a mode: pilot, hybrid (depth + heading held) or autonomous",
-             responses={409: {"description": "transition not allowed now; detail says why"}})
+             summary="request a mode: pilot, hybrid (depth + heading held) or autonomous (target any, or "
+                     "gaze: the pilot's gaze selection only); clears a goto's waypoint",
+             responses={409: {"description": "transition not allowed now (no link, not armed, a required "
+                                             "service such as gaze_tasking for target gaze not running); "
+                                             "detail says why"}})
     def put_mode(request: ModeRequest) -> ModeState:
         try:
             state = plane.modes.request(request, plane.vehicle_readiness(), plane.alive_names(), plane.degraded())

@@ -17,11 +17,13 @@ from fastapi import FastAPI
 from pydantic import Field, SecretStr
 
 from services.control_plane.api import ControlPlane, VehicleUnavailable, create_app
+from services.control_plane.tasking_routes import NOT_RUNNING as TASKING_NOT_RUNNING, TaskingUnavailable
 from services.control_plane.auth import load_or_create_token, read_token_file
 from shared import topics
 from shared.bus import Alive, BusError
 from shared.runtime import Service, run_service
-from shared.schemas import Command, ModeEvent, ModeState, ServiceStats, Telemetry, VehicleReply, VehicleRequest
+from shared.schemas import (Command, ModeEvent, ModeState, ServiceStats, TaskingReply, TaskingRequest, Telemetry,
+                            VehicleReply, VehicleRequest)
 from shared.settings import ServiceSettings
 
 
@@ -36,6 +38,8 @@ class ControlPlaneSettings(ServiceSettings):
     telemetry_stale_s: float = Field(2.0, gt=0, description="telemetry older than this means no vehicle link")
     mode_republish_s: float = Field(1.0, gt=0, description="the mode is republished this often for late joiners")
     vehicle_timeout_s: float = Field(5.0, gt=0, description="how long to wait for the gateway's answer")
+    tasking_timeout_s: float = Field(2.0, gt=0, description="how long to wait for gaze tasking's answer "
+                                                            "(goto from gaze, the selection)")
 
 
 class BusBackend:
@@ -110,6 +114,15 @@ class BusBackend:
         except BusError as exc:
             raise VehicleUnavailable(str(exc), timeout="no reply" in str(exc)) from exc
 
+    def tasking_request(self, request: TaskingRequest) -> TaskingReply:
+        if not any(a["service"] == "gaze_tasking" for a in self.alive()):
+            raise TaskingUnavailable(TASKING_NOT_RUNNING)
+        try:
+            return self.bus.request(topics.TASKING_CONTROL, request, timeout_s=self.service.settings.tasking_timeout_s)
+        except BusError as exc:
+            raise TaskingUnavailable(f"gaze tasking did not answer: {exc}; is it overloaded? retry, or restart it",
+                                     timeout=True) from exc
+
     def count_drop(self, key: str, reason: str) -> None:
         self.bus.count_drop(key, reason)
 
@@ -143,11 +156,10 @@ class ControlPlaneService(Service):
         self.server = uvicorn.Server(config)
 
     def _on_vehicle_event(self, event: ModeEvent) -> None:
-        changed = self.plane.modes.external(event)
+        changed = self.plane.vehicle_event(event)
         if changed is not None:
             self.log.warning("mode %s -> %s by the gateway: %s", event.from_mode.value, event.to_mode.value,
                              event.reason)
-            self.backend.publish_mode(changed)
 
     def run(self, stop: threading.Event) -> None:
         thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
