@@ -9,6 +9,13 @@ controller gets the detections of the current frame and the telemetry view
 ``set_pilot_input`` (ArduSub MANUAL_CONTROL meaning) and its pump to
 ``set_pump``. The episode ends at the first capture or at ``max_time_s``.
 
+``select``: the pilot's gaze selection held fixed on one organism (its ``object_id``) for the
+whole episode, the controller in target mode ``gaze`` (what gaze tasking would publish for a
+pilot who looked at it before the start): each frame the selection's box is that organism's
+ground-truth box in that frame (state "selected"), "lost" while it is out of view, and released
+(none) once it is captured. The record names every captured organism (``captured_ids``, from the
+simulator's capture events), so an evaluation checks that the servo took the looked-at one.
+
 Detections come either from ground truth (``truth=True``: the simulator's truth
 boxes, no rendering — for quick tuning) or from the real pipeline: the frame is
 rendered and the shipped detector runs on it. Every result says which.
@@ -29,7 +36,7 @@ from typing import Callable
 
 import numpy as np
 
-from services.fuzzy_servo.controller import CaptureController, Frame, Policy, ServoConfig, VehicleView
+from services.fuzzy_servo.controller import Box, CaptureController, Frame, GazeTarget, Policy, ServoConfig, VehicleView
 from services.fuzzy_servo.learning import sigmoid_fitness
 from services.fuzzy_servo.net_view import net_fraction
 
@@ -73,6 +80,8 @@ class EpisodeResult:
     phases: dict = field(default_factory=dict)   # seconds spent per phase
     touchdowns: int = 0          # times the hull rested on the seabed (the floor measured)
     capture_times_s: list = field(default_factory=list)   # simulated time of each capture
+    captured_ids: list = field(default_factory=list)      # object_id of each captured organism, in order
+    selected_id: int | None = None   # run_episode(select=...): the organism the gaze selection held
     trace: dict | None = None    # with run_episode(trace=True): what plot_search draws
 
     def as_dict(self) -> dict:
@@ -93,10 +102,13 @@ def dof_errors(ex: float, ey: float) -> np.ndarray:
 
 def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = None,
                 servo_config: ServoConfig | None = None, detect: DetectFn | None = None,
-                detector_name: str = "detector", world_factory=None, trace: bool = False) -> EpisodeResult:
+                detector_name: str = "detector", world_factory=None, trace: bool = False,
+                select: int | None = None) -> EpisodeResult:
     """Run one seeded capture episode. ``detect(image_bgr) -> boxes`` is used when
     ``settings.truth`` is False. ``trace``: keep the true and the planning track, the sightings
-    and the captures in ``result.trace`` (for :func:`evaluation.servo.plot.plot_search`)."""
+    and the captures in ``result.trace`` (for :func:`evaluation.servo.plot.plot_search`).
+    ``select``: the object_id of the organism a fixed gaze selection holds (target ``gaze``,
+    the module's docstring); None: target ``any``."""
     from services.simulator.world import World, WorldConfig
 
     s = settings or EpisodeSettings()
@@ -110,6 +122,9 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
     world.set_mode("ALT_HOLD")
     cfg = servo_config or ServoConfig()
     controller = CaptureController(policy, cfg)
+    if select is not None:
+        controller.set_target_mode("gaze")
+    selection: GazeTarget | None = None if select is None else GazeTarget(track_id=1, box=None, state="lost")
     dt = 1.0 / s.control_hz
     controller.enable(world.time_s, vehicle_view(world))
     errors_sq: list[float] = []
@@ -118,22 +133,25 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
     phase_time: dict[str, float] = {}
     prev_err: np.ndarray | None = None
     capture_times: list[float] = []
+    captured_ids: list[int | None] = []
     true_track: list[tuple[float, float, float]] = []
     captured_at: list[tuple[float, float, float]] = []
     seq = 0
     net = None
     while world.time_s < s.max_time_s:
         if s.truth:
-            boxes = world.truth_boxes()
+            boxes = truth = world.truth_boxes()
         else:
-            image, _truth = world.render()
+            image, truth = world.render()
             boxes = detect(image)
             if seq % max(1, round(s.control_hz / s.net_view_hz)) == 0:
                 net = net_fraction(image)
-        frame = Frame(boxes, cfg.grid.width, cfg.grid.height, world.time_s, seq)
+        frame = Frame(boxes, cfg.grid.width, cfg.grid.height, world.time_s, seq, image_seq=seq)
+        if selection is not None:
+            selection = _follow_selection(selection, select, truth, cfg, seq, world.time_s)
         seq += 1
         pose = world.pose
-        out = controller.step(world.time_s, frame, vehicle_view(world, net))
+        out = controller.step(world.time_s, frame, vehicle_view(world, net), selection)
         if trace:
             true_track.append((world.time_s, pose.north, pose.east))
         phase_time[out.phase] = phase_time.get(out.phase, 0.0) + dt
@@ -151,6 +169,9 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
         if caught:
             controller.notify_capture()
             capture_times.extend([world.time_s] * len(caught))
+            captured_ids.extend(event.object_id for event in caught)
+            if select is not None and select in captured_ids:
+                selection = None   # captured: gaze tasking releases it
             if trace:
                 org = world.scene.organisms
                 for event in caught:
@@ -167,9 +188,22 @@ def run_episode(seed: int, policy: Policy, settings: EpisodeSettings | None = No
         roll_std_deg=math.degrees(float(np.std(rolls))) if rolls else 0.0,
         fitness_eq18=float(np.mean(fitness)) if fitness else 0.0,
         captures=len(capture_times), attempts=controller.attempts, capture_times_s=capture_times,
+        captured_ids=captured_ids, selected_id=select,
         rejected=dict(controller.rejected), wall_s=time.perf_counter() - t_wall,
         phases={k: round(v, 2) for k, v in phase_time.items()}, touchdowns=controller.touchdowns,
         trace=_trace(world, controller, true_track, captured_at) if trace else None)
+
+
+def _follow_selection(selection: GazeTarget, object_id: int, truth: list, cfg: ServoConfig, seq: int,
+                      time_s: float) -> GazeTarget:
+    """The fixed selection in this frame: the organism's truth box while it is in view
+    ("selected"), its last box once it leaves it ("lost")."""
+    mine = [b for b in truth if b.object_id == object_id]
+    if not mine:
+        return GazeTarget(selection.track_id, selection.box, selection.width, selection.height, selection.image_seq,
+                          selection.image_stamp_s, None, "lost")
+    return GazeTarget(selection.track_id, Box.of(mine[0]), cfg.grid.width, cfg.grid.height, image_seq=seq,
+                      image_stamp_s=time_s, state="selected")
 
 
 def vehicle_view(world, net: float | None = None) -> VehicleView:

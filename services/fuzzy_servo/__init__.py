@@ -16,6 +16,8 @@ SERVICE = ServiceSpec(
         Input("vehicle/telemetry", "latest", timeout_s=1.0),
         Input("control/mode", "latest", timeout_s=3.0),
         Input("capture/event", "callback", note="each capture ends the current approach"),
+        Input("gaze/selection", "latest", timeout_s=2.0, optional=True,
+              note="target gaze: the one organism to go for (gaze tasking); silent or none: search, acquire nothing"),
     ),
     outputs=("cmd/servo", "servo/state"),
 )

@@ -30,6 +30,13 @@ the forward camera's view under the bow, as the pipe mouth passes over it).
 ``confirm`` — pump on while waiting for the capture event; then on to the next
 target (``search``), climbing back to the search altitude.
 
+Target (``set_target_mode``, the control plane's ``ModeState.target``): ``any`` organism the
+detector finds, or only the one the pilot selected by looking at it (``gaze``, paper 001 sec.
+IV-D; :class:`GazeTarget`, the ``gaze/selection`` stream): each frame's boxes are cut down to the
+one that matches the selection (:meth:`CaptureController.match_selection`) before the target
+selection below runs, so the track never hops to another organism; with no selection the
+search goes on and nothing is acquired.
+
 A target unseen for ``lost_timeout_s`` sends the machine back to ``search``;
 during that time and whenever detections are stale the command is neutral —
 never an old command. Detections with non-finite or absurd boxes are ignored
@@ -95,6 +102,30 @@ class Frame:
     stamp_s: float
     seq: int = 0
     key: tuple | None = None   # identity of the message (a repeated message is not a new frame)
+    image_seq: int | None = None   # the image's own seq (what a gaze selection names its frame by)
+
+
+@dataclass(frozen=True)
+class GazeTarget:
+    """The pilot's gaze selection as the servo uses it (``schemas.GazeSelection`` less the wire;
+    ``service.py`` converts it, ``None`` when nothing is selected or the stream is stale).
+
+    ``box`` is the organism's box in the pixels of the image it was found in (``width`` x
+    ``height``, frame ``image_seq`` stamped ``image_stamp_s`` on the clock of the detections'
+    stamps, None when unknown); ``state`` "selected" (the box is from that frame) or "lost"
+    (gaze tasking has not seen it for a while: the box is its last one, or None if it has
+    never been in view, as in an evaluation that selects it beforehand); ``track_id`` changes
+    with every new selection; ``range_m`` the camera-to-organism range of paper 001 eq. 21 fused
+    with the seabed ray (None when gaze tasking has none)."""
+
+    track_id: int
+    box: Box | None
+    width: int = 0
+    height: int = 0
+    image_seq: int | None = None
+    image_stamp_s: float | None = None
+    range_m: float | None = None
+    state: str = "selected"
 
 
 @dataclass
@@ -160,6 +191,26 @@ class ServoConfig:
     absorb_max_s: float = 6.0
     absorb_surge: float = 0.3
     confirm_s: float = 1.0
+    # Going for the gaze selection (target "gaze"): a box matches the selection's box when their
+    # IoU exceeds gaze_iou or their centres lie closer than the gate, the larger of gaze_gate_size
+    # times the selection box's size and gaze_gate_diag of the image diagonal (the selection may
+    # come from the frame before: gaze tasking answers each detection frame after the servo has
+    # it). A selection box from an image more than gaze_max_age_s older than the frame's matches
+    # nothing: the organism has moved in the image since, and another may stand there now.
+    gaze_iou: float = 0.2
+    gaze_gate_size: float = 0.75
+    gaze_gate_diag: float = 0.04
+    gaze_max_age_s: float = 0.6
+    # The score a selected box needs to be acquired: the pilot's look, cross-checked by gaze
+    # tasking, confirms the organism as min_score does for the servo alone (min_score exists to
+    # keep rocks out). None: track_score.
+    gaze_acquire_score: float | None = None
+    # The approach's early pump (pump_range_m) waits while another organism was seen nearer than
+    # the selected one (lower in the image) within gaze_clear_s: the vehicle runs over it on its
+    # way, and it passes under the mouth just after leaving the view. Measured on seeded
+    # ground-truth episodes (docs/fuzzy_servo.md), the early pump otherwise took another organism
+    # first in 35 of 341 selections, with this wait in 12.
+    gaze_clear_s: float = 1.5
     # The search between captures (search.py): the work area, the lawn-mower, the sighting memory,
     # the dead-reckoned pattern without a position estimate; its altitude and stick.
     search: SearchConfig = field(default_factory=SearchConfig)
@@ -354,6 +405,7 @@ class CaptureController:
         self.touchdowns = 0   # times the hull was found resting on the seabed
         self.transitions: deque[tuple[float, str, str, str]] = deque(maxlen=500)   # (t, from, to, why)
         self.seabed = SeabedEstimator()
+        self.target_mode = "any"
         self.reset()
 
     # ------------------------------------------------------------------ lifecycle
@@ -383,12 +435,24 @@ class CaptureController:
         self._depth_rate: float | None = None                # |d depth / dt| over the last quarter second
         self.surge_boost = 0.0
         self._stall_ref: tuple[float, float] | None = None   # (since, |e_y|) while approaching
+        self.gaze: GazeTarget | None = None        # the latest selection given to step (target "gaze")
+        self._gaze_track: int | None = None        # the selection the current target was acquired as
+        self._gaze_last_id: int | None = None      # the track id of the latest selection seen
+        self._gaze_match: Box | None = None        # the box of this frame that matched the selection
+        self._other_nearer_s = -math.inf           # when a box lay nearer than the selected target
         self.policy.reset_episode()
 
     def enable(self, now_s: float, vehicle: VehicleView | None = None) -> None:
         if self.phase == "idle":
             self._go(now_s, "search", "enabled")
             self.cruise_depth = vehicle.depth_m if vehicle else None
+
+    def set_target_mode(self, mode: str) -> None:
+        """``any``: whatever organism the detector finds (the target selection of
+        :meth:`_select`); ``gaze``: only the pilot's gaze selection (the ``gaze`` of :meth:`step`)."""
+        if mode not in ("any", "gaze"):
+            raise ValueError(f"target mode {mode!r} is neither 'any' nor 'gaze'")
+        self.target_mode = mode
 
     def disable(self, now_s: float) -> None:
         if self.phase != "idle":
@@ -411,6 +475,7 @@ class CaptureController:
                 self.planner.new_search()
                 self._last_axes = NEUTRAL
                 self.surge_boost, self._stall_ref = 0.0, None
+                self._gaze_track = None
                 self.policy.reset_episode()
             if phase == "align":
                 self.align_since = now_s
@@ -454,6 +519,17 @@ class CaptureController:
             out.append(Box(box.x_min * sx, box.y_min * sy, box.x_max * sx, box.y_max * sy, box.label, box.score,
                            box.object_id))
         return out
+
+    def cue_range(self, box: Box) -> float:
+        """The range to ``box`` the pump check uses, m: the gaze selection's ``range_m`` (paper
+        001 eq. 21 fused with the seabed ray) when the target mode is ``gaze``, ``box`` is the box
+        that matched a "selected" selection in this frame and the selection has a range; else the
+        box-size range (:meth:`range_estimate`)."""
+        g = self.gaze
+        if self.target_mode == "gaze" and g is not None and g.range_m is not None and g.state == "selected" \
+                and box is self._gaze_match and math.isfinite(g.range_m):
+            return float(g.range_m)
+        return self.range_estimate(box)
 
     def range_estimate(self, box: Box) -> float:
         """Range from box size (the paper's range cue), m."""
@@ -522,7 +598,75 @@ class CaptureController:
             return None
         return self.config.capture_depth(floor) - vehicle.depth_m
 
-    def _select(self, boxes: list[Box]) -> Box | None:
+    def match_selection(self, boxes: list[Box], frame: Frame, gaze: GazeTarget | None) -> Box | None:
+        """The box of this frame (``boxes``: sanitised, in grid pixels) that is the selected
+        organism, or None. In the selection's own frame (same ``image_seq``) it is the box itself
+        (IoU >= 0.9: the same detection, up to the scaling); otherwise the box whose centre is
+        nearest the selection box's centre among those with IoU above ``gaze_iou`` or a centre
+        within the gate (``gaze_gate_size`` x the selection box's size, at least ``gaze_gate_diag``
+        of the diagonal). A selection that is "lost", or whose box is from an image more than
+        ``gaze_max_age_s`` older than this one, matches nothing: its box no longer says where the
+        organism is, and another organism may stand there now."""
+        cfg = self.config
+        if gaze is None or gaze.state != "selected" or gaze.box is None or not boxes:
+            return None
+        if gaze.image_stamp_s is not None and frame.stamp_s - gaze.image_stamp_s > cfg.gaze_max_age_s:
+            return None
+        gw, gh = (gaze.width or frame.width), (gaze.height or frame.height)
+        if not (gw > 0 and gh > 0):
+            return None
+        sx, sy = cfg.grid.width / gw, cfg.grid.height / gh
+        b = gaze.box
+        sel = Box(b.x_min * sx, b.y_min * sy, b.x_max * sx, b.y_max * sy, b.label, b.score)
+        if not all(math.isfinite(v) for v in (sel.x_min, sel.y_min, sel.x_max, sel.y_max)) or sel.size <= 0:
+            return None
+        overlaps = [(_iou(sel, c), c) for c in boxes]
+        if gaze.image_seq is not None and frame.image_seq is not None and gaze.image_seq == frame.image_seq:
+            best = max(overlaps, key=lambda t: t[0])
+            if best[0] >= 0.9:
+                return best[1]
+        su, sv = sel.center
+        gate = max(cfg.gaze_gate_size * sel.size, cfg.gaze_gate_diag * math.hypot(cfg.grid.width, cfg.grid.height))
+        near = [(math.hypot(c.center[0] - su, c.center[1] - sv), iou, c) for iou, c in overlaps]
+        near = [(d, c) for d, iou, c in near if iou > cfg.gaze_iou or d < gate]
+        return min(near, key=lambda t: t[0])[1] if near else None
+
+    def _gaze_candidates(self, boxes: list[Box], frame: Frame) -> list[Box]:
+        """Target "gaze": the boxes the target selection may use, the selection's match alone.
+        While the selection names no box in this frame (lost, or its box too old) the target
+        acquired as this selection stays tracked by a box lying on it (centres closer than half
+        the two boxes' sizes): gaze tasking's tracker may drop an organism the servo still sees
+        (clipped at the bottom edge, near the end of an approach), and a box on the target
+        itself is no other organism."""
+        self._gaze_match = self.match_selection(boxes, frame, self.gaze)
+        if self._gaze_match is not None:
+            return [self._gaze_match]
+        t = self.target
+        if t is None or self.gaze is None or self._gaze_track != self.gaze.track_id:
+            return []
+        tu, tv = t.center
+        on = [(math.hypot(b.center[0] - tu, b.center[1] - tv), b) for b in boxes]
+        on = [(d, b) for d, b in on if d <= 0.5 * (t.size + b.size) and b.score >= self.config.track_score]
+        return [min(on, key=lambda x: x[0])[1]] if on else []
+
+    def _follow_gaze(self, now_s: float) -> None:
+        """Target "gaze": a released selection sends an approach back to search, a new one
+        (another track id) switches to it through a new acquisition; the absorption run and
+        its confirmation finish whatever the selection does (the organism is under the bow)."""
+        g = self.gaze
+        tid = g.track_id if g is not None else None
+        if tid != self._gaze_last_id:
+            self._gaze_last_id = tid
+            if self.phase == "search":   # a half-made acquisition was of the previous selection
+                self.acquire_count, self.target = 0, None
+        if self.phase not in ("approach", "align"):
+            return
+        if g is None:
+            self._go(now_s, "search", "the gaze selection was released")
+        elif g.track_id != self._gaze_track:
+            self._go(now_s, "search", f"new gaze selection (track {g.track_id}): switching to it")
+
+    def _select(self, boxes: list[Box], acquire_score: float | None = None) -> Box | None:
         grid = self.config.grid
         if not boxes:
             return None
@@ -552,17 +696,25 @@ class CaptureController:
             u, v = b.center
             return abs(u - du) / grid.width + 0.7 * abs(v - dv) / grid.height - 0.5 * b.size / grid.height
 
-        strong = [b for b in boxes if b.score >= self.config.min_score]
+        floor = self.config.min_score if acquire_score is None else acquire_score
+        strong = [b for b in boxes if b.score >= floor]
         return min(strong, key=cost) if strong else None
 
     # ------------------------------------------------------------------ the step
-    def step(self, now_s: float, frame: Frame | None, vehicle: VehicleView | None = None) -> ServoOutput:
+    def step(self, now_s: float, frame: Frame | None, vehicle: VehicleView | None = None,
+             gaze: GazeTarget | None = None) -> ServoOutput:
         """One control step at time ``now_s`` (seconds, on the clock of the stamps).
-        ``frame``: the latest detections (may repeat the previous one, or be None)."""
+        ``frame``: the latest detections (may repeat the previous one, or be None). ``gaze``:
+        the pilot's current selection (None: nothing selected, or its stream is stale); used only
+        in target mode ``gaze`` (:meth:`set_target_mode`)."""
         cfg = self.config
         vehicle = vehicle or VehicleView()
+        gaze_mode = self.target_mode == "gaze"
+        self.gaze = gaze if gaze_mode else None
         if self.phase == "idle":
             return self._out(NEUTRAL, False)
+        if gaze_mode:
+            self._follow_gaze(now_s)
         if self.cruise_depth is None and vehicle.depth_m is not None:
             self.cruise_depth = vehicle.depth_m
         self._check_touchdown(now_s, vehicle)
@@ -580,7 +732,13 @@ class CaptureController:
                 boxes = self.sanitize(frame)
                 strong = [b for b in boxes if b.score >= cfg.min_score]
                 self._observe_seabed(strong, vehicle)
-                seen = self._select(boxes)
+                if gaze_mode:
+                    acquire = cfg.track_score if cfg.gaze_acquire_score is None else cfg.gaze_acquire_score
+                    seen = self._select(self._gaze_candidates(boxes, frame), acquire)
+                    if seen is not None and any(b is not seen and b.center[1] > seen.center[1] for b in boxes):
+                        self._other_nearer_s = now_s
+                else:
+                    seen = self._select(boxes)
                 if seen is not None and seen not in strong:
                     strong.append(seen)   # the tracked target, even while it scores weakly
                 self._remember(now_s, strong, vehicle)
@@ -596,7 +754,9 @@ class CaptureController:
                 self.acquire_count += 1
                 if self.acquire_count < cfg.acquire_frames:
                     return self._search(now_s, vehicle)
-                self._go(now_s, "approach", "target acquired")
+                self._go(now_s, "approach", "target acquired" if not gaze_mode else
+                         f"gaze selection acquired (track {self.gaze.track_id})")
+                self._gaze_track = self.gaze.track_id if gaze_mode else None
             else:
                 if fresh:
                     self.acquire_count = 0
@@ -643,7 +803,9 @@ class CaptureController:
         self._last_axes = axes
         # Capture zone: close and at capture depth the pump runs already — the target
         # may pass under the mouth before the alignment is perfect.
-        pump = at_depth and self.range_estimate(seen) <= cfg.pump_range_m and area in ("desirable", "approaching")
+        pump = at_depth and self.cue_range(seen) <= cfg.pump_range_m and area in ("desirable", "approaching")
+        if gaze_mode and now_s - self._other_nearer_s < cfg.gaze_clear_s:
+            pump = False   # another organism lies between the mouth and the selected one
         return self._out(axes, pump, seen, fresh=True, e_d=e_d)
 
     def _update_stall(self, now_s: float, ey: float, surge: float, at_depth: bool) -> None:
@@ -860,10 +1022,17 @@ class CaptureController:
         self._sent_axes = axes
         if cfg.sticks is not None:
             axes = np.array(cfg.sticks.apply(*(float(a) for a in axes)))
+        reason = self.transitions[-1][3] if self.transitions else ""
+        if self.target_mode == "gaze" and self.phase == "search":
+            # What the search waits for: the console shows why nothing is approached.
+            g = self.gaze
+            wait = ("waiting for the pilot's gaze selection" if g is None else
+                    f"gaze selection (track {g.track_id}) not in view" if g.state == "selected" else
+                    f"gaze selection (track {g.track_id}) lost: waiting for it to be seen again")
+            reason = f"{reason}; {wait}" if reason else wait
         out = ServoOutput(axes, pump, self.phase, target or self.target,
                           captured=self.captured, fresh=fresh, e_d=e_d,
-                          seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples),
-                          reason=self.transitions[-1][3] if self.transitions else "")
+                          seabed_depth_m=self.seabed.estimate(cfg.seabed_min_samples), reason=reason)
         t = out.target
         if t is not None and self.phase not in ("idle", "search"):
             u, v = t.center
@@ -873,3 +1042,13 @@ class CaptureController:
             out.e_theta = cfg.grid.bearing_error_rad(u)
             out.range_m = self.range_estimate(t)
         return out
+
+
+def _iou(a: Box, b: Box) -> float:
+    w = min(a.x_max, b.x_max) - max(a.x_min, b.x_min)
+    h = min(a.y_max, b.y_max) - max(a.y_min, b.y_min)
+    if w <= 0 or h <= 0:
+        return 0.0
+    inter = w * h
+    union = (a.x_max - a.x_min) * (a.y_max - a.y_min) + (b.x_max - b.x_min) * (b.y_max - b.y_min) - inter
+    return inter / union if union > 0 else 0.0

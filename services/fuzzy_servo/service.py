@@ -3,7 +3,15 @@
 Inputs (explicit policies): the latest ``detector/detections``, the latest
 ``vehicle/telemetry`` and the latest ``control/mode``, each with its age on this
 host's clock (a silent source ages even if its stamps lie); ``capture/event``
-as a callback (the capture confirmation).
+as a callback (the capture confirmation); the latest ``gaze/selection`` (gaze tasking's
+selected organism, paper 001 sec. IV-D), aged on this host's clock like the mode.
+
+Target: with ``ModeState.target`` "gaze" the controller goes for the pilot's gaze selection
+alone (``CaptureController.set_target_mode``): the message becomes a
+:class:`~services.fuzzy_servo.controller.GazeTarget` (box, frame, range), none when its state
+is "none", it has no box, or it is older than ``gaze_stale_s``; then the servo searches and
+acquires nothing. The selection's ``range_m`` replaces the box-size range in the pump check
+while its box is the target's. The pilot's stick still wins: that is the gateway's arbitration.
 
 Clock (DESIGN.md "Clocks"): the controller runs on the vehicle clock, the newest
 stamp of the telemetry (the gateway stamps it with the autopilot's clock) and of the
@@ -35,7 +43,8 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import Field
 
-from services.fuzzy_servo.controller import CaptureController, Frame, FuzzyPolicy, ServoConfig, VehicleView
+from services.fuzzy_servo.controller import (Box, CaptureController, Frame, FuzzyPolicy, GazeTarget, ServoConfig,
+                                             VehicleView)
 from services.fuzzy_servo.image_grid import ImageGrid
 from services.fuzzy_servo.rules import RuleSet
 from services.fuzzy_servo.search import SearchConfig, WorkArea
@@ -60,6 +69,9 @@ class FuzzyServoSettings(ServiceSettings):
     telemetry_stale_s: float = Field(1.0, gt=0.0, description="telemetry older than this is not used")
     detections_stale_s: float = Field(0.6, gt=0.0, description="detections older than this are no detections")
     lost_timeout_s: float = Field(1.2, gt=0.0, description="target unseen this long: back to search")
+    gaze_stale_s: float = Field(2.0, gt=0.0, description=(
+        "a gaze selection older than this (host seconds) is none: gaze tasking sends it with every detection "
+        "frame while it holds one, and its none once a second"))
     clock_stale_s: float = Field(1.0, gt=0.0, description=(
         "host-clock backstop: the vehicle clock (telemetry and image stamps) not advancing for this long "
         "of host time means neutral"))
@@ -107,6 +119,7 @@ class FuzzyServoService(Service):
         self.detections = self.bus.latest(topics.DETECTIONS)
         self.telemetry = self.bus.latest(topics.TELEMETRY)
         self.mode = self.bus.latest(topics.MODE)
+        self.gaze = self.bus.input(topics.GAZE_SELECTION)
         self.bus.subscribe(topics.CAPTURE, self._on_capture)
         self.cmd_pub = self.bus.publisher(topics.CMD_SERVO)
         self.state_pub = self.bus.publisher(topics.SERVO_STATE)
@@ -135,6 +148,19 @@ class FuzzyServoService(Service):
     def _active(self) -> bool:
         mode = self.mode.fresh(self.settings.mode_stale_s)
         return mode is not None and mode.mode is OperatingMode.autonomous and mode.controller is Controller.fuzzy
+
+    def _target_mode(self) -> str:
+        mode = self.mode.fresh(self.settings.mode_stale_s)
+        return mode.target if mode is not None else "any"
+
+    def _gaze_target(self) -> GazeTarget | None:
+        """The fresh gaze selection as the controller takes it; None when nothing is selected."""
+        sel = self.gaze.fresh(self.settings.gaze_stale_s)
+        if sel is None or sel.state == "none" or sel.box is None:
+            return None
+        stamp_s = sel.image_stamp_ns / 1e9 if sel.image_stamp_ns else None   # 0: gaze tasking did not say
+        return GazeTarget(track_id=sel.track_id, box=Box.of(sel.box), width=sel.width, height=sel.height,
+                          image_seq=sel.image_seq, image_stamp_s=stamp_s, range_m=sel.range_m, state=sel.state)
 
     def _vehicle(self) -> VehicleView:
         tele = self.telemetry.fresh(self.settings.telemetry_stale_s)
@@ -194,14 +220,15 @@ class FuzzyServoService(Service):
             command = Command(source=CommandSource.servo)
             return command, ServoState(phase="idle", captured=c.captured)
         c.enable(now, vehicle)
+        c.set_target_mode(self._target_mode())
         for _ in range(pending):
             c.notify_capture()
         det = self.detections.get()
         frame = None
         if det is not None:  # its time is the image's stamp: staleness on the vehicle clock
             frame = Frame(det.boxes, det.width, det.height, det.image_stamp_ns / 1e9, det.seq,
-                          key=(det.detector, det.seq, det.stamp_ns, det.image_seq))
-        out = c.step(now, frame, vehicle)
+                          key=(det.detector, det.seq, det.stamp_ns, det.image_seq), image_seq=det.image_seq)
+        out = c.step(now, frame, vehicle, self._gaze_target())
         self._report_rejects()
         axes = out.axes
         if not np.all(np.isfinite(axes)):  # cannot happen by construction; never send it if it does
@@ -276,6 +303,7 @@ class FuzzyServoService(Service):
                 "learning": self.settings.learning, "commands": self.commands, "steps": self.steps,
                 "clock_stalls": self.clock_stalls, "vehicle_time_s": self.clock.now(),
                 "active_commands": self.active_commands, "rejected": dict(c.rejected),
+                "target_mode": c.target_mode,
                 "search": {"frame": c.planner.frame, "bridging": c.planner.bridging,
                            "cells_searched": round(c.planner.coverage.fraction_searched, 3),
                            "sightings": len(c.planner.memory.sightings),
