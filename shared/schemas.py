@@ -137,10 +137,13 @@ class Detections(Message):
 
 class DetectRequest(Message):
     """Request to detect inside a crop of a frame (paper 001: 300x300 around a fixation).
-    The JPEG of the crop travels as the query payload's attachment-free bytes."""
+    The JPEG of the crop travels as the query's attachment. ``scale``: the JPEG is the crop's
+    region enlarged this many times (the detector then sees a far organism as big as a near one);
+    the reply's boxes are in the frame's pixels all the same."""
 
     image_seq: int = Field(default=0, ge=0)
     crop: BoundingBox
+    scale: float = Field(default=1.0, ge=0.25, le=4.0, description="JPEG size / crop box size")
 
 
 # --------------------------------------------------------------------------- gaze

@@ -92,9 +92,11 @@ class CropRequestError(ValueError):
     """A crop request that cannot be served as asked (the reply says why)."""
 
 
-def check_crop(crop: BoundingBox, image_shape: tuple[int, ...], frame_size: tuple[int, int] | None) -> None:
+def check_crop(crop: BoundingBox, image_shape: tuple[int, ...], frame_size: tuple[int, int] | None,
+               scale: float = 1.0) -> None:
     """Refuse a crop box that is empty, reaches outside the frame (``frame_size`` = (width, height)
-    when known) or disagrees with the size of its decoded JPEG (``image_shape``, rows first)."""
+    when known) or disagrees with the size of its decoded JPEG (``image_shape``, rows first; the
+    box's size times ``scale``, the request's enlargement)."""
     w, h = crop.x_max - crop.x_min, crop.y_max - crop.y_min
     if not (w > 0 and h > 0):
         raise CropRequestError(f"empty crop box {crop.x_min:g},{crop.y_min:g} - {crop.x_max:g},{crop.y_max:g}")
@@ -105,8 +107,9 @@ def check_crop(crop: BoundingBox, image_shape: tuple[int, ...], frame_size: tupl
         raise CropRequestError(f"crop box ends at ({crop.x_max:g}, {crop.y_max:g}), outside the "
                                f"{frame_size[0]}x{frame_size[1]} frame")
     rows, cols = image_shape[:2]
-    if abs(cols - w) > CROP_SIZE_TOLERANCE_PX or abs(rows - h) > CROP_SIZE_TOLERANCE_PX:
-        raise CropRequestError(f"crop JPEG is {cols}x{rows} px but its box is {w:g}x{h:g}")
+    if abs(cols - w * scale) > CROP_SIZE_TOLERANCE_PX * scale or abs(rows - h * scale) > CROP_SIZE_TOLERANCE_PX * scale:
+        raise CropRequestError(f"crop JPEG is {cols}x{rows} px but its box is {w:g}x{h:g}"
+                               + (f" enlarged {scale:g} times" if scale != 1.0 else ""))
 
 
 @dataclass(eq=False)          # compared by identity (it holds an image array)
@@ -226,7 +229,7 @@ class DetectorService(Service):
                 image = decode_jpeg_rgb(blob)
             except ValueError as exc:
                 raise CropRequestError(f"bad crop image: {exc}") from exc
-            check_crop(request.crop, image.shape, self._frame_size(request.image_seq))
+            check_crop(request.crop, image.shape, self._frame_size(request.image_seq), request.scale)
         except CropRequestError:
             self.counts["bad_crops"] += 1
             raise
@@ -324,19 +327,20 @@ class DetectorService(Service):
             else:
                 job: _CropJob = item
                 crop = job.request.crop
+                scale = job.request.scale
                 job.reply = Detections(image_seq=job.request.image_seq, image_stamp_ns=job.request.stamp_ns,
-                                       width=w, height=h, latency_ms=latency, detector=self.bus.instance,
+                                       width=max(1, round(w / scale)), height=max(1, round(h / scale)), latency_ms=latency, detector=self.bus.instance,
                                        model=detector.name, crop=crop,
-                                       boxes=self._boxes(pred, detector.classes, crop.x_min, crop.y_min))
+                                       boxes=self._boxes(pred, detector.classes, crop.x_min, crop.y_min, scale))
                 self.counts["crops"] += 1
                 job.done.set()
 
     @staticmethod
-    def _boxes(pred, classes: list[str], dx: float, dy: float) -> list[BoundingBox]:
+    def _boxes(pred, classes: list[str], dx: float, dy: float, scale: float = 1.0) -> list[BoundingBox]:
         out = []
         for (x0, y0, x1, y1), score, label in zip(pred.boxes, pred.scores, pred.labels):
-            out.append(BoundingBox(x_min=float(x0) + dx, y_min=float(y0) + dy, x_max=float(x1) + dx,
-                                   y_max=float(y1) + dy, label=classes[int(label)],
+            out.append(BoundingBox(x_min=float(x0) / scale + dx, y_min=float(y0) / scale + dy,
+                                   x_max=float(x1) / scale + dx, y_max=float(y1) / scale + dy, label=classes[int(label)],
                                    score=float(min(1.0, max(0.0, score)))))
         return out
 

@@ -6,7 +6,9 @@ predictions"; the drone it finds is then selected. On the ROV the pilot looks at
 the video; this module is the selection's state machine, plain Python on plain values (no bus):
 
 * a fixation **onset** (the I-DT's 200 ms window inside sigma_0) asks for a crop around the gaze
-  (:meth:`GazeSelector.onset` returns a :class:`CropPlan`);
+  (:meth:`GazeSelector.onset` returns a :class:`CropPlan`), so that its answer is there when the
+  look has lasted ``select_dwell_ms`` (300 ms; the gaze samples' stamps say when,
+  :meth:`GazeSelector.gaze_time`): a shorter look (a scan, a glance) selects nothing;
 * the crop's boxes (:meth:`GazeSelector.crop_answered`) are cross-checked against the gaze: a box
   that contains the gaze point, or lies within ``tolerance_px`` of it, is the organism looked at
   (the nearest such box, then the highest score); a crop with none selects nothing;
@@ -100,13 +102,26 @@ class Selection:
     reason: str = ""
 
 
+# A sample this much past the dwell proves the fixation lasted it: the sample that ends a fixation
+# reaches the bus just before the fixation's close (two 90 Hz periods).
+DWELL_MARGIN_MS = 22.0
+
+
 @dataclass
 class SelectionSettings:
-    tolerance_px: float = 12.0           # gaze within this of a box still looks at it (a 640 px image)
+    # The gaze within this of a box still looks at it (camera pixels): a screen tracker is accurate
+    # to 0.5-1 deg, and 1 deg of the pilot's view is 16 px of a 640 px picture on a 60 cm screen at
+    # 65 cm (the simulated operator's geometry); a fixation also scatters about the organism.
+    tolerance_px: float = 24.0
+    # A look selects once it has lasted this long: the I-DT's 200 ms onset starts the crop, and
+    # a scan of the seabed (fixations of 200-300 ms that land near an organism by chance) selects
+    # nothing. A pilot who means an organism looks at it longer.
+    select_dwell_ms: float = 300.0
     # The cross-check with the gaze is the filter against false positives, so a box may be weaker than
     # the servo needs to acquire a target on its own (0.5): the shipped detector scores organisms at
     # 1-2 m 0.2-0.6 in crops, and its clutter boxes (rocks, shells, large smears) mostly under 0.2.
-    min_score: float = 0.25
+    min_score: float = 0.15
+    strong_score: float = 0.5            # from this score on, the whole tolerance (weaker: less, see _tolerance)
     gate_fraction: float = 0.08          # tracking gate: this share of the image diagonal ...
     gate_box_sizes: float = 0.75         # ... or this many box sizes, whichever is larger
     lost_after_s: float = 0.6            # unseen this long: lost (still held)
@@ -143,6 +158,8 @@ class GazeSelector:
     _last_seen_ns: int = 0
     _last_look_ns: int = 0
     _pending: _Pending | None = None
+    _candidate: tuple[CropPlan, Box, str] | None = None   # an organism looked at, waiting for the dwell
+    _gaze_ns: int = 0                                      # the newest gaze sample's stamp
 
     # ------------------------------------------------------------------ fixations
     def onset(self, u: float, v: float, start_ns: int, onset_ns: int) -> CropPlan | None:
@@ -177,15 +194,53 @@ class GazeSelector:
             self.counts["empty_fixations"] += 1
             self.reason = "fixation on no organism"
             return self.selection
+        dwelt_ms = (max(now_ns, self._gaze_ns) - plan.start_ns) / 1e6
+        if dwelt_ms + DWELL_MARGIN_MS < self.settings.select_dwell_ms:
+            self._candidate = (plan, looked_at, via)
+            self.reason = f"on an organism: selected if the look lasts {self.settings.select_dwell_ms:.0f} ms"
+            return self.selection
         self._choose(looked_at, plan, now_ns, via)
         return self.selection
 
+    def gaze_time(self, t_ns: int) -> Selection:
+        """A gaze sample's stamp: a look at an organism that has now lasted ``select_dwell_ms``
+        (its fixation not closed before) selects it."""
+        self._gaze_ns = max(self._gaze_ns, t_ns)
+        candidate = self._candidate
+        if candidate is not None and (t_ns - candidate[0].start_ns) / 1e6 >= self.settings.select_dwell_ms + DWELL_MARGIN_MS:
+            self._candidate = None
+            self._choose(candidate[1], candidate[0], t_ns, candidate[2])
+        return self.selection
+
     def closed(self, start_ns: int, duration_ms: float, now_ns: int) -> Selection:
-        """A fixation closed: a long look at the organism waiting to take over switches to it."""
+        """A fixation closed: a look too short to select is forgotten; a long look at the organism
+        waiting to take over switches to it."""
+        candidate = self._candidate
+        end_ns = start_ns + int(duration_ms * 1e6)
+        # Any fixation closing after the candidate's began ends it: with blinks inside, the I-DT
+        # reports a fixation as its pieces, whose first may start later than the onset did.
+        if candidate is not None and end_ns >= candidate[0].start_ns:
+            self._candidate = None
+            duration_ms = (end_ns - candidate[0].start_ns) / 1e6
+            if duration_ms >= self.settings.select_dwell_ms:
+                self._choose(candidate[1], candidate[0], now_ns, candidate[2])
+            else:
+                self.counts["short_looks"] = self.counts.get("short_looks", 0) + 1
+                self.reason = f"a look of {duration_ms:.0f} ms: too short to select"
         pending = self._pending
         if pending is not None and pending.start_ns == start_ns and duration_ms >= self.settings.switch_dwell_ms:
             self._select(pending.box, start_ns, now_ns, "crop", f"looked at another organism for {duration_ms:.0f} ms")
         return self.selection
+
+    def _tolerance(self, score: float) -> float:
+        """The cross-check's reach grows with the box's score: a weak box (clutter as often as an
+        organism) needs the gaze on it or a third of ``tolerance_px`` from it (the tracker's own
+        accuracy), a strong one takes the gaze within the whole ``tolerance_px``."""
+        s = self.settings
+        if score >= s.strong_score or s.strong_score <= s.min_score:
+            return s.tolerance_px
+        floor = s.tolerance_px / 3.0   # the tracker's own accuracy (0.5 deg) for the weakest box
+        return floor + (s.tolerance_px - floor) * max(0.0, (score - s.min_score) / (s.strong_score - s.min_score))
 
     def looked_at(self, u_px: float, v_px: float, boxes: list[Box]) -> Box | None:
         """Paper 001's cross-check: the box the gaze is on (inside, or within the tolerance)."""
@@ -197,7 +252,7 @@ class GazeSelector:
             if self.plausible is not None and frame is not None and not self.plausible(b, frame.width, frame.height):
                 self.counts["implausible"] = self.counts.get("implausible", 0) + 1
                 continue
-            d = gaze_on_box(u_px, v_px, b.corners, self.settings.tolerance_px)
+            d = gaze_on_box(u_px, v_px, b.corners, self._tolerance(b.score))
             if d is not None:
                 near.append((d, -b.score, b))
         return min(near, key=lambda t: (t[0], t[1]))[2] if near else None

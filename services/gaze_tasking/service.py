@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, Field
 
-from services.gaze_tasking.geometry import NOMINAL_SIZE_M, CameraModel
+from services.gaze_tasking.geometry import NOMINAL_SIZE_M, CameraModel, enlarge
 from services.gaze_tasking.selection import Box, CropPlan, FrameBoxes, GazeSelector, Selection, SelectionSettings
 from services.gaze_tasking.tasking import TaskingGeometry, VehiclePose
 from shared import topics
@@ -74,7 +74,7 @@ class GazeTaskingSettings(ServiceSettings):
     nominal_size_m: dict[str, tuple[float, float]] = Field(
         default_factory=lambda: dict(NOMINAL_SIZE_M),
         description="each class's footprint (length, width) in m, for eq. 21 (the site's typical animals)")
-    tolerance_px: float = Field(12.0, ge=0.0, le=200.0, description="cross-check: the gaze may lie this far "
+    tolerance_px: float = Field(24.0, ge=0.0, le=200.0, description="cross-check: the gaze may lie this far "
                                                                     "outside a box (pixels of the camera image)")
     min_score: float = Field(0.25, ge=0.0, le=1.0, description="a weaker box selects nothing (the cross-check "
                                                                  "with the gaze rejects the rest of the clutter)")
@@ -88,6 +88,9 @@ class GazeTaskingSettings(ServiceSettings):
     switch_dwell_ms: float = Field(700.0, gt=0.0, description="... or one look this long")
     use_frame_detections: bool = Field(True, description="the newest full-frame boxes (under 0.5 s old) stand in "
                                                          "for an unanswered crop")
+    crop_scale: float = Field(2.0, ge=1.0, le=4.0, description="the crop is enlarged this many times for the "
+                                                             "detector: far organisms seen as big as near ones "
+                                                             "(measured: docs/gaze_tasking.md)")
     crop_timeout_s: float = Field(1.0, gt=0.0, le=10.0, description="wait this long for the detector's crop answer")
     max_goto_m: float = Field(5.0, gt=0.0, le=50.0, description="the waypoints' safety zone: no farther from the "
                                                               "vehicle than this (paper 001)")
@@ -272,9 +275,9 @@ class GazeTaskingService(Service):
         image = decode_image(jpeg)
         x0, y0, x1, y1 = (int(round(c * header.width / plan.width)) if i % 2 == 0
                           else int(round(c * header.height / plan.height)) for i, c in enumerate(plan.box))
-        crop = np.ascontiguousarray(image[y0:y1, x0:x1])
-        request = DetectRequest(image_seq=header.seq, crop=BoundingBox(x_min=x0, y_min=y0, x_max=x1, y_max=y1,
-                                                                       label="crop"))
+        crop = enlarge(image[y0:y1, x0:x1], self.settings.crop_scale)
+        request = DetectRequest(image_seq=header.seq, scale=self.settings.crop_scale,
+                                crop=BoundingBox(x_min=x0, y_min=y0, x_max=x1, y_max=y1, label="crop"))
         reply = self.bus.request(topics.DETECT_CROP, request, blob=encode_jpeg(crop, 90),
                                  timeout_s=self.settings.crop_timeout_s)
         self.counts["crops"] += 1

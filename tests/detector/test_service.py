@@ -123,6 +123,20 @@ def test_service_end_to_end_frames_crops_and_corrupt_jpeg(spawn, make_bus, tiny_
     assert (reply.width, reply.height) == (crop.shape[1], crop.shape[0])
     boxes = np.array([[b.x_min, b.y_min, b.x_max, b.y_max] for b in reply.boxes]).reshape(-1, 4)
     assert boxes.size and box_iou(s.boxes[:1], boxes).max() > 0.5
+    # the same crop enlarged twice (gaze tasking's far organisms): the boxes still in frame pixels
+    big = cv2.resize(crop, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
+    ok, big_jpeg = cv2.imencode(".jpg", cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+    enlarged = bus.request(topics.DETECT_CROP, req.model_copy(update={"scale": 2.0}), blob=big_jpeg.tobytes(),
+                           timeout_s=10)
+    assert (enlarged.width, enlarged.height) == (crop.shape[1], crop.shape[0])
+    # (the tiny test model sees the enlarged object less well: no IoU test, but the boxes must lie
+    # inside the crop in frame pixels, one of them on the object; unscaled they would lie outside)
+    inside = [b for b in enlarged.boxes if b.x_min >= cx0 - 2 and b.y_min >= cy0 - 2
+              and b.x_max <= cx0 + crop.shape[1] + 2 and b.y_max <= cy0 + crop.shape[0] + 2]
+    assert enlarged.boxes and len(inside) == len(enlarged.boxes), enlarged.boxes
+    assert any(x0 <= (b.x_min + b.x_max) / 2 <= x1 and y0 <= (b.y_min + b.y_max) / 2 <= y1 for b in inside)
+    with pytest.raises(BusError, match="enlarged 2 times"):
+        bus.request(topics.DETECT_CROP, req.model_copy(update={"scale": 2.0}), blob=jpeg.tobytes(), timeout_s=10)
     with pytest.raises(BusError, match="undecodable|bad crop"):
         bus.request(topics.DETECT_CROP, req, blob=b"garbage", timeout_s=10)
     # refused at once, with the reason: no JPEG, an empty box, a box outside the 160x128 frame, a
@@ -135,8 +149,8 @@ def test_service_end_to_end_frames_crops_and_corrupt_jpeg(spawn, make_bus, tiny_
     for bad_req, blob, reason in bad:
         with pytest.raises(BusError, match=reason):
             bus.request(topics.DETECT_CROP, bad_req, blob=blob, timeout_s=10)
-    wait_until(lambda: any(st.detail.get("bad_crops") == 1 + len(bad) for st in watch.stats.values()), 10,
-               message=f"{1 + len(bad)} bad crops counted")
+    wait_until(lambda: any(st.detail.get("bad_crops") == 2 + len(bad) for st in watch.stats.values()), 10,
+               message=f"{2 + len(bad)} bad crops counted")
     assert proc.poll() is None
 
 

@@ -10,6 +10,13 @@ URCHIN = Box(300, 200, 340, 240, "sea_urchin", 0.9)
 CUCUMBER = Box(100, 300, 180, 330, "sea_cucumber", 0.95)
 
 
+def make(settings: SelectionSettings | None = None) -> GazeSelector:
+    """A selector that selects on the crop's answer (no dwell): the dwell has its own test."""
+    settings = settings or SelectionSettings()
+    settings.select_dwell_ms = 0.0
+    return GazeSelector(settings)
+
+
 def frame(seq, t_ms, *boxes):
     return FrameBoxes(seq, t_ms * MS, W, H, tuple(boxes))
 
@@ -20,7 +27,7 @@ def onset_at(sel, box_or_point, t_ms):
 
 
 def test_a_fixation_on_an_organism_selects_it_and_a_box_away_from_the_gaze_is_rejected():
-    sel = GazeSelector()
+    sel = make()
     assert onset_at(sel, URCHIN, 0) is None and "before any camera frame" in sel.reason   # nothing on the screen yet
     sel.detections(frame(1, 0, URCHIN, CUCUMBER))
     plan = onset_at(sel, URCHIN, 100)
@@ -28,18 +35,26 @@ def test_a_fixation_on_an_organism_selects_it_and_a_box_away_from_the_gaze_is_re
     chosen = sel.crop_answered(plan, [URCHIN, CUCUMBER], 150 * MS)
     assert chosen.state == "selected" and chosen.box == URCHIN and chosen.via == "crop" and chosen.track_id == 1
     # a fixation 30 px beside the cucumber: the crop finds it, but the gaze is not on it
-    other = GazeSelector()
+    other = make()
     other.detections(frame(1, 0, CUCUMBER))
     plan = onset_at(other, (CUCUMBER.x_max + 30, CUCUMBER.y_min), 100)
     assert other.crop_answered(plan, [CUCUMBER], 150 * MS).state == "none"
     assert other.reason == "fixation on no organism"
-    weak = Box(*URCHIN.corners, "sea_urchin", 0.2)
+    noise = Box(*URCHIN.corners, "sea_urchin", 0.1)
     plan = onset_at(other, URCHIN, 300)
-    assert other.crop_answered(plan, [weak], 350 * MS).state == "none"    # a weak box is the detector's noise
+    assert other.crop_answered(plan, [noise], 350 * MS).state == "none"   # under min_score: the detector's noise
+    # a weak box needs the gaze on it (or 8 px from it); a strong one takes it 24 px away
+    beside = (URCHIN.x_max + 15, URCHIN.centre[1])
+    weak = Box(*URCHIN.corners, "sea_urchin", 0.2)
+    assert other.crop_answered(onset_at(other, beside, 500), [weak], 550 * MS).state == "none"
+    assert other.crop_answered(onset_at(other, URCHIN, 700), [weak], 750 * MS).state == "selected"
+    strong = make()
+    strong.detections(frame(1, 0, URCHIN))
+    assert strong.crop_answered(onset_at(strong, beside, 100), [URCHIN], 150 * MS).state == "selected"
 
 
 def test_the_selection_follows_its_organism_and_never_hops_to_a_neighbour():
-    sel = GazeSelector()
+    sel = make()
     sel.detections(frame(1, 0, URCHIN, CUCUMBER))
     sel.crop_answered(onset_at(sel, URCHIN, 100), [URCHIN], 150 * MS)
     moved = Box(310, 215, 350, 255, "sea_urchin", 0.8)
@@ -53,7 +68,7 @@ def test_the_selection_follows_its_organism_and_never_hops_to_a_neighbour():
 
 
 def test_released_on_a_long_look_away_or_out_of_view_but_not_during_a_capture_run():
-    sel = GazeSelector(SelectionSettings(look_away_s=2.0, lost_release_s=4.0))
+    sel = make(SelectionSettings(look_away_s=2.0, lost_release_s=4.0))
     sel.detections(frame(1, 0, URCHIN))
     sel.crop_answered(onset_at(sel, URCHIN, 100), [URCHIN], 100 * MS)
     sel.engaged = True
@@ -61,7 +76,7 @@ def test_released_on_a_long_look_away_or_out_of_view_but_not_during_a_capture_ru
     sel.engaged = False
     released = sel.detections(frame(3, 3100, URCHIN))
     assert released.state == "none" and "looked away" in released.reason
-    again = GazeSelector(SelectionSettings(look_away_s=60.0, lost_release_s=4.0))
+    again = make(SelectionSettings(look_away_s=60.0, lost_release_s=4.0))
     again.detections(frame(1, 0, URCHIN))
     again.crop_answered(onset_at(again, URCHIN, 100), [URCHIN], 100 * MS)
     assert again.tick(4000 * MS).state == "lost"
@@ -69,7 +84,7 @@ def test_released_on_a_long_look_away_or_out_of_view_but_not_during_a_capture_ru
 
 
 def test_a_fixation_on_another_organism_switches_at_once_but_during_a_capture_run_needs_a_second_look():
-    sel = GazeSelector()
+    sel = make()
     sel.detections(frame(1, 0, URCHIN, CUCUMBER))
     sel.crop_answered(onset_at(sel, URCHIN, 100), [URCHIN, CUCUMBER], 100 * MS)
     switched = sel.crop_answered(onset_at(sel, CUCUMBER, 400), [URCHIN, CUCUMBER], 400 * MS)
@@ -89,21 +104,21 @@ def test_a_fixation_on_another_organism_switches_at_once_but_during_a_capture_ru
 
 
 def test_an_unanswered_crop_selects_nothing_unless_fresh_full_frame_boxes_stand_in():
-    sel = GazeSelector(SelectionSettings(use_frame_detections=False))
+    sel = make(SelectionSettings(use_frame_detections=False))
     sel.detections(frame(1, 0, URCHIN))
     out = sel.crop_answered(onset_at(sel, URCHIN, 100), None, 150 * MS, error="no reply within 1.0 s")
     assert out.state == "none" and "crop unanswered (no reply within 1.0 s)" in sel.reason
     assert sel.counts["crop_failures"] == 1
-    stand_in = GazeSelector()
+    stand_in = make()
     stand_in.detections(frame(1, 0, URCHIN))
     assert stand_in.crop_answered(onset_at(stand_in, URCHIN, 100), None, 300 * MS).via == "frame"
-    stale = GazeSelector()
+    stale = make()
     stale.detections(frame(1, 0, URCHIN))                     # the detector died after this frame
     assert stale.crop_answered(onset_at(stale, URCHIN, 900), None, 900 * MS).state == "none"
 
 
 def test_a_capture_after_the_selection_left_the_view_ends_it_and_the_pilot_may_release_it():
-    sel = GazeSelector()
+    sel = make()
     sel.detections(frame(1, 0, URCHIN))
     sel.crop_answered(onset_at(sel, URCHIN, 100), [URCHIN], 100 * MS)
     assert sel.captured(200 * MS).state == "selected"         # still in view: something else was taken
@@ -112,3 +127,23 @@ def test_a_capture_after_the_selection_left_the_view_ends_it_and_the_pilot_may_r
     sel.detections(frame(3, 1400, URCHIN))
     sel.crop_answered(onset_at(sel, URCHIN, 1500), [URCHIN], 1500 * MS)
     assert sel.release("released by the pilot").state == "none"
+
+
+def test_a_look_selects_once_it_has_lasted_300_ms_and_a_shorter_one_never():
+    sel = GazeSelector()                       # select_dwell_ms 300
+    sel.detections(frame(1, 0, URCHIN, CUCUMBER))
+    plan = onset_at(sel, URCHIN, 200)          # the fixation began at 0, detected at 200 ms
+    assert sel.crop_answered(plan, [URCHIN], 260 * MS).state == "none" and "lasts 300 ms" in sel.reason
+    assert sel.gaze_time(310 * MS).state == "none"             # 310 ms: not proven yet (the margin)
+    chosen = sel.gaze_time(323 * MS)
+    assert chosen.state == "selected" and chosen.box == URCHIN
+    short = GazeSelector()
+    short.detections(frame(1, 0, URCHIN))
+    plan = onset_at(short, URCHIN, 200)
+    short.crop_answered(plan, [URCHIN], 250 * MS)
+    assert short.closed(plan.start_ns, 260.0, 270 * MS).state == "none" and "too short" in short.reason
+    assert short.gaze_time(600 * MS).state == "none"           # forgotten, not selected later
+    late = GazeSelector()                      # the crop answered after the look had lasted 300 ms
+    late.detections(frame(1, 0, URCHIN))
+    late.gaze_time(400 * MS)
+    assert late.crop_answered(onset_at(late, URCHIN, 200), [URCHIN], 400 * MS).state == "selected"
