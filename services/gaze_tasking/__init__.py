@@ -18,7 +18,8 @@ SERVICE = ServiceSpec(
     default=False,
     inputs=(
         Input("gaze/fixation", "callback", note="an onset asks the detector for a crop around the gaze; a close "
-                                                "may confirm a switch to another organism"),
+                                                "ends the look"),
+        Input("gaze/sample", "callback", note="their stamps say when a look has lasted long enough to select"),
         Input("camera/forward", "callback", note="the newest frame's JPEG, to cut the crop from (not decoded "
                                                  "until a fixation needs it)"),
         Input("detector/detections", "callback", note="each frame's boxes keep the selection on track"),

@@ -1,7 +1,8 @@
 """Gaze tasking service: paper 001's selection by fixation and gaze waypoints wired to the bus.
 
 Inputs (declared in the package's ServiceSpec): ``gaze/fixation`` (an onset asks for a crop; a
-close may confirm a switch), ``camera/forward`` (the newest JPEG, kept undecoded until a crop
+close ends a look, which selects only if it lasted ``select_dwell_ms``), ``gaze/sample`` (their
+stamps say when a look has lasted that long), ``camera/forward`` (the newest JPEG, kept undecoded until a crop
 needs it), ``detector/detections`` (each frame's boxes keep the selection on track; the newest
 stand in for an unanswered crop), the latest ``vehicle/telemetry`` and ``servo/state``, and
 ``capture/event``.
@@ -40,7 +41,7 @@ from shared.bus import BusError
 from shared.clock import nominal_speedup
 from shared.jpeg import decode_image, encode_jpeg
 from shared.runtime import Service, run_service
-from shared.schemas import (BoundingBox, CaptureEvent, DetectRequest, Detections, Fixation, GazeSelection,
+from shared.schemas import (BoundingBox, CaptureEvent, DetectRequest, Detections, Fixation, GazeSample, GazeSelection,
                             GazeWaypoint, ImageHeader, TaskingReply, TaskingRequest, Telemetry, Waypoint)
 from shared.settings import ServiceSettings
 
@@ -76,13 +77,17 @@ class GazeTaskingSettings(ServiceSettings):
         description="each class's footprint (length, width) in m, for eq. 21 (the site's typical animals)")
     tolerance_px: float = Field(24.0, ge=0.0, le=200.0, description="cross-check: the gaze may lie this far "
                                                                     "outside a box (pixels of the camera image)")
-    min_score: float = Field(0.25, ge=0.0, le=1.0, description="a weaker box selects nothing (the cross-check "
-                                                                 "with the gaze rejects the rest of the clutter)")
+    min_score: float = Field(0.15, ge=0.0, le=1.0, description="a weaker box selects nothing")
+    strong_score: float = Field(0.5, ge=0.0, le=1.0, description="a box this strong takes the gaze within "
+                                                                 "tolerance_px; a weaker one needs it nearer (a "
+                                                                 "third of it at min_score): clutter scores weakly")
     plausible_factor: float = Field(2.0, ge=1.0, description="a box whose eq. 21 range and seabed-ray range differ "
                                                              "by more than this factor is no organism")
     look_away_s: float = Field(6.0, gt=0.0, description="no fixation on the selection this long: released "
                                                        "(not while a capture run goes for it)")
     lost_release_s: float = Field(10.0, gt=0.0, description="the selection out of view this long: released")
+    select_dwell_ms: float = Field(300.0, ge=0.0, le=3000.0, description="a look at an organism selects it once "
+                                                                      "it has lasted this long")
     switch_window_s: float = Field(3.0, gt=0.0, description="during a capture run: a second look at another "
                                                            "organism within this switches to it")
     switch_dwell_ms: float = Field(700.0, gt=0.0, description="... or one look this long")
@@ -101,8 +106,10 @@ class GazeTaskingSettings(ServiceSettings):
 
     def selection(self) -> SelectionSettings:
         return SelectionSettings(tolerance_px=self.tolerance_px, min_score=self.min_score,
+                                 strong_score=self.strong_score,
                                  look_away_s=self.look_away_s, lost_release_s=self.lost_release_s,
                                  switch_window_s=self.switch_window_s, switch_dwell_ms=self.switch_dwell_ms,
+                                 select_dwell_ms=self.select_dwell_ms,
                                  use_frame_detections=self.use_frame_detections)
 
     def geometry(self) -> TaskingGeometry:
@@ -151,6 +158,7 @@ class GazeTaskingService(Service):
         self.telemetry = self.bus.input(topics.TELEMETRY)
         self.servo_state = self.bus.input(topics.SERVO_STATE)
         self.bus.input(topics.GAZE_FIXATION, self._on_fixation)
+        self.bus.input(topics.GAZE_SAMPLE, self._on_sample)
         self.bus.input(topics.CAMERA_FORWARD, self._on_frame)
         self.bus.input(topics.DETECTIONS, self._on_detections)
         self.bus.input(topics.CAPTURE, self._on_capture)
@@ -187,6 +195,11 @@ class GazeTaskingService(Service):
             self._update_engaged()
             selection = self.selector.detections(frame)
             self._publish(selection, force=selection.state != "none")
+
+    def _on_sample(self, sample: GazeSample) -> None:
+        with self._lock:
+            self._advance_clock(sample.stamp_ns)
+            self._publish(self.selector.gaze_time(sample.stamp_ns))
 
     def _on_fixation(self, fixation: Fixation) -> None:
         with self._wake:
