@@ -48,7 +48,7 @@ def _demo(args: argparse.Namespace) -> int:
     return demo.main(args)
 
 
-EVALUATION_COMMANDS = ("evaluation.servo.cli",)
+EVALUATION_COMMANDS = ("evaluation.servo.cli", "evaluation.tasking.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

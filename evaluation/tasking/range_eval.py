@@ -17,8 +17,9 @@ Here, per nominal distance and frame:
 * the frame rendered and JPEG-coded as the simulator publishes it; the gaze at the organism's box
   centre plus N(0, ``GAZE_SD_PX``) px; the crop of :func:`crop_box` around it JPEG-coded again as
   the tasking service sends it to the detector; the shipped detector's boxes in the crop; the box
-  at the gaze (inside, or the nearest within ``MATCH_TOLERANCE_PX``, score at least
-  ``MIN_SCORE``); no such box is a miss;
+  at the gaze, as the gaze selector takes it (inside, or the nearest within a reach that grows
+  with its score up to ``MATCH_TOLERANCE_PX``, score at least ``MIN_SCORE``), the crop enlarged
+  ``CROP_SCALE`` times for the detector as gaze tasking sends it; no such box is a miss;
 * the ranges: ``eq21`` (paper 001 eq. 21 with the detected class's nominal length and width),
   ``eq21_seabed`` (:func:`range_on_seabed`: eq. 21 for a footprint on the seabed off the image
   centre), ``ray`` (the ray through the box centre, eq. 22, to the seabed below the camera at the
@@ -51,7 +52,8 @@ from typing import Any
 import numpy as np
 
 from services.gaze_tasking.colour_baseline import colour_range
-from services.gaze_tasking.geometry import (NOMINAL_SIZE_M, CameraModel, crop_box, fuse_ranges, gaze_on_box,
+from services.gaze_tasking.selection import Box, GazeSelector, SelectionSettings
+from services.gaze_tasking.geometry import (NOMINAL_SIZE_M, CameraModel, crop_box, enlarge, fuse_ranges, gaze_on_box,
                                             gaze_ray, range_eq21, range_on_seabed, ray_range, rotation_body_to_ned)
 from services.simulator.scene import LABELS, ORGANISM_SIZES
 from services.simulator.vehicle import euler_to_quat
@@ -73,8 +75,9 @@ PAPER_TABLE_II = {
 }
 JPEG_QUALITY = 85               # the simulator's camera stream
 GAZE_SD_PX = 10.0               # the gaze's offset from the organism's centre: tracker error and where the eye rests
-MATCH_TOLERANCE_PX = 30.0
-MIN_SCORE = 0.4                 # the gaze selector's: weaker boxes select nothing (selection.py)
+CROP_SCALE = 2.0                # gaze tasking's crop enlargement (GazeTaskingSettings.crop_scale)
+MATCH_TOLERANCE_PX = SelectionSettings().tolerance_px   # the gaze selector's cross-check (selection.py)
+MIN_SCORE = SelectionSettings().min_score
 MAX_BURIED = 0.1                # "fully visible": at most a tenth of the length under the sand
 ROLL_PITCH_MAX_DEG = 5.0        # a hovering BlueROV2's attitude wobble
 MIN_VEHICLE_ALTITUDE_M = 0.45   # the hull's bottom 0.32 m clear and the DVL (>= 0.3 m) locked
@@ -246,15 +249,11 @@ def jpeg_crop(frame_bgr: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarr
 
 
 def match_gaze(boxes: np.ndarray, scores: np.ndarray, gaze: tuple[float, float]) -> int | None:
-    """Paper 001's cross-check: the box holding the gaze, else the nearest within the tolerance."""
-    best, best_key = None, None
-    for k, (box, score) in enumerate(zip(boxes, scores)):
-        if score < MIN_SCORE:
-            continue
-        distance = gaze_on_box(gaze[0], gaze[1], tuple(box), MATCH_TOLERANCE_PX)
-        if distance is not None and (best_key is None or (distance, -score) < best_key):
-            best, best_key = k, (distance, -score)
-    return best
+    """Paper 001's cross-check as gaze tasking makes it (GazeSelector.looked_at: the box holding
+    the gaze, else the nearest within a reach that grows with the box's score)."""
+    candidates = [Box(*map(float, box), score=float(score)) for box, score in zip(boxes, scores)]
+    chosen = GazeSelector().looked_at(gaze[0], gaze[1], candidates)
+    return None if chosen is None else candidates.index(chosen)
 
 
 def iou(a, b) -> float:
@@ -343,7 +342,10 @@ def evaluate_frame(frame: PlacedFrame, detector, rng: np.random.Generator) -> di
     crop = crop_box(gaze[0] / cam.width, gaze[1] / cam.height, cam.width, cam.height)
     in_crop = (gaze[0] - crop[0], gaze[1] - crop[1])
     crop_rgb, crop_ms = timed(jpeg_crop, frame.image_bgr, crop)
-    prediction, detect_ms = timed(detector.predict, crop_rgb)
+    # as gaze tasking asks: the crop enlarged CROP_SCALE times (far organisms seen as near ones)
+    big = decode_image(encode_jpeg(enlarge(crop_rgb[:, :, ::-1], CROP_SCALE), 90), "rgb")
+    prediction, detect_ms = timed(detector.predict, big)
+    prediction.boxes = prediction.boxes / CROP_SCALE
     readings = frame.world.sensors.readings
     rot_est = rotation_body_to_ned(readings.roll, readings.pitch, readings.yaw)
     camera_height = camera_height_from_dvl(frame.world, rot_est, rng)
@@ -662,15 +664,6 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         plot_ranges(result, args.plot)
     return 0
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    """``trepang tasking-range``, for shared/cli.py's evaluation commands."""
-    parser = sub.add_parser("tasking-range", help="paper 001's Table II: range from the gaze crop's box vs "
-                                                  "the colour baseline, on the simulator",
-                            description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_arguments(parser)
-    parser.set_defaults(func=run)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -207,13 +207,17 @@ def fuse_ranges(box_m: float | None, ray_m: float | None, box_rel_sd: float = 0.
                 ray_rel_sd: float = 0.05) -> float | None:
     """Inverse-variance fusion of the box range (its relative error: the spread of organism sizes
     within a class) and the seabed ray's (the altitude's and the attitude's errors, grown along a
-    grazing ray). Either alone when the other is missing."""
+    grazing ray). Either alone when the other is missing; the ray alone when the two disagree by
+    more than three combined standard deviations (the box is then the outlier: the ray's errors
+    are centimetres on a flat seabed, a box's are tens of per cent)."""
     if box_m is None:
         return ray_m
     if ray_m is None:
         return box_m
-    w_box = 1.0 / (box_rel_sd * box_m) ** 2
-    w_ray = 1.0 / (ray_rel_sd * ray_m) ** 2
+    sd_box, sd_ray = box_rel_sd * box_m, ray_rel_sd * ray_m
+    if abs(box_m - ray_m) > 3.0 * math.hypot(sd_box, sd_ray):
+        return ray_m   # the box is an outlier (another organism's size, a clipped or merged box)
+    w_box, w_ray = 1.0 / sd_box ** 2, 1.0 / sd_ray ** 2
     return (w_box * box_m + w_ray * ray_m) / (w_box + w_ray)
 
 

@@ -220,7 +220,9 @@ class SimulatedOperator:
         else:
             true = self._fixate()
             fx = self._fixation
-            truth = OperatorTruth(fx.looking_at, *_clip_point(true), fx.object_id, fx.label)
+            # a spot on the seabed is fixated like an organism but is seabed: "scan" in the truth
+            looking_at = "scan" if fx.label == "seabed" else fx.looking_at
+            truth = OperatorTruth(looking_at, *_clip_point(true), fx.object_id, fx.label)
         if t < self._loss_end_ns or t < self._blink_end_ns:
             looking_at = "lost" if t < self._loss_end_ns else "blink"
             return (RawSample(t, *self._last_measured, valid=False, confidence=0.0),

@@ -26,6 +26,10 @@ from services.gaze_tracker.samples import RawSample
 from services.gaze_tracker.sources.base import SampleBook, SourceStatus
 
 
+SEABED = "seabed"          # a pilot's target label that names a spot on the seabed, not an organism
+SEABED_SPOT_ID = -1000     # its id in the operator's scene (organisms' ids are 0 and up)
+
+
 @dataclass(frozen=True)
 class PixelBox:
     x_min: float
@@ -47,6 +51,15 @@ def scene_from_boxes(t_ns: int, boxes: list[PixelBox], width: int, height: int,
                                    v=0.5 * (b.y_min + b.y_max) / height, w=(b.x_max - b.x_min) / width,
                                    h=(b.y_max - b.y_min) / height))
     attending = None
+    if approached is not None and approached.label == SEABED:
+        # a spot on the seabed the pilot means to send the vehicle to (gaze waypoints): the eye
+        # treats it as it treats an organism, a small target to fixate and follow
+        targets.append(SceneTarget(object_id=SEABED_SPOT_ID, label=SEABED,
+                                   u=0.5 * (approached.x_min + approached.x_max) / width,
+                                   v=0.5 * (approached.y_min + approached.y_max) / height,
+                                   w=max(approached.x_max - approached.x_min, 1.0) / width,
+                                   h=max(approached.y_max - approached.y_min, 1.0) / height))
+        return OperatorScene(t_ns=t_ns, targets=targets, attending_id=SEABED_SPOT_ID)
     if approached is not None and targets:
         overlaps = [(_iou(approached, b), t.object_id) for b, t in zip(boxes, targets)]
         best, oid = max(overlaps)

@@ -85,3 +85,4 @@ def test_fusion_leans_on_the_seabed_ray_and_takes_either_alone():
     assert fuse_ranges(None, 2.0) == 2.0 and fuse_ranges(2.0, None) == 2.0 and fuse_ranges(None, None) is None
     fused = fuse_ranges(2.4, 2.0)
     assert 2.0 < fused < 2.1
+    assert fuse_ranges(4.5, 2.0) == 2.0          # three sigmas apart: the box is the outlier

@@ -32,7 +32,9 @@ def test_trepang_graph_check_passes_on_the_installed_services():
 
 
 def test_an_input_nobody_produces_fails_the_check():
-    installed = [spec for spec in discover().values() if "gaze/sample" not in spec.outputs]   # no gaze tracker
+    # no gaze tracker, and so no gaze tasking (it needs the tracker's fixations)
+    installed = [spec for spec in discover().values()
+                 if "gaze/sample" not in spec.outputs and spec.name != "gaze_tasking"]
     orphan = ServiceSpec("gaze_reader", CONTROL_PLANE, "reads gaze", inputs=(Input("gaze/sample"),))
     found = errors(graph.check([*installed, orphan]))
     assert any("gaze_reader: input 'gaze/sample' has no producer" in m for m in found), found
