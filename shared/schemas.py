@@ -267,6 +267,7 @@ class GazeSelection(Message):
     selected_stamp_ns: int = Field(default=0, ge=0, description="gaze clock when it was selected")
     via: Literal["", "crop", "frame"] = Field(default="", description="crop: the crop query found it; frame: the "
                                                                       "full-frame detections did (crop unanswered)")
+    crop: BoundingBox | None = Field(default=None, description="the crop around the gaze it was found in, pixels")
     reason: str = Field(default="", description="why the selection is in its state")
 
 

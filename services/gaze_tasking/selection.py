@@ -100,6 +100,7 @@ class Selection:
     selected_ns: int = 0
     via: str = ""
     reason: str = ""
+    crop: tuple[int, int, int, int] | None = None   # the crop it was found in
 
 
 # A sample this much past the dwell proves the fixation lasted it: the sample that ends a fixation
@@ -138,6 +139,7 @@ class _Pending:
     box: Box
     start_ns: int
     first_ns: int
+    crop: tuple[int, int, int, int] | None = None
 
 
 @dataclass
@@ -160,6 +162,7 @@ class GazeSelector:
     _pending: _Pending | None = None
     _candidate: tuple[CropPlan, Box, str] | None = None   # an organism looked at, waiting for the dwell
     _gaze_ns: int = 0                                      # the newest gaze sample's stamp
+    last_looked_at: Box | None = None    # the organism the last answered crop found at the gaze (None: none)
 
     # ------------------------------------------------------------------ fixations
     def onset(self, u: float, v: float, start_ns: int, onset_ns: int) -> CropPlan | None:
@@ -180,6 +183,7 @@ class GazeSelector:
     def crop_answered(self, plan: CropPlan, boxes: list[Box] | None, now_ns: int, error: str = "") -> Selection:
         """The crop's boxes (full-frame pixels), or None with the ``error`` when it went unanswered."""
         via = "crop"
+        self.last_looked_at = None
         if boxes is None:
             self.counts["crop_failures"] += 1
             boxes = self._fresh_frame_boxes(now_ns)
@@ -190,6 +194,7 @@ class GazeSelector:
         else:
             self.counts["crops"] += 1
         looked_at = self.looked_at(plan.u_px, plan.v_px, boxes)
+        self.last_looked_at = looked_at
         if looked_at is None:
             self.counts["empty_fixations"] += 1
             self.reason = "fixation on no organism"
@@ -229,7 +234,8 @@ class GazeSelector:
                 self.reason = f"a look of {duration_ms:.0f} ms: too short to select"
         pending = self._pending
         if pending is not None and pending.start_ns == start_ns and duration_ms >= self.settings.switch_dwell_ms:
-            self._select(pending.box, start_ns, now_ns, "crop", f"looked at another organism for {duration_ms:.0f} ms")
+            self._select(pending.box, start_ns, now_ns, "crop", f"looked at another organism for {duration_ms:.0f} ms",
+                         pending.crop)
         return self.selection
 
     def _tolerance(self, score: float) -> float:
@@ -267,18 +273,19 @@ class GazeSelector:
             self.reason = "looked at it again"
             return
         if current.state == "none" or not self.engaged:
-            self._select(box, plan.start_ns, now_ns, via, "fixation on it")
+            self._select(box, plan.start_ns, now_ns, via, "fixation on it", plan.box)
             return
         pending = self._pending
         if (pending is not None and self._same(pending.box, box, plan.width, plan.height)
                 and now_ns - pending.first_ns <= self.settings.switch_window_s * 1e9):
-            self._select(box, plan.start_ns, now_ns, via, "looked twice at another organism")
+            self._select(box, plan.start_ns, now_ns, via, "looked twice at another organism", plan.box)
             return
-        self._pending = _Pending(box, plan.start_ns, now_ns)
+        self._pending = _Pending(box, plan.start_ns, now_ns, plan.box)
         self.counts["switch_waits"] += 1
         self.reason = "a capture run goes for the selection: look again to switch"
 
-    def _select(self, box: Box, start_ns: int, now_ns: int, via: str, why: str) -> None:
+    def _select(self, box: Box, start_ns: int, now_ns: int, via: str, why: str,
+                crop: tuple[int, int, int, int] | None = None) -> None:
         # the crop was cut from the newest picture, so the box is in its pixels
         seq, stamp, width, height = self._picture or (0, 0, 0, 0)
         self._track_counter += 1
@@ -286,7 +293,7 @@ class GazeSelector:
         self._pending = None
         self._last_seen_ns = self._last_look_ns = now_ns
         self.selection = Selection("selected", self._track_counter, box, seq, stamp, width, height, start_ns, now_ns,
-                                   via, why)
+                                   via, why, crop)
         self.reason = why
 
     def release(self, why: str) -> Selection:

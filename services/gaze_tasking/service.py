@@ -101,6 +101,8 @@ class GazeTaskingSettings(ServiceSettings):
                                                               "vehicle than this (paper 001)")
     seabed_depth_m: float | None = Field(None, ge=0.0, le=11000.0,
                                          description="a flat seabed's depth, used without a DVL or a seabed estimate")
+    floor_memory_s: float = Field(300.0, gt=0.0, description="without a DVL lock, the seabed depth the DVL last "
+                                                           "measured stands this long (host seconds)")
     altitude_sensor_below_center_m: float = Field(0.127, ge=-2.0, le=2.0,
                                                   description="the DVL's transducer under the vehicle's centre, m")
 
@@ -164,6 +166,7 @@ class GazeTaskingService(Service):
         self.bus.input(topics.CAPTURE, self._on_capture)
         self.bus.serve(topics.TASKING_CONTROL, self._on_control)
         self._last_published: Selection | None = None
+        self._last_floor: tuple[float, float] | None = None   # seabed depth the DVL last measured, host time
         self._next_idle_publish = 0.0
 
     # ------------------------------------------------------------------ clock
@@ -242,9 +245,23 @@ class GazeTaskingService(Service):
         return TaskingReply(ok=True, message=f"waypoint {wp.waypoint.distance_m:.1f} m away", waypoint=wp)
 
     def _plausible(self, box: Box, width: int, height: int) -> bool:
-        servo = self.servo_state.fresh()
-        pose = pose_of(self.telemetry.fresh(), servo.seabed_depth_m if servo is not None else None)
+        pose = self._pose()
         return self.geometry.plausible(box, width, height, pose, self.settings.plausible_factor)
+
+    def _pose(self) -> VehiclePose:
+        """The vehicle's pose from the newest telemetry; the seabed's depth, when the DVL has no
+        lock (closer than 0.3 m to the sand, as after a capture), from the servo's estimate or the
+        last the DVL measured (a net cage's seabed is flat over the few metres a goto covers)."""
+        telemetry = self.telemetry.fresh()
+        servo = self.servo_state.fresh()
+        seabed = servo.seabed_depth_m if servo is not None else None
+        if telemetry is not None and telemetry.altitude_m is not None and telemetry.depth_m is not None:
+            self._last_floor = (telemetry.depth_m + self.settings.altitude_sensor_below_center_m + telemetry.altitude_m,
+                                time.monotonic())
+        elif seabed is None and self._last_floor is not None \
+                and time.monotonic() - self._last_floor[1] < self.settings.floor_memory_s:
+            seabed = self._last_floor[0]
+        return pose_of(telemetry, seabed)
 
     def _update_engaged(self) -> None:
         """Whether a capture run goes for the selection (the servo approaches, aligns or absorbs it)."""
@@ -277,10 +294,9 @@ class GazeTaskingService(Service):
                 self.log.warning("crop for the fixation at (%.2f, %.2f) unanswered: %s", fixation.u, fixation.v, exc)
         with self._lock:
             self._update_engaged()
-            before = self.selector.selection
             selection = self.selector.crop_answered(plan, boxes, self.now_ns(), error)
             self._publish(selection)
-            if selection is before and self.selector.reason != "looked at it again":
+            if self.selector.last_looked_at is None:   # on no organism (or nobody could say): the seabed
                 self._make_waypoint(plan, fixation)
 
     def _detect_crop(self, plan: CropPlan, frame: tuple[ImageHeader, bytes]) -> list[Box]:
@@ -299,8 +315,7 @@ class GazeTaskingService(Service):
 
     def _make_waypoint(self, plan: CropPlan, fixation: Fixation) -> None:
         """A fixation on no organism: the seabed point it looks at, a waypoint candidate."""
-        servo = self.servo_state.fresh()
-        pose = pose_of(self.telemetry.fresh(), servo.seabed_depth_m if servo is not None else None)
+        pose = self._pose()
         fix, why = self.geometry.waypoint(fixation.u, fixation.v, plan.width, plan.height, pose)
         if fix is None:
             self.counts["waypoints_refused"] += 1
@@ -320,8 +335,7 @@ class GazeTaskingService(Service):
     def _message(self, sel: Selection) -> GazeSelection:
         ranges = None
         if sel.box is not None and sel.width:
-            servo = self.servo_state.fresh()
-            pose = pose_of(self.telemetry.fresh(), servo.seabed_depth_m if servo is not None else None)
+            pose = self._pose()
             ranges = self.geometry.ranges(sel.box, sel.width, sel.height, pose)
         box = None if sel.box is None else BoundingBox(x_min=sel.box.x_min, y_min=sel.box.y_min, x_max=sel.box.x_max,
                                                        y_max=sel.box.y_max, label=sel.box.label or "organism",
@@ -333,7 +347,10 @@ class GazeTaskingService(Service):
                              range_box_m=_bounded(ranges.box_m if ranges else None, 1000.0),
                              range_ray_m=_bounded(ranges.ray_m if ranges else None, 1000.0),
                              fixation_start_ns=sel.fixation_start_ns, selected_stamp_ns=sel.selected_ns,
-                             via=sel.via, reason=sel.reason[:200])
+                             via=sel.via, reason=sel.reason[:200],
+                             crop=None if sel.crop is None else BoundingBox(x_min=sel.crop[0], y_min=sel.crop[1],
+                                                                           x_max=sel.crop[2], y_max=sel.crop[3],
+                                                                           label="crop"))
 
     def _publish(self, sel: Selection, force: bool = False) -> None:
         if not force and sel == self._last_published:
