@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 SEED ?= 0
 SPEEDUP ?= 1
 
-.PHONY: demo test bench bench-bus bench-gaze bench-gaze-encoder bench-policy bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo bench-tether bench-detector-scale docker-engine images secrets compose-test blueos-test clean
+.PHONY: demo demo-gaze bench-tasking test bench bench-bus bench-gaze bench-gaze-encoder bench-policy bench-services bench-sim bench-loop bench-recorder bench-detector bench-crop bench-lockstep bench-servo bench-tether bench-detector-scale docker-engine images secrets compose-test blueos-test clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,13 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	@$(PY) -m shared.cli demo --seed $(SEED) --speedup $(SPEEDUP)
+
+GAZE_SEED ?= 6
+demo-gaze: $(STAMP)   # look at an organism and the ROV captures it; look at the seabed and it goes there
+	@$(PY) -m shared.cli demo --gaze --seed $(GAZE_SEED) --speedup $(SPEEDUP)
+
+bench-tasking: $(STAMP)   # gaze tasking's fixation onset -> selection latency with the stack running
+	@$(PY) bench/tasking.py $(ARGS)
 
 test: $(STAMP)
 	@$(PY) -m pytest -q

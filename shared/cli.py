@@ -43,6 +43,10 @@ def _router(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    if args.gaze:
+        from missions import gaze_demo
+
+        return gaze_demo.main(args)
     from missions import demo
 
     return demo.main(args)
@@ -71,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--speedup", type=launcher._speedup, default=1.0, metavar="K",
                       help="run the whole stack K times faster than real time (where the CPU allows)")
     demo.add_argument("--out", default="runs", help="folder for the run's MCAP recording and trajectory plot")
+    demo.add_argument("--gaze", action="store_true",
+                      help="the gaze tasking mission instead: look at an organism and the ROV captures it, look "
+                           "at the seabed and it goes there (default seed 6; docs/gaze_tasking.md)")
     demo.set_defaults(func=_demo)
 
     run = sub.add_parser("run", help="run one service alone in the foreground (its --help lists its settings)")

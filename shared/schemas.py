@@ -144,6 +144,8 @@ class DetectRequest(Message):
     image_seq: int = Field(default=0, ge=0)
     crop: BoundingBox
     scale: float = Field(default=1.0, ge=0.25, le=4.0, description="JPEG size / crop box size")
+    min_score: float | None = Field(default=None, ge=0.0, le=1.0,
+                                    description="boxes down to this score (default: the detector's threshold)")
 
 
 # --------------------------------------------------------------------------- gaze

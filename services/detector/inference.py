@@ -147,16 +147,20 @@ class Detector:
         self.info = {k: ckpt.get(k) for k in ("epoch", "step", "metrics", "recipe") if k in ckpt}
 
     @torch.inference_mode()
-    def predict_batch(self, images: Sequence[np.ndarray]) -> list[Prediction]:
+    def predict_batch(self, images: Sequence[np.ndarray],
+                      thresholds: Sequence[float | None] | None = None) -> list[Prediction]:
+        """Boxes of each image down to its threshold (``thresholds``, one per image; None: the
+        detector's ``score_threshold``)."""
         start = time.perf_counter()
+        thresholds = list(thresholds) if thresholds is not None else [None] * len(images)
         tensor, factors = preprocess(images, self.cfg.input_scale, self.device, self.channels_last)
         outputs = self.model(tensor)
         results = []
-        for out, (fx, fy, w, h) in zip(outputs, factors):
+        for out, (fx, fy, w, h), threshold in zip(outputs, factors, thresholds):
             boxes = out["boxes"].float().cpu().numpy().reshape(-1, 4).astype(np.float64)
             scores = out["scores"].float().cpu().numpy()
             labels = out["labels"].cpu().numpy().astype(np.int64)
-            keep = scores >= self.score_threshold
+            keep = scores >= (self.score_threshold if threshold is None else threshold)
             boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
             boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]] * fx, 0, w)
             boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]] * fy, 0, h)

@@ -311,7 +311,9 @@ class DetectorService(Service):
                     job.error = f"detector has no usable model: {self.model_error}"
                     job.done.set()
             return
-        predictions = detector.predict_batch(images)
+        # a crop may ask for weaker boxes than frames publish (gaze tasking cross-checks them with the gaze)
+        thresholds = [None if kind == "frame" else item.request.min_score for kind, item in kinds]
+        predictions = detector.predict_batch(images, thresholds)
         latency = (time.perf_counter() - start) * 1000.0
         for (kind, item), image, pred in zip(kinds, images, predictions):
             h, w = image.shape[:2]

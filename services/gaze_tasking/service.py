@@ -305,7 +305,7 @@ class GazeTaskingService(Service):
         x0, y0, x1, y1 = (int(round(c * header.width / plan.width)) if i % 2 == 0
                           else int(round(c * header.height / plan.height)) for i, c in enumerate(plan.box))
         crop = enlarge(image[y0:y1, x0:x1], self.settings.crop_scale)
-        request = DetectRequest(image_seq=header.seq, scale=self.settings.crop_scale,
+        request = DetectRequest(image_seq=header.seq, scale=self.settings.crop_scale, min_score=self.settings.min_score,
                                 crop=BoundingBox(x_min=x0, y_min=y0, x_max=x1, y_max=y1, label="crop"))
         reply = self.bus.request(topics.DETECT_CROP, request, blob=encode_jpeg(crop, 90),
                                  timeout_s=self.settings.crop_timeout_s)

@@ -123,6 +123,10 @@ def test_service_end_to_end_frames_crops_and_corrupt_jpeg(spawn, make_bus, tiny_
     assert (reply.width, reply.height) == (crop.shape[1], crop.shape[0])
     boxes = np.array([[b.x_min, b.y_min, b.x_max, b.y_max] for b in reply.boxes]).reshape(-1, 4)
     assert boxes.size and box_iou(s.boxes[:1], boxes).max() > 0.5
+    # a crop may ask for weaker boxes than frames get (gaze tasking cross-checks them with the gaze)
+    weak = bus.request(topics.DETECT_CROP, req.model_copy(update={"min_score": 0.0}), blob=jpeg.tobytes(),
+                       timeout_s=10)
+    assert len(weak.boxes) > len(reply.boxes) and min(b.score for b in weak.boxes) < min(b.score for b in reply.boxes)
     # the same crop enlarged twice (gaze tasking's far organisms): the boxes still in frame pixels
     big = cv2.resize(crop, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR)
     ok, big_jpeg = cv2.imencode(".jpg", cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
