@@ -89,6 +89,21 @@ services:
       TREPANG_GAZE_TRACKER_SOURCE: sim
     secrets: [bus_gaze_tracker]
 
+  gaze_tasking:
+    # paper 001's gaze tasking beside the gaze tracker (docs/gaze_tasking.md): a fixation on an
+    # organism selects it for the capture (PUT /api/v1/mode ... "target": "gaze"), a fixation on
+    # the seabed makes a waypoint (POST /api/v1/goto {"source": "gaze"}). Lean image: the
+    # detector answers its crops. Beside the compose gaze tracker (the simulated operator); with a
+    # real tracker topside, run it there too (`trepang run gaze_tasking`).
+    <<: *service
+    profiles: [sim]
+    command: ["run", "gaze_tasking"]
+    environment:
+      <<: *bus
+      TREPANG_BUS__USER: gaze_tasking
+      TREPANG_BUS__PASSWORD_FILE: /run/secrets/bus_gaze_tasking
+    secrets: [bus_gaze_tasking]
+
   vehicle_gateway:
     <<: *service
     command: ["run", "vehicle_gateway"]
@@ -211,6 +226,8 @@ secrets:
     file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_gaze_tracker
   bus_gaze_encoder:
     file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_gaze_encoder
+  bus_gaze_tasking:
+    file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_gaze_tasking
   bus_policy:
     file: ${TREPANG_SECRETS_DIR:-./secrets}/bus_policy
 

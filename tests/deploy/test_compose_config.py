@@ -18,7 +18,7 @@ from tests.deploy.docker import REPO, Compose
 
 LEAN_IMAGE, ML_IMAGE = "trepang:latest", "trepang-ml:latest"
 COMPOSE_SERVICES = list(discover())            # every installed service has its container
-SIM_ONLY = {"simulator", "gaze_tracker"}        # the simulated ROV and the simulated operator
+SIM_ONLY = {"simulator", "gaze_tracker", "gaze_tasking"}   # the simulated ROV, the simulated operator, tasking by it
 GAZE_ONLY = {"gaze_encoder", "policy"}          # a ResNet18 on a core, and the LSTM on its features: on asking
 HEALTH_USER = "health"   # the router container's health check: a user with no rights
 API_PORT, ROUTER_PORT = "18123", "17557"
