@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from missions.demo import STACK_ENV, Mission, PhaseFailed, phase_arm, phase_stack, run_phases, wait_for
+from shared.boxes import iou
 from shared.launcher import Launcher, free_port
 from shared.registry import discover
 
@@ -111,7 +112,7 @@ def _own_pick_cost(b, width: float = 640.0, height: float = 480.0) -> float:
 
 
 def _overlaps(a, b) -> bool:
-    return min(a.x_max, b.x_max) > max(a.x_min, b.x_min) and min(a.y_max, b.y_max) > max(a.y_min, b.y_min)
+    return iou(a, b) > 0.0
 
 
 def phase_hold(m: Mission) -> str:

@@ -36,6 +36,7 @@ import numpy as np
 from services.gaze_tasking.geometry import NOMINAL_SIZE_M, CameraModel
 from services.gaze_tasking.selection import Box, FrameBoxes, GazeSelector, SelectionSettings
 from services.gaze_tasking.tasking import TaskingGeometry, VehiclePose
+from shared.boxes import iou
 
 LABELS = ("sea_cucumber", "sea_urchin", "scallop")
 # Half a degree of the pilot's view (8 px of the 640 px picture on the simulated operator's
@@ -101,13 +102,9 @@ def _object_of(box: Box | None, truth_boxes: list) -> int | None:
     for t in truth_boxes:
         if t.x_min - 3 <= cu <= t.x_max + 3 and t.y_min - 3 <= cv <= t.y_max + 3:
             return t.object_id
-        w = min(box.x_max, t.x_max) - max(box.x_min, t.x_min)
-        h = min(box.y_max, t.y_max) - max(box.y_min, t.y_min)
-        if w > 0 and h > 0:
-            inter = w * h
-            iou = inter / ((box.x_max - box.x_min) * (box.y_max - box.y_min) + (t.x_max - t.x_min) * (t.y_max - t.y_min) - inter)
-            if iou > best_iou:
-                best, best_iou = t.object_id, iou
+        overlap = iou(box, t)
+        if overlap > best_iou:
+            best, best_iou = t.object_id, overlap
     return best if best_iou >= 0.2 else -1   # -1: a box on no organism (a false positive)
 
 

@@ -57,6 +57,7 @@ from services.fuzzy_servo.learning import FuzzyQLearner, normalised_firing
 from services.fuzzy_servo.rules import RuleSet
 from services.fuzzy_servo.search import SearchConfig, SearchPlanner, Sighting, steer_to
 from services.fuzzy_servo.sticks import StickMap
+from shared.boxes import iou
 
 AXES = ("surge", "sway", "heave", "yaw")
 NEUTRAL = np.zeros(4)
@@ -620,15 +621,15 @@ class CaptureController:
         sel = Box(b.x_min * sx, b.y_min * sy, b.x_max * sx, b.y_max * sy, b.label, b.score)
         if not all(math.isfinite(v) for v in (sel.x_min, sel.y_min, sel.x_max, sel.y_max)) or sel.size <= 0:
             return None
-        overlaps = [(_iou(sel, c), c) for c in boxes]
+        overlaps = [(iou(sel, c), c) for c in boxes]
         if gaze.image_seq is not None and frame.image_seq is not None and gaze.image_seq == frame.image_seq:
             best = max(overlaps, key=lambda t: t[0])
             if best[0] >= 0.9:
                 return best[1]
         su, sv = sel.center
         gate = max(cfg.gaze_gate_size * sel.size, cfg.gaze_gate_diag * math.hypot(cfg.grid.width, cfg.grid.height))
-        near = [(math.hypot(c.center[0] - su, c.center[1] - sv), iou, c) for iou, c in overlaps]
-        near = [(d, c) for d, iou, c in near if iou > cfg.gaze_iou or d < gate]
+        near = [(math.hypot(c.center[0] - su, c.center[1] - sv), overlap, c) for overlap, c in overlaps]
+        near = [(d, c) for d, overlap, c in near if overlap > cfg.gaze_iou or d < gate]
         return min(near, key=lambda t: t[0])[1] if near else None
 
     def _gaze_candidates(self, boxes: list[Box], frame: Frame) -> list[Box]:
@@ -1043,12 +1044,3 @@ class CaptureController:
             out.range_m = self.range_estimate(t)
         return out
 
-
-def _iou(a: Box, b: Box) -> float:
-    w = min(a.x_max, b.x_max) - max(a.x_min, b.x_min)
-    h = min(a.y_max, b.y_max) - max(a.y_min, b.y_min)
-    if w <= 0 or h <= 0:
-        return 0.0
-    inter = w * h
-    union = (a.x_max - a.x_min) * (a.y_max - a.y_min) + (b.x_max - b.x_min) * (b.y_max - b.y_min) - inter
-    return inter / union if union > 0 else 0.0

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from services.gaze_tracker.operator import OperatorScene, OperatorSettings, OperatorTruth, SceneTarget, SimulatedOperator
 from services.gaze_tracker.samples import RawSample
 from services.gaze_tracker.sources.base import SampleBook, SourceStatus
+from shared.boxes import iou
 
 
 SEABED = "seabed"          # a pilot's target label that names a spot on the seabed, not an organism
@@ -61,20 +62,11 @@ def scene_from_boxes(t_ns: int, boxes: list[PixelBox], width: int, height: int,
                                    h=max(approached.y_max - approached.y_min, 1.0) / height))
         return OperatorScene(t_ns=t_ns, targets=targets, attending_id=SEABED_SPOT_ID)
     if approached is not None and targets:
-        overlaps = [(_iou(approached, b), t.object_id) for b, t in zip(boxes, targets)]
+        overlaps = [(iou(approached, b), t.object_id) for b, t in zip(boxes, targets)]
         best, oid = max(overlaps)
         attending = oid if best > 0.1 else None
     return OperatorScene(t_ns=t_ns, targets=targets, attending_id=attending)
 
-
-def _iou(a: PixelBox, b: PixelBox) -> float:
-    w = min(a.x_max, b.x_max) - max(a.x_min, b.x_min)
-    h = min(a.y_max, b.y_max) - max(a.y_min, b.y_min)
-    if w <= 0 or h <= 0:
-        return 0.0
-    inter = w * h
-    union = (a.x_max - a.x_min) * (a.y_max - a.y_min) + (b.x_max - b.x_min) * (b.y_max - b.y_min) - inter
-    return inter / union if union > 0 else 0.0
 
 
 class SimulatedOperatorSource:

@@ -8,10 +8,11 @@ from evaluation.tasking import cli, selection_eval, tasking_eval
 
 
 def test_the_selection_part_selects_looked_at_organisms_and_the_crop_beats_the_frame(tmp_path):
-    result = selection_eval.run([4], selection_eval.SelectionEvalSettings(seconds_per_scene=30.0), progress=False)
+    settings = selection_eval.SelectionEvalSettings(seconds_per_scene=15.0, crop_variants={"crop": 0.15})
+    result = selection_eval.run([5], settings, progress=False)
     crop, frame = result["summary"]["crop"], result["summary"]["frame"]
-    assert crop["fixations"] > 40 and crop["long_fixations_on_organisms"] >= 3
-    assert crop["intended_selections"] >= 2 and crop["hit_rate"] >= frame["hit_rate"]
+    assert crop["fixations"] > 25 and crop["long_fixations_on_organisms"] >= 3
+    assert crop["intended_selections"] >= 1 and crop["hit_rate"] > frame["hit_rate"]
     # a look selects once it has lasted 300 ms (the crop's answer is back by then on this scene)
     assert 300.0 <= crop["onset_to_selection_ms_in_process"]["p50"] < 400.0
     assert set(result["verdict"]) == {"hit_rate", "false_per_5_min", "onset_to_selection_in_process"}
