@@ -97,7 +97,7 @@ def _object_of(box: Box | None, truth_boxes: list) -> int | None:
     """The organism a selected box is on: the truth box containing its centre, or overlapping it most."""
     if box is None:
         return None
-    cu, cv = box.centre
+    cu, cv = box.center
     best, best_iou = None, 0.0
     for t in truth_boxes:
         if t.x_min - 3 <= cu <= t.x_max + 3 and t.y_min - 3 <= cv <= t.y_max + 3:

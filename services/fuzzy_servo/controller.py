@@ -57,7 +57,7 @@ from services.fuzzy_servo.learning import FuzzyQLearner, normalised_firing
 from services.fuzzy_servo.rules import RuleSet
 from services.fuzzy_servo.search import SearchConfig, SearchPlanner, Sighting, steer_to
 from services.fuzzy_servo.sticks import StickMap
-from shared.boxes import iou
+from shared.boxes import Box, iou
 
 AXES = ("surge", "sway", "heave", "yaw")
 NEUTRAL = np.zeros(4)
@@ -65,32 +65,6 @@ NEUTRAL = np.zeros(4)
 # Effective size sqrt(length x width) of each class at its mean size (simulator and
 # URPC organisms), for range from box size: range ~ f * size / sqrt(box w * box h).
 CLASS_SIZE_M = {"sea_cucumber": 0.10, "sea_urchin": 0.075, "scallop": 0.085}
-
-
-@dataclass
-class Box:
-    """A detection box in pixels (a light copy of schemas.BoundingBox)."""
-
-    x_min: float
-    y_min: float
-    x_max: float
-    y_max: float
-    label: str = ""
-    score: float = 1.0
-    object_id: int | None = None
-
-    @property
-    def center(self) -> tuple[float, float]:
-        return 0.5 * (self.x_min + self.x_max), 0.5 * (self.y_min + self.y_max)
-
-    @property
-    def size(self) -> float:
-        return math.sqrt(max(self.x_max - self.x_min, 0.0) * max(self.y_max - self.y_min, 0.0))
-
-    @classmethod
-    def of(cls, b) -> "Box":
-        return cls(float(b.x_min), float(b.y_min), float(b.x_max), float(b.y_max), str(getattr(b, "label", "")),
-                   float(getattr(b, "score", 1.0)), getattr(b, "object_id", None))
 
 
 @dataclass

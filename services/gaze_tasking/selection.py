@@ -36,29 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 from services.gaze_tasking.geometry import crop_box, gaze_on_box
-
-
-@dataclass(frozen=True)
-class Box:
-    x_min: float
-    y_min: float
-    x_max: float
-    y_max: float
-    label: str = ""
-    score: float = 1.0
-    object_id: int | None = None
-
-    @property
-    def centre(self) -> tuple[float, float]:
-        return 0.5 * (self.x_min + self.x_max), 0.5 * (self.y_min + self.y_max)
-
-    @property
-    def size(self) -> float:
-        return math.sqrt(max(self.x_max - self.x_min, 0.0) * max(self.y_max - self.y_min, 0.0))
-
-    @property
-    def corners(self) -> tuple[float, float, float, float]:
-        return self.x_min, self.y_min, self.x_max, self.y_max
+from shared.boxes import Box
 
 
 @dataclass(frozen=True)
@@ -328,15 +306,15 @@ class GazeSelector:
     def _track(self, last: Box, frame: FrameBoxes) -> Box | None:
         s = self.settings
         gate = max(s.gate_fraction * math.hypot(frame.width, frame.height), s.gate_box_sizes * last.size)
-        lu, lv = last.centre
-        near = [(math.hypot(b.centre[0] - lu, b.centre[1] - lv), b) for b in frame.boxes]
+        lu, lv = last.center
+        near = [(math.hypot(b.center[0] - lu, b.center[1] - lv), b) for b in frame.boxes]
         near = [(d, b) for d, b in near if d <= gate and b.score >= 0.5 * s.min_score]
         return min(near, key=lambda t: t[0])[1] if near else None
 
     def _same(self, a: Box, b: Box, width: int, height: int) -> bool:
         """Two boxes of one organism (a fresh crop box against the tracked one)."""
         gate = max(self.settings.gate_fraction * math.hypot(width, height) * 0.5, 0.5 * max(a.size, b.size))
-        return math.hypot(a.centre[0] - b.centre[0], a.centre[1] - b.centre[1]) <= gate
+        return math.hypot(a.center[0] - b.center[0], a.center[1] - b.center[1]) <= gate
 
     def tick(self, now_ns: int) -> Selection:
         """Time passes: lost after ``lost_after_s`` unseen, released after ``lost_release_s`` or a long look away."""

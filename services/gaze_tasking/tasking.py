@@ -93,7 +93,7 @@ class TaskingGeometry:
         """The camera-to-organism range: eq. 21 on the seabed, the seabed ray, and the two fused."""
         cam = self.camera.at(width, height)
         rotation = pose.rotation()
-        u, v = box.centre
+        u, v = box.center
         ray = gaze_ray(cam, u, v, rotation)
         axis = rotation @ cam.body_from_camera()[:, 2]
         box_m = None

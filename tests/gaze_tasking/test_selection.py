@@ -22,7 +22,7 @@ def frame(seq, t_ms, *boxes):
 
 
 def onset_at(sel, box_or_point, t_ms):
-    u, v = box_or_point.centre if isinstance(box_or_point, Box) else box_or_point
+    u, v = box_or_point.center if isinstance(box_or_point, Box) else box_or_point
     return sel.onset(u / W, v / H, (t_ms - 200) * MS, t_ms * MS)
 
 
@@ -44,7 +44,7 @@ def test_a_fixation_on_an_organism_selects_it_and_a_box_away_from_the_gaze_is_re
     plan = onset_at(other, URCHIN, 300)
     assert other.crop_answered(plan, [noise], 350 * MS).state == "none"   # under min_score: the detector's noise
     # a weak box needs the gaze on it (or 8 px from it); a strong one takes it 24 px away
-    beside = (URCHIN.x_max + 15, URCHIN.centre[1])
+    beside = (URCHIN.x_max + 15, URCHIN.center[1])
     weak = Box(*URCHIN.corners, "sea_urchin", 0.2)
     assert other.crop_answered(onset_at(other, beside, 500), [weak], 550 * MS).state == "none"
     assert other.crop_answered(onset_at(other, URCHIN, 700), [weak], 750 * MS).state == "selected"
