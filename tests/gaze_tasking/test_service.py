@@ -75,6 +75,14 @@ def test_without_a_detector_a_fixation_selects_nothing_and_says_why(spawn, make_
     wait_until(crop_unanswered, 40, 0.5, message="a fixation's crop unanswered")
     time.sleep(1.0)
     assert all(s.state == "none" for s in selections), "never a selection without a detector"
+    # garbage on its inputs is dropped and counted; the service keeps answering
+    stats = bus.latest(topics.STATS, "gaze_tasking", "*")
+    for topic in (topics.GAZE_FIXATION, topics.GAZE_SAMPLE, topics.DETECTIONS):
+        bus.put_raw(topic.key(bus.vehicle), b"\x00garbage{")
+    bus.put_raw(topics.GAZE_FIXATION.key(bus.vehicle), b'{"u": NaN, "v": 0.5, "start_ns": 1, "duration_ms": 1}')
+    wait_until(lambda: stats.get() is not None and sum(stats.get().dropped.values()) >= 4, 10,
+               message="the bad messages counted")
+    assert bus.request(topics.TASKING_CONTROL, TaskingRequest(action="status"), timeout_s=3).ok
     # a fixation whose crop nobody answered may still point at the seabed: a waypoint candidate
     reply = bus.request(topics.TASKING_CONTROL, TaskingRequest(action="waypoint", max_age_s=600), timeout_s=3)
     assert reply.ok and reply.waypoint.altitude_source == "dvl" and reply.waypoint.waypoint.distance_m <= 5.0, reply
