@@ -14,6 +14,7 @@ file it cannot write, a bad name; ``detail`` says which); 422 for a bad body;
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import Depends, FastAPI, HTTPException
@@ -40,9 +41,13 @@ class RecordingStart(BaseModel):
     duration_s: float | None = Field(default=None, gt=0.0, le=7 * 86400.0, description="stop after this long")
 
 
-def add_routes(app: FastAPI, require_token: Any, bus: Any, timeout_s: float = 5.0) -> None:
+def add_routes(app: FastAPI, require_token: Any, bus: Any, present: Callable[[str], bool],
+               timeout_s: float = 5.0) -> None:
+    """``present(service)``: whether a service's liveliness token is there, from the control
+    plane's liveliness subscription (a liveliness query has a deadline, and on a loaded host it
+    ended before the recorder's token answered: a running recorder read as not running)."""
     def ask(request: RecorderRequest) -> RecorderReply:
-        if not bus.alive("recorder", timeout_s=0.5):
+        if not present("recorder"):
             raise HTTPException(status_code=503, detail=NOT_RUNNING)
         try:
             return bus.request(topics.RECORDER_CONTROL, request, timeout_s=timeout_s)

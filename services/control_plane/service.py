@@ -74,6 +74,11 @@ class BusBackend:
     def telemetry(self) -> tuple[Telemetry | None, float]:
         return self._telemetry.get_with_age()
 
+    def present(self, service: str) -> bool:
+        """Whether an instance of ``service`` holds its liveliness token (the subscription's view)."""
+        with self._present_lock:
+            return any(a.service == service for a in self._present.values())
+
     def alive(self) -> list[dict[str, Any]]:
         rows = []
         with self._stats_lock:
@@ -130,7 +135,7 @@ class BusBackend:
         """Routes other capabilities add to the control plane (recording, servo state)."""
         from services.control_plane.recording_routes import add_routes as add_recording_routes
 
-        add_recording_routes(app, require_token, self.bus)
+        add_recording_routes(app, require_token, self.bus, self.present)
 
 
 class ControlPlaneService(Service):
